@@ -1,0 +1,40 @@
+# bayesrl — the whole set-up is `make demo` or `make test`; both install on first use.
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+# CPU torch for installs here: a plain torch requirement pulls a multi-GB CUDA build.
+CONSTRAINTS := constraints.txt
+# PyTensor links BLAS only when told where: Debian's OpenBLAS and this flag.
+PYTENSOR_BLAS := blas__ldflags=-lopenblas
+PYTEST_ARGS ?= -n 2
+
+.PHONY: install test demo lint bench clean
+
+install: $(STAMP)
+
+$(STAMP): pyproject.toml $(CONSTRAINTS) scripts/install_blas.sh
+	bash scripts/install_blas.sh
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -c $(CONSTRAINTS) -e '.[dev,distributed,baselines]'
+	$(BIN)/python scripts/write_pytensor_flags.py "$(PYTENSOR_BLAS)"
+	$(BIN)/python -c "import pytensor; assert 'openblas' in pytensor.config.blas__ldflags, pytensor.config.blas__ldflags"
+	touch $(STAMP)
+
+test: install
+	$(BIN)/python -m pytest $(PYTEST_ARGS)
+
+demo: install
+	$(BIN)/bayesrl demo
+
+lint: install
+	$(BIN)/ruff check src tests benchmarks scripts
+	$(BIN)/ruff format --check src tests benchmarks scripts
+	$(BIN)/mypy
+
+bench: install
+	@for f in benchmarks/bench_*.py; do echo "== $$f"; $(BIN)/python $$f || exit 1; done
+
+clean:
+	rm -rf $(VENV) build *.egg-info src/*.egg-info .pytest_cache .ruff_cache .mypy_cache

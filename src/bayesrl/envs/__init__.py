@@ -1,0 +1,71 @@
+"""Gymnasium environments of the thesis's benchmarks, each over a batched numpy core.
+
+``import bayesrl`` registers them as ``bayesrl/<Name>-v0``; :func:`make_core` builds the
+batched core of the same environment for vectorised roll-outs.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+
+from bayesrl.envs.acrobot import AcrobotCore, AcrobotEnv, acrobot_features
+from bayesrl.envs.bicycle import BicycleCore, BicycleEnv, bicycle_features
+from bayesrl.envs.cartpole import CartPoleCore, CartPoleEnv, cartpole_features
+from bayesrl.envs.core import BatchedCore, CoreEnv, StepResult
+from bayesrl.envs.mountain_car import MountainCarCore, MountainCarEnv, mountain_car_features
+from bayesrl.envs.planar_arm import PlanarArmCore, PlanarArmEnv, planar_arm_features
+
+#: Registered id -> (Gymnasium env class, batched core class).
+ENVIRONMENTS: dict[str, tuple[type[CoreEnv], type[BatchedCore]]] = {
+    "bayesrl/MountainCar-v0": (MountainCarEnv, MountainCarCore),
+    "bayesrl/Acrobot-v0": (AcrobotEnv, AcrobotCore),
+    "bayesrl/CartPole-v0": (CartPoleEnv, CartPoleCore),
+    "bayesrl/PlanarArm-v0": (PlanarArmEnv, PlanarArmCore),
+    "bayesrl/Bicycle-v0": (BicycleEnv, BicycleCore),
+}
+
+
+def make_core(env_id: str, **kwargs: Any) -> BatchedCore:
+    """The batched core of a registered environment, with the same keyword arguments.
+
+    >>> core = make_core("bayesrl/MountainCar-v0", max_steps=200)
+    >>> core.max_steps
+    200
+    """
+    if env_id not in ENVIRONMENTS:
+        raise ValueError(f"unknown environment {env_id!r}; expected one of {sorted(ENVIRONMENTS)}")
+    return ENVIRONMENTS[env_id][1](**kwargs)
+
+
+def register_envs() -> None:
+    """Register every environment with Gymnasium (idempotent)."""
+    for env_id, (env_cls, _) in ENVIRONMENTS.items():
+        if env_id not in gym.registry:
+            gym.register(id=env_id, entry_point=f"{env_cls.__module__}:{env_cls.__name__}")
+
+
+__all__ = [
+    "ENVIRONMENTS",
+    "AcrobotCore",
+    "AcrobotEnv",
+    "BatchedCore",
+    "BicycleCore",
+    "BicycleEnv",
+    "CartPoleCore",
+    "CartPoleEnv",
+    "CoreEnv",
+    "MountainCarCore",
+    "MountainCarEnv",
+    "PlanarArmCore",
+    "PlanarArmEnv",
+    "StepResult",
+    "acrobot_features",
+    "bicycle_features",
+    "cartpole_features",
+    "make_core",
+    "mountain_car_features",
+    "planar_arm_features",
+    "register_envs",
+]

@@ -1,0 +1,196 @@
+"""Acrobot swing-up (ch. 5) and handstand (ch. 6), Sutton & Barto's dynamics, batched."""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import numpy as np
+from gymnasium import spaces
+from numpy.typing import NDArray
+
+from bayesrl.envs.core import (
+    BatchedCore,
+    CoreEnv,
+    FloatArray,
+    StepResult,
+    check_choice,
+    check_positive,
+    check_positive_int,
+)
+
+DT = 0.2
+LINK_LENGTH_1 = 1.0
+LINK_MASS_1 = 1.0
+LINK_MASS_2 = 1.0
+LINK_COM_POS_1 = 0.5
+LINK_COM_POS_2 = 0.5
+LINK_MOI = 1.0
+GRAVITY = 9.8
+MAX_VEL_1 = 4 * np.pi
+MAX_VEL_2 = 9 * np.pi
+TORQUES = np.array([-1.0, 0.0, 1.0])
+REWARD_MODES = ("swing-up", "handstand")
+
+
+def acrobot_features(obs: FloatArray) -> FloatArray:
+    """φ(s) = (θ1, θ2, θ̇1, θ̇2), the raw state (thesis sec. 5.3.3 and 6.4.1).
+
+    With 3 actions the softmax policy has 12 parameters.
+    """
+    return np.asarray(obs, dtype=np.float64).copy()
+
+
+def foot_position(obs: FloatArray) -> FloatArray:
+    """Cartesian foot position ``... x 2`` (horizontal, height) relative to the pivot.
+
+    Height is −cos θ1 − cos(θ1 + θ2): 2 in a handstand, −2 hanging down.
+    """
+    t1, t2 = obs[..., 0], obs[..., 1]
+    return np.stack([np.sin(t1) + np.sin(t1 + t2), -np.cos(t1) - np.cos(t1 + t2)], axis=-1)
+
+
+def _derivatives(s: FloatArray, torque: FloatArray) -> FloatArray:
+    """Time derivative of (θ1, θ2, θ̇1, θ̇2) — Sutton & Barto (1998) "book" equations.
+
+    Written term for term as Gymnasium's ``AcrobotEnv._dsdt`` so the two agree to
+    rounding error.
+    """
+    m1, m2, l1 = LINK_MASS_1, LINK_MASS_2, LINK_LENGTH_1
+    lc1, lc2, i1, i2, g = LINK_COM_POS_1, LINK_COM_POS_2, LINK_MOI, LINK_MOI, GRAVITY
+    theta1, theta2, dtheta1, dtheta2 = s[:, 0], s[:, 1], s[:, 2], s[:, 3]
+    d1 = m1 * lc1**2 + m2 * (l1**2 + lc2**2 + 2 * l1 * lc2 * np.cos(theta2)) + i1 + i2
+    d2 = m2 * (lc2**2 + l1 * lc2 * np.cos(theta2)) + i2
+    phi2 = m2 * lc2 * g * np.cos(theta1 + theta2 - np.pi / 2.0)
+    phi1 = (
+        -m2 * l1 * lc2 * dtheta2**2 * np.sin(theta2)
+        - 2 * m2 * l1 * lc2 * dtheta2 * dtheta1 * np.sin(theta2)
+        + (m1 * lc1 + m2 * l1) * g * np.cos(theta1 - np.pi / 2)
+        + phi2
+    )
+    ddtheta2 = (torque + d2 / d1 * phi1 - m2 * l1 * lc2 * dtheta1**2 * np.sin(theta2) - phi2) / (
+        m2 * lc2**2 + i2 - d2**2 / d1
+    )
+    ddtheta1 = -(d2 * ddtheta2 + phi1) / d1
+    return np.stack([dtheta1, dtheta2, ddtheta1, ddtheta2], axis=-1)
+
+
+def _wrap(x: FloatArray, low: float, high: float) -> FloatArray:
+    """Wrap angles into [low, high] by whole turns, exactly as Gymnasium's ``wrap``."""
+    diff = high - low
+    x = x.copy()
+    while np.any(x > high):
+        x = np.where(x > high, x - diff, x)
+    while np.any(x < low):
+        x = np.where(x < low, x + diff, x)
+    return x
+
+
+class AcrobotCore(BatchedCore):
+    """Batched acrobot: one RK4 step of length 0.2 per action, as Gymnasium's ``Acrobot-v1``.
+
+    State = observation = (θ1, θ2, θ̇1, θ̇2). See :class:`AcrobotEnv`.
+    """
+
+    observation_names: ClassVar[tuple[str, ...]] = ("theta1", "theta2", "dtheta1", "dtheta2")
+
+    def __init__(
+        self,
+        reward_mode: str = "swing-up",
+        max_steps: int = 500,
+        distance_penalty: float = 1.0,
+    ) -> None:
+        self.reward_mode = check_choice("reward_mode", reward_mode, REWARD_MODES)
+        self.max_steps = check_positive_int("max_steps", max_steps)
+        self.distance_penalty = check_positive("distance_penalty", distance_penalty)
+        high = np.array([np.pi, np.pi, MAX_VEL_1, MAX_VEL_2])
+        self.observation_space = spaces.Box(low=-high, high=high, dtype=np.float64)
+        self.action_space = spaces.Discrete(3)
+        self.n_features = 4
+
+    def reset(self, n: int, rng: np.random.Generator) -> FloatArray:
+        n = check_positive_int("n", n)
+        return rng.uniform(-0.1, 0.1, size=(n, 4))
+
+    def step(self, state: FloatArray, action: NDArray[Any], rng: np.random.Generator) -> StepResult:
+        torque = TORQUES[action]
+        dt, dt2 = DT, DT / 2.0
+        k1 = _derivatives(state, torque)
+        k2 = _derivatives(state + dt2 * k1, torque)
+        k3 = _derivatives(state + dt2 * k2, torque)
+        k4 = _derivatives(state + dt * k3, torque)
+        ns = state + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+        ns[:, 0] = _wrap(ns[:, 0], -np.pi, np.pi)
+        ns[:, 1] = _wrap(ns[:, 1], -np.pi, np.pi)
+        ns[:, 2] = np.minimum(np.maximum(ns[:, 2], -MAX_VEL_1), MAX_VEL_1)
+        ns[:, 3] = np.minimum(np.maximum(ns[:, 3], -MAX_VEL_2), MAX_VEL_2)
+        foot = foot_position(ns)
+        if self.reward_mode == "swing-up":
+            terminated = foot[:, 1] > 1.0
+            reward = np.full(len(ns), -1.0)
+        else:
+            terminated = np.zeros(len(ns), dtype=bool)
+            target = np.array([0.0, 2.0])
+            reward = -self.distance_penalty * np.linalg.norm(foot - target, axis=-1)
+        return StepResult(ns, reward, terminated)
+
+    def observe(self, state: FloatArray) -> FloatArray:
+        return state
+
+    def features(self, obs: FloatArray) -> FloatArray:
+        return acrobot_features(obs)
+
+    def info(self, state: FloatArray) -> dict[str, FloatArray]:
+        return {"foot": foot_position(state)}
+
+
+class AcrobotEnv(CoreEnv):
+    """
+    ## Description
+
+    A two-link under-actuated robot hanging from a fixed pivot; torque acts only at the hip
+    (Sutton & Barto 1998; thesis sec. 5.3.3 and 6.4.1). Dynamics, integration (one RK4 step
+    of 0.2 s per action), angle wrapping and velocity bounds are those of Gymnasium's
+    ``Acrobot-v1`` ("book" equations, no torque noise).
+
+    ## Action Space
+
+    ``Discrete(3)``: torque −1, 0, +1 at the hip.
+
+    ## Observation Space
+
+    ``Box(float64, (4,))``: the raw state (θ1, θ2, θ̇1, θ̇2) with θ in [−π, π],
+    |θ̇1| ≤ 4π, |θ̇2| ≤ 9π (Gymnasium observes cosines and sines instead).
+
+    ## Rewards
+
+    - ``"swing-up"`` (ch. 5): −1 per step.
+    - ``"handstand"`` (ch. 6): −``distance_penalty`` × ‖foot − (0, 2)‖ per step, the distance
+      of the foot from its handstand position.
+
+    ## Starting State
+
+    Each state variable ~ U(−0.1, 0.1).
+
+    ## Episode End
+
+    ``"swing-up"``: terminated when the foot height −cos θ1 − cos(θ1 + θ2) exceeds 1.
+    ``"handstand"``: never terminated. Both truncate after ``max_steps``.
+
+    ## Arguments
+
+    - ``reward_mode`` (str, default ``"swing-up"``): ``"swing-up"`` or ``"handstand"``.
+    - ``max_steps`` (int, default 500): episode cap (Gymnasium's; the thesis gives none).
+    - ``distance_penalty`` (float, default 1.0, ours): the handstand penalty per unit
+      distance.
+
+    The policy features φ(s) are :func:`acrobot_features`.
+    """
+
+    def __init__(
+        self, reward_mode: str = "swing-up", max_steps: int = 500, distance_penalty: float = 1.0
+    ) -> None:
+        super().__init__(
+            AcrobotCore(
+                reward_mode=reward_mode, max_steps=max_steps, distance_penalty=distance_penalty
+            )
+        )

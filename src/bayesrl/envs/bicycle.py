@@ -1,0 +1,256 @@
+"""Randløv & Alstrøm's (1998) bicycle, as used by LSPI (thesis sec. 5.3.6, 6.4.1)."""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import numpy as np
+from gymnasium import spaces
+from numpy.typing import NDArray
+
+from bayesrl.envs.core import (
+    BatchedCore,
+    CoreEnv,
+    FloatArray,
+    StepResult,
+    check_choice,
+    check_nonnegative,
+    check_positive,
+    check_positive_int,
+)
+
+DT = 0.01
+SPEED = 10.0 / 3.6
+G = 9.82
+D_CM = 0.3
+C = 0.66
+H = 0.94
+L = 1.11
+R = 0.34
+M_C = 15.0
+M_D = 1.7
+M_P = 60.0
+M = M_C + M_P
+SIGMA_DOT = SPEED / R
+I_BIKE = 13.0 / 3.0 * M_C * H**2 + M_P * (H + D_CM) ** 2
+I_DC = M_D * R**2
+I_DV = 1.5 * M_D * R**2
+I_DL = 0.5 * M_D * R**2
+MAX_HANDLEBAR = 80.0 * np.pi / 180.0
+FALL_ANGLE = np.pi / 15.0
+REWARD_MODES = ("squared-change", "lean")
+FEATURE_SETS = (20, 14)
+DEFAULT_MAX_STEPS = {"squared-change": 60_000, "lean": 30_000}
+
+# State columns.
+OMEGA, OMEGA_DOT, THETA, THETA_DOT, X_F, Y_F, X_B, Y_B, PSI = range(9)
+
+
+def bicycle_features(obs: FloatArray, n_features: int = 20) -> FloatArray:
+    """The LSPI bicycle basis (Lagoudakis & Parr 2003), one copy per action in the policy.
+
+    (1, ω, ω̇, ω², ω̇², ωω̇, θ, θ̇, θ², θ̇², θθ̇, ωθ, ωθ², ω²θ, ψ, ψ², ψθ, ψ̄, ψ̄², ψ̄θ) with ψ the
+    angle to the goal and ψ̄ = sgn(ψ)·π − ψ. With 5 actions the softmax policy has 100
+    parameters (thesis sec. 5.3.6). ``n_features=14`` keeps only the balance terms (no ψ).
+
+    Args:
+        obs: ``... x 5`` observations (ω, ω̇, θ, θ̇, ψ).
+        n_features: 20 (thesis) or 14.
+    """
+    if n_features not in FEATURE_SETS:
+        raise ValueError(f"n_features must be 20 or 14, got {n_features!r}")
+    w, wd, t, td, psi = (obs[..., i] for i in range(5))
+    psi_bar = np.sign(psi) * np.pi - psi
+    cols = [np.ones_like(w), w, wd, w**2, wd**2, w * wd, t, td, t**2, td**2, t * td, w * t]
+    cols += [w * t**2, w**2 * t]
+    if n_features == 20:
+        cols += [psi, psi**2, psi * t, psi_bar, psi_bar**2, psi_bar * t]
+    return np.stack(cols, axis=-1)
+
+
+def _wrap_angle(x: FloatArray) -> FloatArray:
+    return (x + np.pi) % (2.0 * np.pi) - np.pi
+
+
+class BicycleCore(BatchedCore):
+    """Batched bicycle balancing and riding dynamics. See :class:`BicycleEnv`.
+
+    State columns: ω, ω̇, θ, θ̇, x_f, y_f, x_b, y_b, ψ (heading). The observation is
+    (ω, ω̇, θ, θ̇, ψ_goal) with ψ_goal the angle from the heading to the goal.
+    """
+
+    observation_names: ClassVar[tuple[str, ...]] = ("omega", "omega_dot", "theta", "theta_dot", "psi")
+
+    def __init__(
+        self,
+        reward_mode: str = "squared-change",
+        max_steps: int | None = None,
+        torque_scale: float = 2.0,
+        displacement_noise: float = 0.02,
+        fall_penalty: float = 10.0,
+        lean_penalty: float = 1.0,
+        goal: tuple[float, float] = (0.0, 1000.0),
+        init_noise: float = 0.0,
+        n_features: int = 20,
+    ) -> None:
+        self.reward_mode = check_choice("reward_mode", reward_mode, REWARD_MODES)
+        if max_steps is None:
+            max_steps = DEFAULT_MAX_STEPS[self.reward_mode]
+        self.max_steps = check_positive_int("max_steps", max_steps)
+        self.torque_scale = check_positive("torque_scale", torque_scale)
+        self.displacement_noise = check_nonnegative("displacement_noise", displacement_noise)
+        self.fall_penalty = check_nonnegative("fall_penalty", fall_penalty)
+        self.lean_penalty = check_nonnegative("lean_penalty", lean_penalty)
+        goal_arr = np.asarray(goal, dtype=np.float64)
+        if goal_arr.shape != (2,) or not np.all(np.isfinite(goal_arr)):
+            raise ValueError(f"goal must be a finite (x, y) pair, got {goal!r}")
+        self.goal = goal_arr
+        self.init_noise = check_nonnegative("init_noise", init_noise)
+        if n_features not in FEATURE_SETS:
+            raise ValueError(f"n_features must be 20 or 14, got {n_features!r}")
+        self.n_features = int(n_features)
+        # (torque, displacement) of LSPI's five actions; index 4 is the no-op.
+        self.actions = np.array(
+            [[-1.0, 0.0], [1.0, 0.0], [0.0, -0.02], [0.0, 0.02], [0.0, 0.0]]
+        ) * np.array([self.torque_scale, 1.0])
+        high = np.array([np.pi, np.inf, MAX_HANDLEBAR, np.inf, np.pi])
+        self.observation_space = spaces.Box(low=-high, high=high, dtype=np.float64)
+        self.action_space = spaces.Discrete(5)
+
+    def reset(self, n: int, rng: np.random.Generator) -> FloatArray:
+        n = check_positive_int("n", n)
+        state = np.zeros((n, 9))
+        state[:, Y_F] = L  # back tyre at the origin, heading along +y
+        if self.init_noise > 0:
+            scale = self.init_noise * np.array([FALL_ANGLE, 1.0, MAX_HANDLEBAR, 1.0])
+            state[:, :4] = rng.uniform(-1.0, 1.0, size=(n, 4)) * scale
+        return state
+
+    def step(self, state: FloatArray, action: NDArray[Any], rng: np.random.Generator) -> StepResult:
+        omega, omega_dot = state[:, OMEGA], state[:, OMEGA_DOT]
+        theta, theta_dot, psi = state[:, THETA], state[:, THETA_DOT], state[:, PSI]
+        torque, displacement = self.actions[action, 0], self.actions[action, 1]
+        if self.displacement_noise > 0:
+            noise = rng.uniform(-1.0, 1.0, size=len(state))
+            displacement = displacement + self.displacement_noise * noise
+
+        # Inverse turning radii; all zero when the handlebars are straight (θ = 0).
+        inv_r_f = np.abs(np.sin(theta)) / L
+        inv_r_b = np.abs(np.tan(theta)) / L
+        tan_t = np.abs(np.tan(theta))
+        inv_r_cm = tan_t / np.sqrt((L - C) ** 2 * tan_t**2 + L**2)
+
+        phi = omega + np.arctan(displacement / H)
+        omega_ddot = (
+            H * M * G * np.sin(phi)
+            - np.cos(phi)
+            * (
+                I_DC * SIGMA_DOT * theta_dot
+                + np.sign(theta) * SPEED**2 * (M_D * R * (inv_r_f + inv_r_b) + M * H * inv_r_cm)
+            )
+        ) / I_BIKE
+        theta_ddot = (torque - I_DV * SIGMA_DOT * omega_dot) / I_DL
+
+        new_omega_dot = omega_dot + DT * omega_ddot
+        new_omega = omega + DT * new_omega_dot
+        new_theta_dot = theta_dot + DT * theta_ddot
+        new_theta = np.clip(theta + DT * new_theta_dot, -MAX_HANDLEBAR, MAX_HANDLEBAR)
+
+        # Tyre contact points (Randløv & Alstrøm's update), then re-impose the frame length.
+        step_len = SPEED * DT
+        front = psi + new_theta + np.sign(psi + new_theta) * np.arcsin(
+            np.minimum(step_len * np.abs(np.sin(new_theta)) / (2 * L), 1.0)
+        )
+        back = psi + np.sign(psi) * np.arcsin(
+            np.minimum(step_len * np.abs(np.tan(new_theta)) / (2 * L), 1.0)
+        )
+        x_f = state[:, X_F] - step_len * np.sin(front)
+        y_f = state[:, Y_F] + step_len * np.cos(front)
+        x_b = state[:, X_B] - step_len * np.sin(back)
+        y_b = state[:, Y_B] + step_len * np.cos(back)
+        length = np.hypot(x_f - x_b, y_f - y_b)
+        x_b = x_f - (x_f - x_b) * L / length
+        y_b = y_f - (y_f - y_b) * L / length
+        new_psi = np.arctan2(-(x_f - x_b), y_f - y_b)
+
+        fell = np.abs(new_omega) > FALL_ANGLE
+        if self.reward_mode == "squared-change":
+            reward = -((omega - new_omega) ** 2)
+        else:
+            reward = -self.lean_penalty * np.abs(new_omega)
+        reward = reward - np.where(fell, self.fall_penalty, 0.0)
+        next_state = np.stack(
+            [new_omega, new_omega_dot, new_theta, new_theta_dot, x_f, y_f, x_b, y_b, new_psi],
+            axis=-1,
+        )
+        return StepResult(next_state, reward, fell)
+
+    def goal_angle(self, state: FloatArray) -> FloatArray:
+        """Angle ψ from the heading to the direction of the goal, in [−π, π)."""
+        to_goal = np.arctan2(-(self.goal[0] - state[:, X_B]), self.goal[1] - state[:, Y_B])
+        return _wrap_angle(to_goal - state[:, PSI])
+
+    def observe(self, state: FloatArray) -> FloatArray:
+        return np.concatenate([state[:, :4], self.goal_angle(state)[:, None]], axis=1)
+
+    def features(self, obs: FloatArray) -> FloatArray:
+        return bicycle_features(obs, self.n_features)
+
+    def info(self, state: FloatArray) -> dict[str, FloatArray]:
+        return {
+            "front_tyre": state[:, [X_F, Y_F]],
+            "back_tyre": state[:, [X_B, Y_B]],
+            "heading": state[:, PSI],
+        }
+
+
+class BicycleEnv(CoreEnv):
+    """
+    ## Description
+
+    Balance (and optionally ride towards a goal) a bicycle at a constant 10 km/h by turning
+    the handlebars and shifting the rider's weight (Randløv & Alstrøm 1998; Lagoudakis & Parr
+    2003; thesis sec. 5.3.6, 6.4.1). Euler integration with dt = 0.01 s; the rider's
+    displacement carries uniform noise. The lean angle uses atan(d/h), avoiding a known bug of
+    one popular Python port.
+
+    ## Action Space
+
+    ``Discrete(5)``: (handlebar torque T, displacement d) =
+    0: (−``torque_scale``, 0), 1: (+``torque_scale``, 0), 2: (0, −0.02), 3: (0, +0.02),
+    4: (0, 0), the no-op. The thesis writes the torques as ±1; LSPI used ±2.
+
+    ## Observation Space
+
+    ``Box(float64, (5,))``: lean ω, its rate ω̇, handlebar angle θ (|θ| ≤ 80°), its rate
+    θ̇, and the angle ψ from the heading to the goal.
+
+    ## Rewards
+
+    - ``"squared-change"`` (ch. 5): −(ω_t − ω_{t+1})² per step.
+    - ``"lean"`` (ch. 6): −``lean_penalty``·|ω_{t+1}| per step.
+
+    Both subtract ``fall_penalty`` on the step the bicycle falls.
+
+    ## Starting State
+
+    Upright, straight, at rest (all zeros), back tyre at the origin heading along +y; with
+    ``init_noise`` > 0, (ω, ω̇, θ, θ̇) ~ U(±``init_noise``·(π/15, 1, 80°, 1)).
+
+    ## Episode End
+
+    Terminated when |ω| > π/15 (a fall); truncated after ``max_steps`` (default 60,000 =
+    ten simulated minutes for ``"squared-change"``, 30,000 for ``"lean"``).
+
+    ## Arguments
+
+    ``reward_mode``, ``max_steps``, ``torque_scale`` (2.0), ``displacement_noise`` (0.02),
+    ``fall_penalty`` (10.0), ``lean_penalty`` (1.0, ours), ``goal`` ((0, 1000), ours),
+    ``init_noise`` (0.0), ``n_features`` (20, or 14 for the balance-only basis).
+
+    The policy features φ(s) are :func:`bicycle_features`. ``info`` carries the tyre
+    positions and the heading.
+    """
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(BicycleCore(**kwargs))

@@ -1,0 +1,172 @@
+"""Cart-pole balancing with a bounded force, the thesis's balance variant (ch. 5, 6)."""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import numpy as np
+from gymnasium import spaces
+from numpy.typing import NDArray
+
+from bayesrl.envs.core import (
+    BatchedCore,
+    CoreEnv,
+    FloatArray,
+    StepResult,
+    check_choice,
+    check_nonnegative,
+    check_positive,
+    check_positive_int,
+)
+
+GRAVITY = 9.8
+MASS_CART = 1.0
+MASS_POLE = 0.1
+TOTAL_MASS = MASS_CART + MASS_POLE
+HALF_LENGTH = 0.5
+POLEMASS_LENGTH = MASS_POLE * HALF_LENGTH
+TAU = 0.02
+THETA_THRESHOLD = 12 * 2 * np.pi / 360
+X_THRESHOLD = 2.4
+ACTION_MODES = ("continuous", "discrete")
+REWARD_MODES = ("balance", "penalty")
+
+
+def cartpole_features(obs: FloatArray) -> FloatArray:
+    """φ(s) = (x, ẋ, ω, ω̇): cart position and velocity, pole angle and angular velocity.
+
+    The thesis (sec. 5.3.4, 6.4.1) writes the features as (v, v′, ω, ω′) and calls v "the
+    velocity"; we read (v, v′) as the cart's position and its rate of change, the two cart
+    state variables, since the reward penalises the cart's distance from the centre.
+    """
+    return np.asarray(obs, dtype=np.float64).copy()
+
+
+class CartPoleCore(BatchedCore):
+    """Batched cart-pole: Gymnasium's ``CartPole-v1`` equations (explicit Euler, τ = 0.02).
+
+    State = (x, ẋ, ω, ω̇, t) with t the step count (for the 1000-step bonus); the
+    observation drops t. See :class:`CartPoleEnv`.
+    """
+
+    observation_names: ClassVar[tuple[str, ...]] = ("x", "x_dot", "omega", "omega_dot")
+
+    def __init__(
+        self,
+        action_mode: str = "continuous",
+        reward_mode: str = "balance",
+        force_bound: float = 5.0,
+        max_steps: int = 1000,
+        angle_cost: float = 1.0,
+        position_cost: float = 0.1,
+        bonus: float = 1000.0,
+        fall_penalty: float = 100.0,
+    ) -> None:
+        self.action_mode = check_choice("action_mode", action_mode, ACTION_MODES)
+        self.reward_mode = check_choice("reward_mode", reward_mode, REWARD_MODES)
+        self.force_bound = check_positive("force_bound", force_bound)
+        self.max_steps = check_positive_int("max_steps", max_steps)
+        self.angle_cost = check_nonnegative("angle_cost", angle_cost)
+        self.position_cost = check_nonnegative("position_cost", position_cost)
+        self.bonus = check_nonnegative("bonus", bonus)
+        self.fall_penalty = check_nonnegative("fall_penalty", fall_penalty)
+        high = np.array([X_THRESHOLD * 2, np.inf, THETA_THRESHOLD * 2, np.inf])
+        self.observation_space = spaces.Box(low=-high, high=high, dtype=np.float64)
+        if self.action_mode == "continuous":
+            self.action_space = spaces.Box(
+                low=-self.force_bound, high=self.force_bound, shape=(1,), dtype=np.float64
+            )
+        else:
+            self.action_space = spaces.Discrete(3)
+        self.n_features = 4
+
+    def force(self, action: NDArray[Any]) -> FloatArray:
+        """The force on the cart: the action itself, or −F, 0, +F for discrete 0, 1, 2."""
+        if self.action_mode == "continuous":
+            return np.asarray(action, dtype=np.float64)[:, 0]
+        return (np.asarray(action) - 1.0) * self.force_bound
+
+    def reset(self, n: int, rng: np.random.Generator) -> FloatArray:
+        n = check_positive_int("n", n)
+        return np.concatenate([rng.uniform(-0.05, 0.05, size=(n, 4)), np.zeros((n, 1))], axis=1)
+
+    def step(self, state: FloatArray, action: NDArray[Any], rng: np.random.Generator) -> StepResult:
+        x, x_dot, theta, theta_dot, t = (state[:, i] for i in range(5))
+        force = self.force(action)
+        costheta, sintheta = np.cos(theta), np.sin(theta)
+        temp = (force + POLEMASS_LENGTH * np.square(theta_dot) * sintheta) / TOTAL_MASS
+        thetaacc = (GRAVITY * sintheta - costheta * temp) / (
+            HALF_LENGTH * (4.0 / 3.0 - MASS_POLE * np.square(costheta) / TOTAL_MASS)
+        )
+        xacc = temp - POLEMASS_LENGTH * thetaacc * costheta / TOTAL_MASS
+        x = x + TAU * x_dot
+        x_dot = x_dot + TAU * xacc
+        theta = theta + TAU * theta_dot
+        theta_dot = theta_dot + TAU * thetaacc
+        t = t + 1.0
+        failed = (np.abs(x) > X_THRESHOLD) | (np.abs(theta) > THETA_THRESHOLD)
+        cost = self.angle_cost * theta**2 + self.position_cost * x**2
+        if self.reward_mode == "balance":
+            reward = 1.0 - cost + np.where(~failed & (t == self.max_steps), self.bonus, 0.0)
+        else:
+            reward = -cost - np.where(failed, self.fall_penalty, 0.0)
+        next_state = np.stack([x, x_dot, theta, theta_dot, t], axis=-1)
+        return StepResult(next_state, reward, failed)
+
+    def observe(self, state: FloatArray) -> FloatArray:
+        return state[:, :4]
+
+    def features(self, obs: FloatArray) -> FloatArray:
+        return cartpole_features(obs)
+
+
+class CartPoleEnv(CoreEnv):
+    """
+    ## Description
+
+    Keep a pole upright on a cart that must also stay near the centre of a bounded track
+    (thesis sec. 5.3.4, 6.4.1). Physics are Gymnasium's ``CartPole-v1`` (g = 9.8, cart 1.0,
+    pole 0.1, half-length 0.5, τ = 0.02, explicit Euler); the agent's force is bounded more
+    tightly (5 N rather than 10 N) and the reward penalises unstable behaviour.
+
+    ## Action Space
+
+    - ``action_mode="continuous"`` (ch. 5, the linear policy a = θ·φ(s) + ε):
+      ``Box(-force_bound, force_bound, (1,))``, the force on the cart.
+    - ``action_mode="discrete"`` (ch. 6, softmax over 3 actions): ``Discrete(3)``, force
+      −``force_bound``, 0, +``force_bound``.
+
+    ## Observation Space
+
+    ``Box(float64, (4,))``: cart position x, cart velocity ẋ, pole angle ω (rad), pole angular
+    velocity ω̇.
+
+    ## Rewards
+
+    - ``"balance"`` (ch. 5): 1 − ``angle_cost``·ω² − ``position_cost``·x² per step, plus
+      ``bonus`` on the step that reaches ``max_steps`` without failing.
+    - ``"penalty"`` (ch. 6): −``angle_cost``·ω² − ``position_cost``·x² per step and
+      −``fall_penalty`` on failure (without it falling early would be cheapest).
+
+    ## Starting State
+
+    (x, ẋ, ω, ω̇) each ~ U(−0.05, 0.05), as Gymnasium.
+
+    ## Episode End
+
+    Terminated when |ω| > 12° or |x| > 2.4; truncated after ``max_steps``.
+
+    ## Arguments
+
+    - ``action_mode`` (str, default ``"continuous"``).
+    - ``reward_mode`` (str, default ``"balance"``).
+    - ``force_bound`` (float, default 5.0 N): bound on the force ("more restricted").
+    - ``max_steps`` (int, default 1000).
+    - ``angle_cost`` (float, default 1.0, ours), ``position_cost`` (float, default 0.1,
+      ours), ``bonus`` (float, default 1000), ``fall_penalty`` (float, default 100, ours).
+
+    The policy features φ(s) are :func:`cartpole_features`.
+    """
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(CartPoleCore(**kwargs))

@@ -1,0 +1,210 @@
+"""Batched simulation cores and the thin Gymnasium wrapper over them.
+
+Every continuous-control domain of the thesis is written once, as a *batched core*: a
+stateless object whose ``reset`` and ``step`` act on a leading batch axis of independent
+systems and draw randomness only from a passed :class:`numpy.random.Generator`. Model
+roll-outs (MBOA, ch. 5), preference queries (ch. 6) and policy evaluation simulate many
+trajectories at once through the core; :class:`CoreEnv` exposes one system of the same core
+as a standard Gymnasium :class:`~gymnasium.Env`, so a trajectory produced through either
+path is the same for the same generator.
+
+What this adds to Gymnasium: Gymnasium's ``VectorEnv`` steps many copies of a Python-level
+``Env``; a core steps all systems in one numpy expression, and keeps the time-limit,
+observation and policy features (φ(s) of the thesis) next to the dynamics.
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class StepResult:
+    """The outcome of one batched step.
+
+    Attributes:
+        state: ``batch x state_dim`` next full state.
+        reward: ``batch`` rewards r_t.
+        terminated: ``batch`` booleans, true where the system reached a terminal state (goal
+            or failure). Time limits are not terminal; the roll-out engine and
+            :class:`CoreEnv` truncate at :attr:`BatchedCore.max_steps`.
+    """
+
+    state: FloatArray
+    reward: FloatArray
+    terminated: NDArray[np.bool_]
+
+
+def check_positive_int(name: str, value: Any) -> int:
+    """Return ``value`` as an int, or raise ``ValueError`` naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value <= 0:
+        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    return int(value)
+
+
+def check_positive(name: str, value: Any) -> float:
+    """Return ``value`` as a float, or raise ``ValueError`` unless it is finite and > 0."""
+    if isinstance(value, bool) or not isinstance(value, int | float | np.number):
+        raise ValueError(f"{name} must be a positive number, got {value!r}")
+    if not np.isfinite(value) or value <= 0:
+        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+    return float(value)
+
+
+def check_nonnegative(name: str, value: Any) -> float:
+    """Return ``value`` as a float, or raise ``ValueError`` unless it is finite and >= 0."""
+    if isinstance(value, bool) or not isinstance(value, int | float | np.number):
+        raise ValueError(f"{name} must be a non-negative number, got {value!r}")
+    if not np.isfinite(value) or value < 0:
+        raise ValueError(f"{name} must be a non-negative finite number, got {value!r}")
+    return float(value)
+
+
+def check_choice(name: str, value: Any, allowed: tuple[str, ...]) -> str:
+    """Return ``value`` if it is one of ``allowed``, else raise ``ValueError`` listing them."""
+    if value not in allowed:
+        raise ValueError(f"{name} must be one of {', '.join(map(repr, allowed))}, got {value!r}")
+    return str(value)
+
+
+class BatchedCore(abc.ABC):
+    """A domain's dynamics, reward and features over a batch of independent systems.
+
+    Subclasses set :attr:`observation_space` and :attr:`action_space` (for *one* system),
+    :attr:`max_steps`, :attr:`n_features` and implement :meth:`reset`, :meth:`step`,
+    :meth:`observe` and :meth:`features`. Cores hold configuration only, never the state, so
+    one core serves any number of concurrent roll-outs.
+
+    Actions are passed as arrays with a leading batch axis: ``batch`` integers for a
+    :class:`~gymnasium.spaces.Discrete` action space, ``batch x k`` integers for
+    :class:`~gymnasium.spaces.MultiDiscrete` and ``batch x k`` floats for
+    :class:`~gymnasium.spaces.Box`.
+    """
+
+    observation_space: spaces.Box
+    action_space: spaces.Space[Any]
+    max_steps: int
+    n_features: int
+    #: Names of the observation components, for plots and feature documentation.
+    observation_names: ClassVar[tuple[str, ...]]
+
+    @abc.abstractmethod
+    def reset(self, n: int, rng: np.random.Generator) -> FloatArray:
+        """Draw ``n`` start states from P_0; returns ``n x state_dim``."""
+
+    @abc.abstractmethod
+    def step(self, state: FloatArray, action: NDArray[Any], rng: np.random.Generator) -> StepResult:
+        """Advance every system one step under ``action`` (validated by the caller)."""
+
+    @abc.abstractmethod
+    def observe(self, state: FloatArray) -> FloatArray:
+        """The observation of each system, ``batch x obs_dim``."""
+
+    @abc.abstractmethod
+    def features(self, obs: FloatArray) -> FloatArray:
+        """The thesis's policy features φ(s), ``... x n_features``, of observations ``... x obs_dim``."""
+
+    def info(self, state: FloatArray) -> dict[str, FloatArray]:
+        """Extra per-system quantities for :class:`CoreEnv`'s ``info`` (none by default)."""
+        return {}
+
+    def validate_action(self, action: Any, n: int) -> NDArray[Any]:
+        """Return ``action`` as an array for ``n`` systems, or raise ``ValueError``.
+
+        The error names the bad value and what was expected: the shape, the dtype kind and the
+        range of the action space.
+        """
+        space = self.action_space
+        arr = np.asarray(action)
+        if isinstance(space, spaces.Discrete):
+            expected_shape: tuple[int, ...] = (n,)
+            ok_kind = arr.dtype.kind in "iu"
+            low, high = int(space.start), int(space.start + space.n - 1)
+            what = f"integers in [{low}, {high}]"
+        elif isinstance(space, spaces.MultiDiscrete):
+            expected_shape = (n, *space.shape)
+            ok_kind = arr.dtype.kind in "iu"
+            low, high = 0, int(np.max(space.nvec)) - 1
+            what = f"integers in [0, nvec-1] with nvec={space.nvec.tolist()}"
+        elif isinstance(space, spaces.Box):
+            expected_shape = (n, *space.shape)
+            ok_kind = arr.dtype.kind in "iuf"
+            what = f"finite floats in [{space.low.tolist()}, {space.high.tolist()}]"
+        else:  # pragma: no cover - every core uses one of the three spaces above
+            raise TypeError(f"unsupported action space {space!r}")
+        if arr.shape != expected_shape or not ok_kind:
+            raise ValueError(
+                f"action must be an array of shape {expected_shape} of {what}, "
+                f"got shape {arr.shape} and dtype {arr.dtype}"
+            )
+        if isinstance(space, spaces.Discrete):
+            bad = (arr < low) | (arr > high)
+        elif isinstance(space, spaces.MultiDiscrete):
+            bad = (arr < 0) | (arr >= space.nvec)
+        else:
+            bad = ~np.isfinite(arr) | (arr < space.low) | (arr > space.high)
+        if np.any(bad):
+            raise ValueError(f"action out of range: expected {what}, got {arr[bad][:5].tolist()}")
+        return arr
+
+
+class CoreEnv(gym.Env[FloatArray, Any]):
+    """One system of a :class:`BatchedCore` as a Gymnasium environment.
+
+    The wrapper keeps the state and the step counter; the core does everything else. It
+    truncates at ``core.max_steps``. Randomness comes only from ``self.np_random``, so for the
+    same seed the trajectory equals the batch-of-one trajectory of the core driven by
+    ``numpy.random.default_rng(seed)``.
+    """
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
+
+    def __init__(self, core: BatchedCore) -> None:
+        self.core = core
+        self.observation_space = core.observation_space
+        self.action_space = core.action_space
+        self._state: FloatArray | None = None
+        self._t = 0
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[FloatArray, dict[str, Any]]:
+        super().reset(seed=seed)
+        self._state = self.core.reset(1, self.np_random)
+        self._t = 0
+        return self._observation(), self._info()
+
+    def step(self, action: Any) -> tuple[FloatArray, float, bool, bool, dict[str, Any]]:
+        if self._state is None:
+            raise RuntimeError("call reset() before step()")
+        batched = self.core.validate_action(np.asarray(action)[None], 1)
+        result = self.core.step(self._state, batched, self.np_random)
+        self._state = result.state
+        self._t += 1
+        terminated = bool(result.terminated[0])
+        truncated = not terminated and self._t >= self.core.max_steps
+        return self._observation(), float(result.reward[0]), terminated, truncated, self._info()
+
+    @property
+    def state(self) -> FloatArray:
+        """The full internal state of the system (a copy), ``state_dim``."""
+        if self._state is None:
+            raise RuntimeError("call reset() first")
+        return self._state[0].copy()
+
+    def _observation(self) -> FloatArray:
+        assert self._state is not None
+        return self.core.observe(self._state)[0].astype(self.observation_space.dtype)
+
+    def _info(self) -> dict[str, Any]:
+        assert self._state is not None
+        return {k: v[0] for k, v in self.core.info(self._state).items()}

@@ -1,0 +1,125 @@
+"""Mountain car with two actions and the thesis's 8 polynomial policy features (ch. 5, 6)."""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import numpy as np
+from gymnasium import spaces
+from numpy.typing import NDArray
+
+from bayesrl.envs.core import (
+    BatchedCore,
+    CoreEnv,
+    FloatArray,
+    StepResult,
+    check_positive,
+    check_positive_int,
+)
+
+MIN_POSITION = -1.2
+MAX_POSITION = 0.6
+MAX_SPEED = 0.07
+FORCE = 0.001
+GRAVITY = 0.0025
+
+
+def mountain_car_features(obs: FloatArray) -> FloatArray:
+    """φ(s) = (x, v, x², x³, xv, x²v, x³v, v²) of thesis sec. 5.3.2 / 6.4.1.
+
+    Args:
+        obs: ``... x 2`` observations (position x, velocity v).
+
+    Returns:
+        ``... x 8`` features; with 2 actions the softmax policy has 16 parameters.
+    """
+    x, v = obs[..., 0], obs[..., 1]
+    return np.stack([x, v, x**2, x**3, x * v, x**2 * v, x**3 * v, v**2], axis=-1)
+
+
+class MountainCarCore(BatchedCore):
+    """Batched mountain-car dynamics (Gymnasium's ``MountainCar-v0`` with actions ±1).
+
+    State = observation = (x, v). See :class:`MountainCarEnv` for the full specification.
+    """
+
+    observation_names: ClassVar[tuple[str, ...]] = ("x", "v")
+
+    def __init__(self, max_steps: int = 400, goal_position: float = 0.5) -> None:
+        self.max_steps = check_positive_int("max_steps", max_steps)
+        if not MIN_POSITION < goal_position <= MAX_POSITION:
+            raise ValueError(
+                f"goal_position must lie in ({MIN_POSITION}, {MAX_POSITION}], got {goal_position!r}"
+            )
+        self.goal_position = float(goal_position)
+        self.observation_space = spaces.Box(
+            low=np.array([MIN_POSITION, -MAX_SPEED]),
+            high=np.array([MAX_POSITION, MAX_SPEED]),
+            dtype=np.float64,
+        )
+        self.action_space = spaces.Discrete(2)
+        self.n_features = 8
+
+    def reset(self, n: int, rng: np.random.Generator) -> FloatArray:
+        n = check_positive_int("n", n)
+        return np.stack([rng.uniform(-0.6, -0.4, size=n), np.zeros(n)], axis=-1)
+
+    def step(self, state: FloatArray, action: NDArray[Any], rng: np.random.Generator) -> StepResult:
+        x, v = state[:, 0], state[:, 1]
+        push = 2.0 * action - 1.0  # 0 -> -1 (left), 1 -> +1 (right)
+        v = np.clip(v + push * FORCE - GRAVITY * np.cos(3.0 * x), -MAX_SPEED, MAX_SPEED)
+        x = np.clip(x + v, MIN_POSITION, MAX_POSITION)
+        v = np.where((x == MIN_POSITION) & (v < 0.0), 0.0, v)
+        terminated = x >= self.goal_position
+        return StepResult(np.stack([x, v], axis=-1), np.full(x.shape, -1.0), terminated)
+
+    def observe(self, state: FloatArray) -> FloatArray:
+        return state
+
+    def features(self, obs: FloatArray) -> FloatArray:
+        return mountain_car_features(obs)
+
+
+class MountainCarEnv(CoreEnv):
+    """
+    ## Description
+
+    An under-powered car in a valley must rock back and forth to reach the top of the right
+    hill (Moore 1990; thesis sec. 5.3.2 and 6.4.1). The dynamics are Gymnasium's
+    ``MountainCar-v0``; the thesis's car has two actions and an episode cap of 400 steps.
+
+    ## Action Space
+
+    ``Discrete(2)``: 0 pushes left (a = −1), 1 pushes right (a = +1).
+
+    ## Observation Space
+
+    ``Box([-1.2, -0.07], [0.6, 0.07], float64)``: position x and velocity v.
+
+    ## Transition
+
+    v ← clip(v + 0.001·a − 0.0025·cos(3x), ±0.07), x ← clip(x + v, [−1.2, 0.6]); v ← 0 when
+    the car hits the left wall moving left.
+
+    ## Rewards
+
+    −1 per step (the thesis's cost of time).
+
+    ## Starting State
+
+    x ~ U[−0.6, −0.4], v = 0.
+
+    ## Episode End
+
+    Terminated when x ≥ ``goal_position``; truncated after ``max_steps`` steps.
+
+    ## Arguments
+
+    - ``max_steps`` (int, default 400): episode cap (thesis sec. 5.3.2).
+    - ``goal_position`` (float, default 0.5): the goal line.
+
+    The policy features φ(s) are :func:`mountain_car_features`.
+    """
+
+    def __init__(self, max_steps: int = 400, goal_position: float = 0.5) -> None:
+        super().__init__(MountainCarCore(max_steps=max_steps, goal_position=goal_position))

@@ -1,0 +1,221 @@
+"""Batched roll-outs of parametric policies on a :class:`~bayesrl.envs.core.BatchedCore`.
+
+:func:`rollout` simulates ``n_episodes`` trajectories for each of P parameter vectors in one
+batch of P·n systems and returns a :class:`Trajectories` record: the data every model family
+of the library consumes (returns for the return GP, action log-probabilities for the
+behaviour-based kernel and importance sampling, transitions for learned linear models,
+trajectory pairs for preference queries).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from bayesrl.envs.core import BatchedCore, FloatArray, check_positive_int
+from bayesrl.policies.parametric import Policy
+
+
+@dataclass(frozen=True)
+class Trajectories:
+    """A batch of B episodes of at most T steps, aligned on a common time axis.
+
+    Step t of episode b is real when ``mask[b, t]``; an episode of length L has
+    ``mask[b, :L]`` true and the rest false. Entries past an episode's end hold fixed filler,
+    never stale data: the final observation repeated, zero actions, rewards and log-probs.
+
+    Attributes:
+        observations: ``B x (T+1) x obs_dim``; ``observations[b, t]`` is s_t.
+        actions: ``B x T`` (discrete), ``B x T x k`` (factored or continuous) as sampled.
+        rewards: ``B x T``, r_t received after a_t.
+        log_probs: ``B x T``, log P(a_t | s_t, θ) under the behaviour policy.
+        mask: ``B x T`` booleans, true for real steps.
+        terminated: ``B``, true where the episode ended in a terminal state (goal or failure)
+            rather than at the horizon.
+        theta: ``P x d`` the parameter vectors that generated the batch.
+        theta_index: ``B``, the row of ``theta`` behind each episode.
+    """
+
+    observations: FloatArray
+    actions: NDArray[Any]
+    rewards: FloatArray
+    log_probs: FloatArray
+    mask: NDArray[np.bool_]
+    terminated: NDArray[np.bool_]
+    theta: FloatArray
+    theta_index: NDArray[np.int64]
+
+    def __post_init__(self) -> None:
+        b, t = self.rewards.shape
+        checks = {
+            "observations": (self.observations.shape[:2], (b, t + 1)),
+            "actions": (self.actions.shape[:2], (b, t)),
+            "log_probs": (self.log_probs.shape, (b, t)),
+            "mask": (self.mask.shape, (b, t)),
+            "terminated": (self.terminated.shape, (b,)),
+            "theta_index": (self.theta_index.shape, (b,)),
+        }
+        for name, (got, expected) in checks.items():
+            if tuple(got) != expected:
+                raise ValueError(f"{name} has shape {tuple(got)}, expected {expected}")
+
+    @property
+    def n_episodes(self) -> int:
+        """B, the number of episodes."""
+        return int(self.rewards.shape[0])
+
+    @property
+    def lengths(self) -> NDArray[np.int64]:
+        """``B`` episode lengths (number of actions taken)."""
+        return self.mask.sum(axis=1)
+
+    def returns(self, gamma: float = 1.0) -> FloatArray:
+        """``B`` returns Σ_t γ^t r_t of each episode (thesis sec. 2.1.1)."""
+        if not 0.0 <= gamma <= 1.0:
+            raise ValueError(f"gamma must lie in [0, 1], got {gamma!r}")
+        discount = gamma ** np.arange(self.rewards.shape[1])
+        return (self.rewards * discount).sum(axis=1)
+
+    def mean_returns(self, gamma: float = 1.0) -> FloatArray:
+        """``P`` Monte-Carlo estimates η̂(θ_p): the mean return of each parameter vector."""
+        sums = np.bincount(self.theta_index, self.returns(gamma), minlength=len(self.theta))
+        counts = np.bincount(self.theta_index, minlength=len(self.theta))
+        return sums / counts
+
+    def trajectory_log_probs(self) -> FloatArray:
+        """``B`` Σ_t log P(a_t | s_t, θ): the policy part of log P(ξ | θ) (sec. 5.2.2)."""
+        return self.log_probs.sum(axis=1)
+
+
+#: ``act(rows, obs, rng) -> (actions, env_actions, log_probs)`` for the live systems ``rows``.
+ActFn = Callable[
+    [NDArray[np.int64], FloatArray, np.random.Generator],
+    tuple[NDArray[Any], NDArray[Any], FloatArray],
+]
+
+
+def rollout(
+    core: BatchedCore,
+    policy: Policy,
+    theta: FloatArray,
+    n_episodes: int,
+    rng: np.random.Generator,
+    horizon: int | None = None,
+) -> Trajectories:
+    """Simulate ``n_episodes`` episodes for each parameter vector, all in one batch.
+
+    Args:
+        core: the environment's batched core.
+        policy: a :class:`~bayesrl.policies.parametric.SoftmaxPolicy` or
+            :class:`~bayesrl.policies.parametric.LinearGaussianPolicy` on ``core.features``.
+        theta: ``d`` or ``P x d`` parameter vectors.
+        n_episodes: episodes per parameter vector.
+        rng: the only source of randomness (start states, actions, dynamics noise).
+        horizon: maximum steps per episode; default ``core.max_steps``.
+
+    Returns:
+        :class:`Trajectories` with B = P · n_episodes episodes, the episodes of θ_p in rows
+        ``p * n_episodes`` to ``(p + 1) * n_episodes - 1``. T is the longest episode.
+
+    >>> import numpy as np
+    >>> from bayesrl.envs import MountainCarCore
+    >>> from bayesrl.policies import SoftmaxPolicy
+    >>> core = MountainCarCore()
+    >>> policy = SoftmaxPolicy(n_features=core.n_features, n_actions=2)
+    >>> traj = rollout(core, policy, np.zeros((3, policy.dim)), 4, np.random.default_rng(0))
+    >>> traj.n_episodes, traj.theta.shape
+    (12, (3, 16))
+    """
+    n_episodes = check_positive_int("n_episodes", n_episodes)
+    if policy.n_features != core.n_features:
+        raise ValueError(
+            f"policy.n_features must equal the core's {core.n_features} features, "
+            f"got {policy.n_features}"
+        )
+    thetas = np.atleast_2d(np.asarray(theta, dtype=np.float64))
+    if thetas.ndim != 2 or thetas.shape[1] != policy.dim:
+        raise ValueError(
+            f"theta must have shape (d,) or (P, d) with d={policy.dim}, got {np.shape(theta)}"
+        )
+    theta_index = np.repeat(np.arange(len(thetas)), n_episodes)
+
+    def act(
+        rows: NDArray[np.int64], obs: FloatArray, rng: np.random.Generator
+    ) -> tuple[NDArray[Any], NDArray[Any], FloatArray]:
+        live_theta = thetas[theta_index[rows]]
+        phi = core.features(obs)
+        a = policy.sample(live_theta, phi, rng)
+        return a, policy.env_action(a), policy.log_prob(live_theta, phi, a)
+
+    return simulate(core, act, len(theta_index), rng, horizon, thetas, theta_index)
+
+
+def simulate(
+    core: BatchedCore,
+    act: ActFn,
+    batch: int,
+    rng: np.random.Generator,
+    horizon: int | None = None,
+    theta: FloatArray | None = None,
+    theta_index: NDArray[np.int64] | None = None,
+) -> Trajectories:
+    """Run ``batch`` episodes of any controller ``act`` on ``core``; :func:`rollout`'s engine.
+
+    ``act(rows, obs, rng)`` receives the indices of the systems still running and their
+    observations and returns the recorded actions, the actions passed to the core and their
+    log-probabilities (zeros for a deterministic controller). Systems that finish are no
+    longer stepped. ``theta``/``theta_index`` label the episodes (default: one empty
+    parameter vector for all).
+    """
+    batch = check_positive_int("batch", batch)
+    horizon = core.max_steps if horizon is None else check_positive_int("horizon", horizon)
+    theta = np.zeros((1, 0)) if theta is None else theta
+    theta_index = np.zeros(batch, dtype=np.int64) if theta_index is None else theta_index
+
+    state = core.reset(batch, rng)
+    obs = core.observe(state).copy()
+    observations = np.empty((batch, horizon + 1, obs.shape[1]))
+    observations[:, 0] = obs
+    actions: NDArray[Any] | None = None
+    rewards = np.zeros((batch, horizon))
+    log_probs = np.zeros((batch, horizon))
+    mask = np.zeros((batch, horizon), dtype=bool)
+    done = np.zeros(batch, dtype=bool)
+    terminated = np.zeros(batch, dtype=bool)
+
+    steps = 0
+    for t in range(horizon):
+        rows = np.flatnonzero(~done)
+        if rows.size == 0:
+            break
+        steps = t + 1
+        a, env_a, logp = act(rows, obs[rows], rng)
+        if actions is None:
+            actions = np.zeros((batch, horizon, *a.shape[1:]), dtype=a.dtype)
+        env_a = core.validate_action(env_a, rows.size)
+        result = core.step(state[rows], env_a, rng)
+        state[rows] = result.state
+        obs[rows] = core.observe(result.state)
+        observations[:, t + 1] = obs
+        actions[rows, t] = a
+        rewards[rows, t] = result.reward
+        log_probs[rows, t] = logp
+        mask[rows, t] = True
+        terminated[rows] = result.terminated
+        done[rows] = result.terminated
+
+    assert actions is not None
+    return Trajectories(
+        observations=observations[:, : steps + 1],
+        actions=actions[:, :steps],
+        rewards=rewards[:, :steps],
+        log_probs=log_probs[:, :steps],
+        mask=mask[:, :steps],
+        terminated=terminated,
+        theta=theta,
+        theta_index=theta_index,
+    )
