@@ -79,7 +79,13 @@ class BicycleCore(BatchedCore):
     (ω, ω̇, θ, θ̇, ψ_goal) with ψ_goal the angle from the heading to the goal.
     """
 
-    observation_names: ClassVar[tuple[str, ...]] = ("omega", "omega_dot", "theta", "theta_dot", "psi")
+    observation_names: ClassVar[tuple[str, ...]] = (
+        "omega",
+        "omega_dot",
+        "theta",
+        "theta_dot",
+        "psi",
+    )
 
     def __init__(
         self,
@@ -113,7 +119,8 @@ class BicycleCore(BatchedCore):
         self.actions = np.array(
             [[-1.0, 0.0], [1.0, 0.0], [0.0, -0.02], [0.0, 0.02], [0.0, 0.0]]
         ) * np.array([self.torque_scale, 1.0])
-        high = np.array([np.pi, np.inf, MAX_HANDLEBAR, np.inf, np.pi])
+        big = np.finfo(np.float64).max
+        high = np.array([np.pi, big, MAX_HANDLEBAR, big, np.pi])
         self.observation_space = spaces.Box(low=-high, high=high, dtype=np.float64)
         self.action_space = spaces.Discrete(5)
 
@@ -158,8 +165,11 @@ class BicycleCore(BatchedCore):
 
         # Tyre contact points (Randløv & Alstrøm's update), then re-impose the frame length.
         step_len = SPEED * DT
-        front = psi + new_theta + np.sign(psi + new_theta) * np.arcsin(
-            np.minimum(step_len * np.abs(np.sin(new_theta)) / (2 * L), 1.0)
+        front = (
+            psi
+            + new_theta
+            + np.sign(psi + new_theta)
+            * np.arcsin(np.minimum(step_len * np.abs(np.sin(new_theta)) / (2 * L), 1.0))
         )
         back = psi + np.sign(psi) * np.arcsin(
             np.minimum(step_len * np.abs(np.tan(new_theta)) / (2 * L), 1.0)

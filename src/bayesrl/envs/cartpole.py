@@ -70,7 +70,8 @@ class CartPoleCore(BatchedCore):
         self.position_cost = check_nonnegative("position_cost", position_cost)
         self.bonus = check_nonnegative("bonus", bonus)
         self.fall_penalty = check_nonnegative("fall_penalty", fall_penalty)
-        high = np.array([X_THRESHOLD * 2, np.inf, THETA_THRESHOLD * 2, np.inf])
+        big = np.finfo(np.float64).max
+        high = np.array([X_THRESHOLD * 2, big, THETA_THRESHOLD * 2, big])
         self.observation_space = spaces.Box(low=-high, high=high, dtype=np.float64)
         if self.action_mode == "continuous":
             self.action_space = spaces.Box(

@@ -111,7 +111,7 @@ class BatchedCore(abc.ABC):
 
     @abc.abstractmethod
     def features(self, obs: FloatArray) -> FloatArray:
-        """The thesis's policy features φ(s), ``... x n_features``, of observations ``... x obs_dim``."""
+        """The thesis's policy features φ(s): ``... x obs_dim`` → ``... x n_features``."""
 
     def info(self, state: FloatArray) -> dict[str, FloatArray]:
         """Extra per-system quantities for :class:`CoreEnv`'s ``info`` (none by default)."""
@@ -166,11 +166,11 @@ class CoreEnv(gym.Env[FloatArray, Any]):
     ``numpy.random.default_rng(seed)``.
     """
 
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
+    metadata = {"render_modes": []}  # noqa: RUF012 - Gymnasium's own convention
 
     def __init__(self, core: BatchedCore) -> None:
         self.core = core
-        self.observation_space = core.observation_space
+        self.observation_space = core.observation_space  # type: ignore[assignment]
         self.action_space = core.action_space
         self._state: FloatArray | None = None
         self._t = 0

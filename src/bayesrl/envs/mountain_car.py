@@ -13,7 +13,6 @@ from bayesrl.envs.core import (
     CoreEnv,
     FloatArray,
     StepResult,
-    check_positive,
     check_positive_int,
 )
 

@@ -56,10 +56,10 @@ def log_softmax(logits: Any, xp: Any) -> Any:
 
 
 def _check_last_dim(name: str, array: Any, expected: int, what: str) -> None:
-    if array.shape[-1] != expected:
-        raise ValueError(
-            f"{name} must have last dimension {expected} ({what}), got shape {tuple(array.shape)}"
-        )
+    # PyTensor variables carry a static shape (None where unknown) in ``type.shape``.
+    shape = tuple(getattr(getattr(array, "type", None), "shape", array.shape))
+    if not shape or shape[-1] not in (expected, None):
+        raise ValueError(f"{name} must have last dimension {expected} ({what}), got shape {shape}")
 
 
 @dataclass(frozen=True)
@@ -135,7 +135,9 @@ class SoftmaxPolicy:
         """Action probabilities ``... x n_factors x n_actions`` (numpy)."""
         return np.exp(self.log_probs(np.asarray(theta), np.asarray(phi)))
 
-    def grad_log_prob(self, theta: FloatArray, phi: FloatArray, actions: NDArray[Any]) -> FloatArray:
+    def grad_log_prob(
+        self, theta: FloatArray, phi: FloatArray, actions: NDArray[Any]
+    ) -> FloatArray:
         """∇_θ log P(a | s, θ) in closed form, ``... x d`` (numpy).
 
         For controller k: ∂/∂θ_{k,b} = (1[a_k = b] − P(b | s, θ_k)) φ(s).

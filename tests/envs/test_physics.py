@@ -1,0 +1,188 @@
+"""Physical sanity of every domain: controllers that must succeed or fail, invariants."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from bayesrl.envs import AcrobotCore, BicycleCore, CartPoleCore, MountainCarCore, PlanarArmCore
+from bayesrl.envs.acrobot import _derivatives, foot_position
+from bayesrl.envs.bicycle import bicycle_features
+from bayesrl.envs.planar_arm import tip_position
+from bayesrl.policies.reference import (
+    acrobot_energy_pumping,
+    bicycle_lean_correcting,
+    cartpole_pd,
+    mountain_car_energy_pumping,
+    planar_arm_jacobian_transpose,
+    run_controller,
+)
+
+
+def test_mountain_car_pumping_reaches_goal_and_push_left_never_does(rng) -> None:
+    core = MountainCarCore()
+    pump = run_controller(core, mountain_car_energy_pumping, 64, rng)
+    assert pump.terminated.all()
+    assert pump.lengths.max() < 400
+    left = run_controller(core, lambda obs: np.zeros(len(obs), dtype=np.int64), 64, rng)
+    assert not left.terminated.any()
+    assert (left.lengths == 400).all()
+    np.testing.assert_array_equal(left.returns(), -400.0)
+
+
+def test_acrobot_energy_pumping_swings_up(rng) -> None:
+    core = AcrobotCore()
+    traj = run_controller(core, acrobot_energy_pumping, 32, rng)
+    assert traj.terminated.mean() >= 0.9
+    final = traj.observations[np.arange(32), traj.lengths]
+    assert (foot_position(final)[traj.terminated, 1] > 1.0).all()
+    idle = run_controller(core, lambda obs: np.ones(len(obs), dtype=np.int64), 32, rng)
+    assert not idle.terminated.any()
+
+
+def _acrobot_energy(s: np.ndarray) -> np.ndarray:
+    """Kinetic + potential energy of the Sutton & Barto acrobot (unit masses and lengths,
+    centres of mass at 0.5, link moments of inertia 1)."""
+    t1, t2, w1, w2 = s[..., 0], s[..., 1], s[..., 2], s[..., 3]
+    d11 = 0.25 + 1.0 + 0.25 + np.cos(t2) + 2.0
+    d12 = 0.25 + 0.5 * np.cos(t2) + 1.0
+    d22 = 0.25 + 1.0
+    kinetic = 0.5 * d11 * w1**2 + d12 * w1 * w2 + 0.5 * d22 * w2**2
+    potential = -9.8 * 0.5 * np.cos(t1) - 9.8 * (np.cos(t1) + 0.5 * np.cos(t1 + t2))
+    return kinetic + potential
+
+
+def test_acrobot_equations_conserve_energy_without_torque() -> None:
+    s0 = np.array([2.0, 1.0, 0.5, -0.5])
+    sol = solve_ivp(
+        lambda _, y: _derivatives(y[None], np.zeros(1))[0], (0, 20), s0, rtol=1e-11, atol=1e-11
+    )
+    energies = _acrobot_energy(sol.y.T)
+    np.testing.assert_allclose(energies, _acrobot_energy(s0), rtol=1e-7)
+
+
+def test_acrobot_rk4_step_conserves_energy_over_one_swing() -> None:
+    core = AcrobotCore()
+    state = np.array([[1.0, -0.5, 0.0, 0.0]])
+    e0 = _acrobot_energy(state[0])
+    for _ in range(10):
+        state = core.step(state, np.array([1]), None).state
+    assert abs(_acrobot_energy(state[0]) - e0) < 0.05 * abs(e0)
+
+
+def test_cartpole_pd_balances_for_1000_steps_and_earns_the_bonus(rng) -> None:
+    core = CartPoleCore()
+    traj = run_controller(core, lambda obs: cartpole_pd(obs, core.force_bound), 16, rng)
+    assert (traj.lengths == 1000).all() and not traj.terminated.any()
+    assert (traj.rewards[:, -1] > 1000.0).all()
+    assert (traj.returns() > 1990.0).all()
+    idle = run_controller(core, lambda obs: np.zeros((len(obs), 1)), 16, rng)
+    assert idle.terminated.all() and idle.lengths.max() < 200
+
+
+def test_cartpole_reward_by_hand() -> None:
+    core = CartPoleCore(angle_cost=2.0, position_cost=0.5)
+    state = np.array([[1.0, 0.0, 0.1, 0.0, 0.0]])
+    result = core.step(state, np.array([[0.0]]), None)
+    x, theta = result.state[0, 0], result.state[0, 2]
+    assert x == 1.0 and theta == 0.1  # explicit Euler: positions move with the old velocities
+    assert result.reward[0] == pytest.approx(1.0 - 2.0 * 0.01 - 0.5 * 1.0)
+    penalty = CartPoleCore(reward_mode="penalty", fall_penalty=50.0)
+    fallen = penalty.step(np.array([[0.0, 0.0, 0.5, 0.0, 0.0]]), np.array([[0.0]]), None)
+    assert fallen.terminated[0]
+    assert fallen.reward[0] == pytest.approx(-1.0 * 0.25 - 50.0)
+
+
+def test_cartpole_is_mirror_symmetric() -> None:
+    core = CartPoleCore()
+    state = np.array([[0.3, -0.2, 0.05, 0.4, 0.0]])
+    mirror = state * np.array([-1, -1, -1, -1, 1])
+    for force in (-3.0, 0.5, 5.0):
+        a = core.step(state, np.array([[force]]), None).state
+        b = core.step(mirror, np.array([[-force]]), None).state
+        np.testing.assert_allclose(b, a * np.array([-1, -1, -1, -1, 1]), atol=1e-15)
+
+
+def test_planar_arm_forward_kinematics_by_hand() -> None:
+    angles = np.array([[0.0, 0.0, 0.0], [0.0, np.pi / 2, 0.0], [np.pi / 2, -np.pi / 2, np.pi]])
+    np.testing.assert_allclose(
+        tip_position(angles), [[3.0, 0.0], [1.0, 2.0], [0.0, 1.0]], atol=1e-12
+    )
+
+
+def test_planar_arm_reaches_target_with_jacobian_transpose(rng) -> None:
+    core = PlanarArmCore()
+    traj = run_controller(core, planar_arm_jacobian_transpose, 32, rng)
+    assert traj.terminated.all()
+    assert (traj.rewards[np.arange(32), traj.lengths - 1] > 9.0).all()
+
+
+def test_planar_arm_velocity_settles_at_dt_over_one_minus_damping() -> None:
+    core = PlanarArmCore(target=(0.0, 0.5))
+    state = np.zeros((1, 6))
+    for _ in range(200):
+        state = core.step(state, np.array([[1, 0, 1]]), None).state
+    np.testing.assert_allclose(state[0, 3:], [0.5, -0.5, 0.5], rtol=1e-8)
+
+
+def test_bicycle_noop_falls_and_lean_correction_keeps_it_up(rng) -> None:
+    core = BicycleCore(max_steps=5000)
+    noop = run_controller(core, lambda obs: np.full(len(obs), 4), 16, rng)
+    assert noop.terminated.all()
+    assert noop.lengths.max() < 500
+    balanced = run_controller(core, bicycle_lean_correcting, 16, rng)
+    assert not balanced.terminated.any()
+    assert balanced.lengths.min() >= 10 * noop.lengths.max()
+
+
+def test_bicycle_upright_equilibrium_and_gravity() -> None:
+    core = BicycleCore(displacement_noise=0.0)
+    upright = core.reset(1, None)
+    after = core.step(upright, np.array([4]), None)
+    np.testing.assert_array_equal(after.state[0, :4], 0.0)
+    leaning = upright.copy()
+    leaning[0, 0] = 0.01
+    after = core.step(leaning, np.array([4]), None)
+    assert after.state[0, 1] > 0.0  # gravity accelerates the lean
+
+
+def test_bicycle_is_mirror_symmetric() -> None:
+    core = BicycleCore(displacement_noise=0.0)
+    state = core.reset(1, None)
+    state[0, :4] = [0.05, -0.1, 0.2, 0.3]
+    mirror = state.copy()
+    mirror[0, :4] *= -1
+    swap = {0: 1, 1: 0, 2: 3, 3: 2, 4: 4}
+    for action in range(5):
+        a = core.step(state, np.array([action]), None).state[0, :4]
+        b = core.step(mirror, np.array([swap[action]]), None).state[0, :4]
+        np.testing.assert_allclose(b, -a, atol=1e-15)
+
+
+def test_bicycle_fall_penalty_and_squared_change_reward() -> None:
+    core = BicycleCore(displacement_noise=0.0)
+    state = core.reset(1, None)
+    state[0, 0] = np.pi / 15 - 1e-6
+    state[0, 1] = 0.5
+    result = core.step(state, np.array([4]), None)
+    assert result.terminated[0]
+    change = (state[0, 0] - result.state[0, 0]) ** 2
+    assert result.reward[0] == pytest.approx(-change - 10.0)
+
+
+def test_bicycle_keeps_frame_length_and_features() -> None:
+    core = BicycleCore()
+    rng = np.random.default_rng(0)
+    state = core.reset(1, rng)
+    for _ in range(300):
+        state = core.step(state, np.array([1]), rng).state
+    front, back = state[0, 4:6], state[0, 6:8]
+    assert np.hypot(*(front - back)) == pytest.approx(1.11)
+    obs = core.observe(state)
+    phi = bicycle_features(obs)
+    assert phi.shape == (1, 20)
+    w, wd, t, _, psi = obs[0]
+    psi_bar = np.sign(psi) * np.pi - psi
+    np.testing.assert_allclose(phi[0, [0, 5, 13, 19]], [1.0, w * wd, w**2 * t, psi_bar * t])
+    np.testing.assert_array_equal(bicycle_features(obs, 14), phi[:, :14])
