@@ -13,9 +13,10 @@ import sysconfig
 from pathlib import Path
 
 flags = sys.argv[1]
+# Prepended once: a child process inherits the variable and must not grow it again.
 line = (
-    "import os; os.environ['PYTENSOR_FLAGS'] = ','.join("
-    f"f for f in ({flags!r}, os.environ.get('PYTENSOR_FLAGS', '')) if f)\n"
+    f"import os; _f = os.environ.get('PYTENSOR_FLAGS', ''); "
+    f"os.environ['PYTENSOR_FLAGS'] = _f if {flags!r} in _f else ','.join(x for x in ({flags!r}, _f) if x)\n"
 )
 target = Path(sysconfig.get_paths()["purelib"]) / "bayesrl_pytensor_flags.pth"
 target.write_text(line)
