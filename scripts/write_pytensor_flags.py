@@ -16,7 +16,8 @@ flags = sys.argv[1]
 # Prepended once: a child process inherits the variable and must not grow it again.
 line = (
     f"import os; _f = os.environ.get('PYTENSOR_FLAGS', ''); "
-    f"os.environ['PYTENSOR_FLAGS'] = _f if {flags!r} in _f else ','.join(x for x in ({flags!r}, _f) if x)\n"
+    f"os.environ['PYTENSOR_FLAGS'] = _f if {flags!r} in _f "
+    f"else ','.join(x for x in ({flags!r}, _f) if x)\n"
 )
 target = Path(sysconfig.get_paths()["purelib"]) / "bayesrl_pytensor_flags.pth"
 target.write_text(line)
