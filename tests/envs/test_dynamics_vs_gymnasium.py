@@ -34,7 +34,7 @@ def test_acrobot_matches_acrobot_v1(seed: int) -> None:
 
 @pytest.mark.parametrize("seed", range(5))
 def test_cartpole_matches_cartpole_v1_equations(seed: int) -> None:
-    """CartPole-v1 pushes with ±10 N; our continuous core with a 10 N bound, same forces."""
+    """CartPole-v1 pushes with ±10 N; our continuous core with a 10 N bound and a = ±1."""
     rng = np.random.default_rng(seed)
     ours = CartPoleCore(force_bound=10.0, max_steps=10_000)
     theirs = _gym_env("CartPole-v1")
@@ -46,7 +46,7 @@ def test_cartpole_matches_cartpole_v1_equations(seed: int) -> None:
         # A noisy stabilising rule keeps episodes long enough to exercise the equations.
         push = int(state[0, 2] + 0.5 * state[0, 3] + 0.1 * rng.standard_normal() > 0)
         _, _, terminated, _, _ = theirs.step(push)
-        result = ours.step(state, np.array([[10.0 if push else -10.0]]), rng)
+        result = ours.step(state, np.array([[1.0 if push else -1.0]]), rng)
         state = result.state
         np.testing.assert_allclose(state[0, :4], theirs.state, rtol=0, atol=TOL)
         assert bool(result.terminated[0]) == terminated

@@ -98,7 +98,7 @@ def test_cartpole_is_mirror_symmetric() -> None:
     core = CartPoleCore()
     state = np.array([[0.3, -0.2, 0.05, 0.4, 0.0]])
     mirror = state * np.array([-1, -1, -1, -1, 1])
-    for force in (-3.0, 0.5, 5.0):
+    for force in (-0.6, 0.1, 1.0):
         a = core.step(state, np.array([[force]]), None).state
         b = core.step(mirror, np.array([[-force]]), None).state
         np.testing.assert_allclose(b, a * np.array([-1, -1, -1, -1, 1]), atol=1e-15)
@@ -182,7 +182,7 @@ def test_bicycle_keeps_frame_length_and_features() -> None:
     obs = core.observe(state)
     phi = bicycle_features(obs)
     assert phi.shape == (1, 20)
-    w, wd, t, _, psi = obs[0]
-    psi_bar = np.sign(psi) * np.pi - psi
+    w, wd, t, _, psi = obs[0] / np.array([np.pi / 15, 1.0, 80 * np.pi / 180, 1.0, np.pi])
+    psi_bar = np.sign(psi) - psi
     np.testing.assert_allclose(phi[0, [0, 5, 13, 19]], [1.0, w * wd, w**2 * t, psi_bar * t])
     np.testing.assert_array_equal(bicycle_features(obs, 14), phi[:, :14])

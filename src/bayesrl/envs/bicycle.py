@@ -53,6 +53,10 @@ def bicycle_features(obs: FloatArray, n_features: int = 20) -> FloatArray:
     angle to the goal and ψ̄ = sgn(ψ)·π − ψ. With 5 actions the softmax policy has 100
     parameters (thesis sec. 5.3.6). ``n_features=14`` keeps only the balance terms (no ψ).
 
+    The angles enter scaled to [−1, 1] by their ranges (ours): ω / (π/15), θ / 80°, and ψ, ψ̄
+    / π; the rates ω̇, θ̇ (rad/s) are already of order one. Without it, the lean ω ≤ 0.21
+    would barely move the logits of a policy in the thesis's search box [−1, 1]^100.
+
     Args:
         obs: ``... x 5`` observations (ω, ω̇, θ, θ̇, ψ).
         n_features: 20 (thesis) or 14.
@@ -60,7 +64,8 @@ def bicycle_features(obs: FloatArray, n_features: int = 20) -> FloatArray:
     if n_features not in FEATURE_SETS:
         raise ValueError(f"n_features must be 20 or 14, got {n_features!r}")
     w, wd, t, td, psi = (obs[..., i] for i in range(5))
-    psi_bar = np.sign(psi) * np.pi - psi
+    psi_bar = (np.sign(psi) * np.pi - psi) / np.pi
+    w, t, psi = w / FALL_ANGLE, t / MAX_HANDLEBAR, psi / np.pi
     cols = [np.ones_like(w), w, wd, w**2, wd**2, w * wd, t, td, t**2, td**2, t * td, w * t]
     cols += [w * t**2, w**2 * t]
     if n_features == 20:

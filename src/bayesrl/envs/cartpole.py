@@ -30,16 +30,19 @@ THETA_THRESHOLD = 12 * 2 * np.pi / 360
 X_THRESHOLD = 2.4
 ACTION_MODES = ("continuous", "discrete")
 REWARD_MODES = ("balance", "penalty")
+FEATURE_SCALE = np.array([X_THRESHOLD, 2.0, THETA_THRESHOLD, 2.0])
 
 
 def cartpole_features(obs: FloatArray) -> FloatArray:
-    """φ(s) = (x, ẋ, ω, ω̇): cart position and velocity, pole angle and angular velocity.
+    """φ(s) = (x / 2.4, ẋ / 2, ω / 12°, ω̇ / 2): the state scaled by its failure bounds.
 
     The thesis (sec. 5.3.4, 6.4.1) writes the features as (v, v′, ω, ω′) and calls v "the
     velocity"; we read (v, v′) as the cart's position and its rate of change, the two cart
-    state variables, since the reward penalises the cart's distance from the centre.
+    state variables, since the reward penalises the cart's distance from the centre. The
+    scaling is ours: holding the pole needs a force gain above (M + m)·g ≈ 10.8 N/rad on ω,
+    out of reach of parameters in the thesis's box [−1, 1]^4 on the raw state.
     """
-    return np.asarray(obs, dtype=np.float64).copy()
+    return np.asarray(obs, dtype=np.float64) / FEATURE_SCALE
 
 
 class CartPoleCore(BatchedCore):
@@ -74,17 +77,15 @@ class CartPoleCore(BatchedCore):
         high = np.array([X_THRESHOLD * 2, big, THETA_THRESHOLD * 2, big])
         self.observation_space = spaces.Box(low=-high, high=high, dtype=np.float64)
         if self.action_mode == "continuous":
-            self.action_space = spaces.Box(
-                low=-self.force_bound, high=self.force_bound, shape=(1,), dtype=np.float64
-            )
+            self.action_space = spaces.Box(low=-1.0, high=1.0, shape=(1,), dtype=np.float64)
         else:
             self.action_space = spaces.Discrete(3)
         self.n_features = 4
 
     def force(self, action: NDArray[Any]) -> FloatArray:
-        """The force on the cart: the action itself, or −F, 0, +F for discrete 0, 1, 2."""
+        """The force on the cart: F·a for continuous a in [−1, 1], or −F, 0, +F for 0, 1, 2."""
         if self.action_mode == "continuous":
-            return np.asarray(action, dtype=np.float64)[:, 0]
+            return self.force_bound * np.asarray(action, dtype=np.float64)[:, 0]
         return (np.asarray(action) - 1.0) * self.force_bound
 
     def reset(self, n: int, rng: np.random.Generator) -> FloatArray:
@@ -133,7 +134,7 @@ class CartPoleEnv(CoreEnv):
     ## Action Space
 
     - ``action_mode="continuous"`` (ch. 5, the linear policy a = θ·φ(s) + ε):
-      ``Box(-force_bound, force_bound, (1,))``, the force on the cart.
+      ``Box(-1, 1, (1,))``; the force on the cart is ``force_bound``·a.
     - ``action_mode="discrete"`` (ch. 6, softmax over 3 actions): ``Discrete(3)``, force
       −``force_bound``, 0, +``force_bound``.
 

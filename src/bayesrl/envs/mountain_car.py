@@ -21,10 +21,17 @@ MAX_POSITION = 0.6
 MAX_SPEED = 0.07
 FORCE = 0.001
 GRAVITY = 0.0025
+POSITION_CENTRE = (MIN_POSITION + MAX_POSITION) / 2
+POSITION_HALF_RANGE = (MAX_POSITION - MIN_POSITION) / 2
 
 
 def mountain_car_features(obs: FloatArray) -> FloatArray:
-    """φ(s) = (x, v, x², x³, xv, x²v, x³v, v²) of thesis sec. 5.3.2 / 6.4.1.
+    """φ(s) = (x, v, x², x³, xv, x²v, x³v, v²) of thesis sec. 5.3.2 / 6.4.1, on scaled x, v.
+
+    Position and velocity are first mapped to [−1, 1] by their ranges, x ← (x + 0.3) / 0.9
+    and v ← v / 0.07 (our choice; the thesis does not say). On the raw state, v ≤ 0.07 makes
+    every policy in the thesis's search box [−1, 1]^16 nearly uniformly random, and none of
+    2,000 random policies reaches the goal; on the scaled state about 5% do.
 
     Args:
         obs: ``... x 2`` observations (position x, velocity v).
@@ -32,7 +39,8 @@ def mountain_car_features(obs: FloatArray) -> FloatArray:
     Returns:
         ``... x 8`` features; with 2 actions the softmax policy has 16 parameters.
     """
-    x, v = obs[..., 0], obs[..., 1]
+    x = (obs[..., 0] - POSITION_CENTRE) / POSITION_HALF_RANGE
+    v = obs[..., 1] / MAX_SPEED
     return np.stack([x, v, x**2, x**3, x * v, x**2 * v, x**3 * v, v**2], axis=-1)
 
 

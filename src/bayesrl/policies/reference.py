@@ -39,13 +39,13 @@ def acrobot_energy_pumping(obs: FloatArray) -> NDArray[np.int64]:
 
 
 def cartpole_pd(obs: FloatArray, force_bound: float = 5.0) -> FloatArray:
-    """Linear state feedback F = 1·x + 2·ẋ + 30·ω + 5·ω̇, clipped to the force bound.
+    """Linear state feedback F = 1·x + 2·ẋ + 30·ω + 5·ω̇ newtons, as the action F / F_max.
 
     The positive position gains are the non-minimum-phase sign: to bring the cart back the
     controller first lets the pole lean towards the centre.
     """
     gains = np.array([1.0, 2.0, 30.0, 5.0])
-    return np.clip(obs[:, :4] @ gains, -force_bound, force_bound)[:, None]
+    return np.clip(obs[:, :4] @ gains / force_bound, -1.0, 1.0)[:, None]
 
 
 def planar_arm_jacobian_transpose(obs: FloatArray) -> NDArray[np.int64]:
@@ -93,7 +93,7 @@ def reference_controller(core: BatchedCore) -> Controller:
         if core.action_mode == "continuous":
             bound = core.force_bound
             return lambda obs: cartpole_pd(obs, bound)
-        return lambda obs: (np.sign(cartpole_pd(obs, 1.0)[:, 0]) + 1).astype(np.int64)
+        return lambda obs: (np.sign(cartpole_pd(obs)[:, 0]) + 1).astype(np.int64)
     if isinstance(core, PlanarArmCore):
         return planar_arm_jacobian_transpose
     if isinstance(core, BicycleCore):
