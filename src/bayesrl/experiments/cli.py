@@ -1,8 +1,8 @@
-"""The ``bayesrl`` command line.
+"""The ``bayesrl`` command line: list, show, run, reproduce, report, demo.
 
-``bayesrl demo`` rolls out each environment's hand-written reference controller and a batch
-of uniformly random policies from the thesis's policy class on the batched cores, and
-prints their returns: a first look at every domain and at how far a learner must go.
+Exit codes: 0 on success; 2 on bad input (unknown experiment, algorithm, figure or key, a
+value of the wrong type or out of range, an ``--out`` holding another config's results),
+with one line on stderr naming what is wrong and what is allowed, and nothing written.
 """
 
 from __future__ import annotations
@@ -11,58 +11,282 @@ import argparse
 import sys
 import time
 from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from bayesrl.envs import ENVIRONMENTS, make_core
-from bayesrl.policies import policy_for, rollout
-from bayesrl.policies.reference import reference_controller, run_controller
+from bayesrl.experiments import registry
+from bayesrl.experiments.base import ConfigError, apply_settings, config_keys
+from bayesrl.experiments.runner import BACKENDS, RunReport, run_experiment
 
-#: Shorter episode caps for the demo where the thesis's are long (bicycle: 60,000 steps).
+#: Shorter episode caps for the demo's controller table where the thesis's are long.
 DEMO_MAX_STEPS = {"bayesrl/Bicycle-v0": 5000}
 
+#: The demo's quick runs: (experiment, algorithms, settings, runs).
+DEMO_RUNS: tuple[tuple[str, tuple[str, ...], dict[str, Any], int], ...] = (
+    (
+        "policy-search",
+        ("random-search", "cma-es", "olpomdp", "q-cmac", "lspi", "ppo"),
+        {"env": "cartpole", "episodes": 60, "eval_every": 10, "eval_episodes": 5},
+        2,
+    ),
+)
 
-def demo(episodes: int, seed: int) -> str:
-    """Return the demo's table: mean ± sd return of the reference and of random policies."""
+
+class UsageError(Exception):
+    """Bad command-line input: printed as one line, exit code 2."""
+
+
+def _parse_settings(pairs: Sequence[str]) -> dict[str, str]:
+    settings: dict[str, str] = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key:
+            raise UsageError(f"--set expects key=value, got {pair!r}")
+        settings[key.strip()] = value.strip()
+    return settings
+
+
+def _csv(text: str | None) -> list[str] | None:
+    return None if text is None else [t.strip() for t in text.split(",") if t.strip()]
+
+
+# -- commands ---------------------------------------------------------------------------
+def cmd_list(args: argparse.Namespace) -> int:
+    print("experiments:")
+    for name, exp in registry.experiments().items():
+        print(f"  {name:<16} {exp.title}")
+        for alg, doc in exp.algorithms.items():
+            print(f"      {alg:<14} {doc}")
+    print("environments:")
+    for env_id, (env_cls, _) in ENVIRONMENTS.items():
+        first = next(
+            line.strip()
+            for line in (env_cls.__doc__ or "").splitlines()
+            if line.strip() and not line.strip().startswith("#")
+        )
+        print(f"  {env_id:<24} {first[:70]}")
+    print("figures (bayesrl reproduce FIGURE):")
+    figures = registry.figures()
+    for fig_id in sorted({*figures, *registry.PLANNED_FIGURES}, key=_figure_order):
+        if fig_id in figures:
+            print(f"  {fig_id:<8} {figures[fig_id].title}")
+        else:
+            print(f"  {fig_id:<8} not yet: {registry.PLANNED_FIGURES[fig_id]}")
+    return 0
+
+
+def _figure_order(fig_id: str) -> tuple[int, int]:
+    chapter, number = fig_id.removeprefix("fig").split(".")
+    return int(chapter), int(number)
+
+
+def cmd_show(args: argparse.Namespace) -> int:
+    experiment = registry.get_experiment(args.experiment)
+    print(f"{experiment.name}: {experiment.title}")
+    print(f"value: {experiment.value_definition}")
+    print(f"algorithms: {', '.join(experiment.algorithms)}")
+    keys = config_keys(experiment.config_cls)
+    width = max(len(k.name) for k in keys)
+    print(f"\n{'key':<{width}}  {'type':<44}  {'default':<10}  meaning")
+    for key in keys:
+        default = repr(key.default) if isinstance(key.default, str) else str(key.default)
+        print(f"{key.name:<{width}}  {key.type_name:<44}  {default:<10}  {key.doc}")
+    return 0
+
+
+def _print_report(report: RunReport) -> None:
+    summary = report.summary
+    print(
+        f"\n{summary['experiment']}: {report.ran} cells run, {report.skipped} skipped "
+        f"-> {report.out}"
+    )
+    print(_results_table(summary))
+
+
+def _results_table(summary: dict[str, Any]) -> str:
+    headline = summary.get("headline", {})
     lines = [
-        f"{'environment':<24}{'d':>5}{'reference return':>22}{'random-policy return':>24}"
-        f"{'ref. length':>13}",
+        f"{'algorithm':<16}{'runs':>5}{'final mean':>13}{'95% interval':>22}"
+        f"{'solved at (median)':>21}{'solved runs':>13}"
     ]
+    for alg, stats in summary["algorithms"].items():
+        last = stats["curve"][-1]
+        interval = f"[{last['ci95_low']:.1f}, {last['ci95_high']:.1f}]"
+        h = headline.get(alg, {})
+        solved = h.get("median_episodes_to_threshold")
+        frac = h.get("fraction_reaching_threshold")
+        lines.append(
+            f"{alg:<16}{len(stats['runs']):>5}{last['mean']:>13.1f}"
+            f"{interval:>22}"
+            f"{('never' if solved is None else format(solved, '.0f')):>21}"
+            f"{('' if frac is None else format(frac, '.0%')):>13}"
+        )
+    if "threshold" in headline:
+        lines.append(f"(solved = value >= {headline['threshold']}; x = {summary['x_label']})")
+    return "\n".join(lines)
+
+
+def _run(
+    experiment_name: str,
+    algorithms: list[str] | None,
+    runs: int,
+    seed: int,
+    settings: dict[str, Any],
+    out: Path,
+    args: argparse.Namespace,
+) -> RunReport:
+    experiment = registry.get_experiment(experiment_name)
+    config = apply_settings(experiment.default_config(), settings)
+    chosen = experiment.check_algorithms(algorithms or list(experiment.algorithms))
+    return run_experiment(
+        experiment,
+        config,
+        chosen,
+        runs=runs,
+        seed=seed,
+        out=out,
+        backend=args.backend,
+        workers=args.workers,
+        address=args.address,
+        quiet=args.quiet,
+    )
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    out = Path(args.out or f"bayesrl-results/{args.experiment}")
+    report = _run(
+        args.experiment,
+        _csv(args.algorithms),
+        args.runs,
+        args.seed,
+        _parse_settings(args.set),
+        out,
+        args,
+    )
+    _print_report(report)
+    return 0
+
+
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    figure = registry.get_figure(args.figure)
+    settings = dict(figure.settings)
+    if args.quick:
+        settings.update(figure.quick_settings)
+    runs = args.runs or (figure.quick_runs if args.quick else figure.runs)
+    out = Path(args.out or f"bayesrl-results/{figure.id}{'-quick' if args.quick else ''}")
+    print(f"{figure.id}: {figure.title}" + (" [--quick]" if args.quick else ""))
+    report = _run(figure.experiment, list(figure.algorithms), runs, args.seed, settings, out, args)
+    _print_report(report)
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from bayesrl.reports.html import write_report
+
+    path = write_report(Path(args.dir))
+    print(f"wrote {path}")
+    return 0
+
+
+def controller_table(episodes: int, seed: int) -> str:
+    """Mean ± sd return of each domain's reference controller and of random policies."""
+    from bayesrl.policies import policy_for, rollout
+    from bayesrl.policies.reference import reference_controller, run_controller
+
+    lines = [f"{'environment':<24}{'d':>5}{'reference return':>22}{'random-policy return':>24}"]
     seeds = np.random.SeedSequence(seed).spawn(len(ENVIRONMENTS))
     for env_id, seq in zip(ENVIRONMENTS, seeds, strict=True):
         kwargs = {"max_steps": DEMO_MAX_STEPS[env_id]} if env_id in DEMO_MAX_STEPS else {}
         core = make_core(env_id, **kwargs)
         rng = np.random.default_rng(seq)
-        ref = run_controller(core, reference_controller(core), episodes, rng)
+        r_ref = run_controller(core, reference_controller(core), episodes, rng).returns()
         policy = policy_for(core)
         thetas = rng.uniform(-1.0, 1.0, size=(episodes, policy.dim))
-        rand = rollout(core, policy, thetas, 1, rng)
-        r_ref, r_rand = ref.returns(), rand.returns()
+        r_rand = rollout(core, policy, thetas, 1, rng).returns()
         lines.append(
             f"{env_id:<24}{policy.dim:>5}"
             f"{r_ref.mean():>13.1f} ± {r_ref.std():<6.1f}"
             f"{r_rand.mean():>15.1f} ± {r_rand.std():<6.1f}"
-            f"{ref.lengths.mean():>13.0f}"
         )
     return "\n".join(lines)
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="bayesrl", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="command", required=True)
-    p_demo = sub.add_parser("demo", help="roll out reference and random policies on every env")
-    p_demo.add_argument("--episodes", type=int, default=16, help="episodes per controller")
-    p_demo.add_argument("--seed", type=int, default=0, help="master seed")
-    args = parser.parse_args(argv)
+def cmd_demo(args: argparse.Namespace) -> int:
+    from bayesrl.reports.html import write_report
 
-    if args.command == "demo":
-        if args.episodes <= 0:
-            print(f"bayesrl: --episodes must be positive, got {args.episodes}", file=sys.stderr)
-            return 2
-        start = time.perf_counter()
-        print(demo(args.episodes, args.seed))
-        print(f"demo wall time: {time.perf_counter() - start:.1f} s")
+    start = time.perf_counter()
+    out = Path(args.out)
+    print("Reference controllers and random policies of the thesis's policy classes:")
+    print(controller_table(16, args.seed))
+    for name, algorithms, settings, runs in DEMO_RUNS:
+        target = out / name
+        print(f"\n{name} {settings} x {runs} runs:")
+        report = _run(name, list(algorithms), runs, args.seed, settings, target, args)
+        _print_report(report)
+        print(f"report: {write_report(target)}")
+    print(f"\ndemo wall time: {time.perf_counter() - start:.0f} s; results in {out}/")
     return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="bayesrl", description="Bayesian RL with transfer (Wilson 2012): experiments."
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+    sub.add_parser("list", help="experiments, environments and reproducible figures")
+    p_show = sub.add_parser("show", help="an experiment's keys with types, defaults, meaning")
+    p_show.add_argument("experiment")
+
+    def backend_options(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--seed", type=int, default=0, help="master seed (default 0)")
+        p.add_argument("--out", help="results directory")
+        p.add_argument("--backend", default="local", help=f"one of {', '.join(BACKENDS)}")
+        p.add_argument("--workers", type=int, default=1, help="parallel cells (default 1)")
+        p.add_argument("--address", help="Ray cluster address (with --backend ray)")
+        p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+    p_run = sub.add_parser("run", help="run an experiment's cells (resumes in --out)")
+    p_run.add_argument("experiment")
+    p_run.add_argument("--algorithms", help="comma-separated; default all")
+    p_run.add_argument("--runs", type=int, default=1, help="runs per algorithm (default 1)")
+    p_run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config key")
+    backend_options(p_run)
+
+    p_rep = sub.add_parser("reproduce", help="a thesis figure at the thesis's settings")
+    p_rep.add_argument("figure")
+    p_rep.add_argument("--quick", action="store_true", help="small version, minutes on 2 cores")
+    p_rep.add_argument("--runs", type=int, help="override the number of runs")
+    backend_options(p_rep)
+
+    p_report = sub.add_parser("report", help="write DIR/report.html")
+    p_report.add_argument("dir")
+
+    p_demo = sub.add_parser("demo", help="quick runs of the existing experiments, with report")
+    backend_options(p_demo)
+    p_demo.set_defaults(out="bayesrl-demo")
+    return parser
+
+
+COMMANDS = {
+    "list": cmd_list,
+    "show": cmd_show,
+    "run": cmd_run,
+    "reproduce": cmd_reproduce,
+    "report": cmd_report,
+    "demo": cmd_demo,
+}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return COMMANDS[args.command](args)
+    except (ConfigError, UsageError) as err:
+        print(f"bayesrl: error: {err}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":  # pragma: no cover

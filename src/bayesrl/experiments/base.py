@@ -1,0 +1,281 @@
+"""What an experiment is: a typed config, its algorithms, and a function per (config, algorithm,
+run) cell. Everything else — seeding, storage, resume, backends, reports — is the runner's.
+
+An experiment module in :mod:`bayesrl.experiments` defines ``EXPERIMENT`` (an
+:class:`Experiment`) and optionally ``FIGURES`` (thesis figures it reproduces); the
+registry finds it by itself, so adding an experiment is adding that one module.
+
+Config dataclasses document each field with a docstring placed under it (as CleanRL does);
+:func:`config_keys` reads them back from the source, so ``bayesrl show`` prints them.
+Fields may be nested dataclasses (an algorithm's settings); their keys are dotted,
+``olpomdp.step_size``.
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import inspect
+import math
+import textwrap
+import typing
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from functools import cache
+from typing import Any, Literal
+
+import numpy as np
+
+
+class ConfigError(ValueError):
+    """A bad configuration key or value; the message names the key and what is allowed."""
+
+
+@dataclass(frozen=True)
+class CellResult:
+    """What one (algorithm, run) cell produces.
+
+    Attributes:
+        rows: the learning curve, ``(x, value)`` pairs in increasing x.
+        metrics: per-run scalars for the summary (e.g. episodes to the threshold); NaN or
+            None where undefined.
+        posteriors: named ArviZ ``InferenceData`` to store as NetCDF and diagnose.
+    """
+
+    rows: list[tuple[float, float]]
+    metrics: dict[str, float | None] = field(default_factory=dict)
+    posteriors: dict[str, Any] = field(default_factory=dict)
+
+
+CellFn = Callable[..., CellResult]
+HeadlineFn = Callable[[Any, Mapping[str, Sequence[CellResult]]], dict[str, Any]]
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """An experiment family of the thesis.
+
+    Attributes:
+        name: the CLI name (``bayesrl run NAME``).
+        title: one line for ``bayesrl list``.
+        config_cls: the frozen config dataclass; ``config_cls()`` is the default config.
+        algorithms: algorithm name → one-line description with its citation.
+        run_cell: ``run_cell(config, algorithm, rng, progress=False) -> CellResult``.
+        x_label, value_label: axis labels of the learning curves.
+        value_definition: what ``value`` means precisely (printed in the summary).
+        headline: optional ``headline(config, cells_by_algorithm) -> dict`` of summary
+            metrics across runs.
+    """
+
+    name: str
+    title: str
+    config_cls: type
+    algorithms: Mapping[str, str]
+    run_cell: CellFn
+    x_label: str
+    value_label: str
+    value_definition: str
+    headline: HeadlineFn | None = None
+
+    def default_config(self) -> Any:
+        return self.config_cls()
+
+    def check_algorithms(self, names: Sequence[str]) -> list[str]:
+        """``names`` if all are known, else :class:`ConfigError` listing the allowed ones."""
+        for name in names:
+            if name not in self.algorithms:
+                raise ConfigError(
+                    f"unknown algorithm {name!r} for experiment {self.name!r}; "
+                    f"expected one of {', '.join(self.algorithms)}"
+                )
+        if len(set(names)) != len(names):
+            raise ConfigError(f"algorithms listed twice in {','.join(names)}")
+        return list(names)
+
+
+@dataclass(frozen=True)
+class Figure:
+    """A thesis figure that ``bayesrl reproduce`` knows.
+
+    Attributes:
+        id: ``fig5.6`` etc.
+        title: what the figure shows in the thesis.
+        experiment: the experiment name.
+        algorithms: the curves of the figure.
+        settings: config overrides giving the thesis's settings.
+        runs: runs the thesis averaged over.
+        quick_settings: overrides of ``settings`` for ``--quick`` (minutes on 2 cores).
+        quick_runs: runs for ``--quick``.
+    """
+
+    id: str
+    title: str
+    experiment: str
+    algorithms: tuple[str, ...]
+    settings: Mapping[str, Any]
+    runs: int
+    quick_settings: Mapping[str, Any]
+    quick_runs: int
+
+
+@dataclass(frozen=True)
+class ConfigKey:
+    """One settable key of a config: dotted name, type, default and meaning."""
+
+    name: str
+    type: Any
+    default: Any
+    doc: str
+
+    @property
+    def type_name(self) -> str:
+        if typing.get_origin(self.type) is Literal:
+            return "{" + ",".join(str(a) for a in typing.get_args(self.type)) + "}"
+        return getattr(self.type, "__name__", str(self.type))
+
+
+@cache
+def field_docs(cls: type) -> dict[str, str]:
+    """The docstrings written under the fields of dataclass ``cls`` (first line each)."""
+    try:
+        tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    except (OSError, TypeError):  # pragma: no cover - source unavailable
+        return {}
+    body = tree.body[0].body if tree.body and isinstance(tree.body[0], ast.ClassDef) else []
+    docs: dict[str, str] = {}
+    for node, nxt in zip(body, [*body[1:], None], strict=True):
+        if (
+            isinstance(node, ast.AnnAssign)
+            and isinstance(node.target, ast.Name)
+            and isinstance(nxt, ast.Expr)
+            and isinstance(nxt.value, ast.Constant)
+            and isinstance(nxt.value.value, str)
+        ):
+            docs[node.target.id] = " ".join(nxt.value.value.split())
+    return docs
+
+
+def config_keys(cls: type, prefix: str = "") -> list[ConfigKey]:
+    """Every settable key of config dataclass ``cls``, nested dataclasses flattened."""
+    hints = typing.get_type_hints(cls)
+    docs = field_docs(cls)
+    keys: list[ConfigKey] = []
+    for f in dataclasses.fields(cls):
+        kind = hints[f.name]
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+        if dataclasses.is_dataclass(kind):
+            keys.extend(config_keys(typing.cast(type, kind), prefix=f"{prefix}{f.name}."))
+        else:
+            keys.append(ConfigKey(f"{prefix}{f.name}", kind, default, docs.get(f.name, "")))
+    return keys
+
+
+def _parse(key: ConfigKey, text: str) -> Any:
+    kind = key.type
+    if typing.get_origin(kind) is Literal:
+        allowed = typing.get_args(kind)
+        if text not in allowed:
+            raise ConfigError(
+                f"{key.name}={text!r} is not allowed; "
+                f"expected one of {', '.join(map(str, allowed))}"
+            )
+        return text
+    if kind is bool:
+        lowered = text.lower()
+        if lowered not in ("true", "false", "1", "0"):
+            raise ConfigError(f"{key.name}={text!r} is not a boolean; expected true or false")
+        return lowered in ("true", "1")
+    if kind is int:
+        try:
+            return int(text)
+        except ValueError:
+            raise ConfigError(f"{key.name}={text!r} is not an integer") from None
+    if kind is float:
+        try:
+            return float(text)
+        except ValueError:
+            raise ConfigError(f"{key.name}={text!r} is not a number") from None
+    if kind is str:
+        return text
+    raise ConfigError(
+        f"{key.name} has type {key.type_name}, which cannot be set from the command line"
+    )
+
+
+def _replace(config: Any, path: list[str], value: Any) -> Any:
+    head, *rest = path
+    if not rest:
+        return dataclasses.replace(config, **{head: value})
+    return dataclasses.replace(config, **{head: _replace(getattr(config, head), rest, value)})
+
+
+def apply_settings(config: Any, settings: Mapping[str, Any]) -> Any:
+    """``config`` with dotted ``settings`` applied; strings are parsed by the key's type.
+
+    Raises:
+        ConfigError: an unknown key, a value of the wrong type, or a value the config's
+            ``validate`` rejects.
+    """
+    keys = {k.name: k for k in config_keys(type(config))}
+    for name, raw in settings.items():
+        if name not in keys:
+            raise ConfigError(f"unknown key {name!r}; `bayesrl show` lists the keys")
+        value = _parse(keys[name], raw) if isinstance(raw, str) else raw
+        try:
+            config = _replace(config, name.split("."), value)
+        except (TypeError, ValueError) as err:  # a settings dataclass's own checks
+            raise ConfigError(f"{name}={raw!r} rejected: {err}") from None
+    validate(config)
+    return config
+
+
+def validate(config: Any) -> None:
+    """Call ``validate()`` on the config and each nested settings dataclass; wrap errors."""
+    for f in dataclasses.fields(config):
+        value = getattr(config, f.name)
+        if dataclasses.is_dataclass(value):
+            try:
+                validate(value)
+            except ConfigError as err:
+                raise ConfigError(f"{f.name}.{err}") from None
+    check = getattr(config, "validate", None)
+    if check is not None:
+        try:
+            check()
+        except ConfigError:
+            raise
+        except ValueError as err:
+            raise ConfigError(str(err)) from None
+
+
+def config_to_dict(config: Any) -> dict[str, Any]:
+    """The config as a nested JSON-ready dict."""
+    return dataclasses.asdict(config)
+
+
+def config_from_dict(cls: type, data: Mapping[str, Any]) -> Any:
+    """Rebuild a (nested) config dataclass from :func:`config_to_dict`'s output."""
+    hints = typing.get_type_hints(cls)
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        if f.name in data:
+            kind = hints[f.name]
+            value = data[f.name]
+            kwargs[f.name] = (
+                config_from_dict(typing.cast(type, kind), value)
+                if dataclasses.is_dataclass(kind)
+                else value
+            )
+    return cls(**kwargs)
+
+
+def positive_int(name: str, value: int) -> None:
+    """Raise :class:`ConfigError` unless ``value`` is a positive integer."""
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value <= 0:
+        raise ConfigError(f"{name} must be a positive integer, got {value!r}")
+
+
+def in_range(name: str, value: float, low: float, high: float) -> None:
+    """Raise :class:`ConfigError` unless ``low <= value <= high`` (finite)."""
+    if not (isinstance(value, int | float) and math.isfinite(value) and low <= value <= high):
+        raise ConfigError(f"{name} must lie in [{low}, {high}], got {value!r}")

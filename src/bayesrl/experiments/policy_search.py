@@ -1,0 +1,309 @@
+"""Policy search on the thesis's chapter-5 benchmarks (figs. 5.4–5.8).
+
+Every algorithm gets the same budget of episodes of experience on the same domain and, for
+the direct-search methods, the same policy space (the thesis's softmax over φ(s), the
+linear-Gaussian policy on cart-pole) in the box [−1, 1]^d. At every ``eval_every`` episodes
+the policy the algorithm would recommend at that point is run for ``eval_episodes`` fresh
+episodes; their mean return is the curve's value. Evaluation episodes are not experience.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from bayesrl.envs import make_core
+from bayesrl.envs.core import BatchedCore
+from bayesrl.experiments.base import (
+    CellResult,
+    ConfigError,
+    Experiment,
+    Figure,
+    in_range,
+    positive_int,
+)
+from bayesrl.policies import policy_for
+from bayesrl.policies.baselines.direct_search import (
+    CMAESSettings,
+    RandomSearchSettings,
+    cma_es,
+    random_search,
+)
+from bayesrl.policies.baselines.lspi import LSPISettings, lspi
+from bayesrl.policies.baselines.olpomdp import OLPOMDPSettings, olpomdp
+from bayesrl.policies.baselines.ppo import PPOSettings, ppo
+from bayesrl.policies.baselines.q_cmac import QCMACSettings, q_cmac
+from bayesrl.policies.learners import Checkpoint, PolicySearchProblem, evaluate
+
+EnvName = Literal["mountain-car", "acrobot", "cartpole", "arm", "bicycle"]
+
+#: Experiment env name -> (registered id, constructor arguments of the chapter-5 variant).
+ENV_SPECS: dict[str, tuple[str, dict[str, Any]]] = {
+    "mountain-car": ("bayesrl/MountainCar-v0", {}),
+    "acrobot": ("bayesrl/Acrobot-v0", {"reward_mode": "swing-up"}),
+    "cartpole": ("bayesrl/CartPole-v0", {"action_mode": "continuous", "reward_mode": "balance"}),
+    "arm": ("bayesrl/PlanarArm-v0", {}),
+    "bicycle": ("bayesrl/Bicycle-v0", {"reward_mode": "squared-change"}),
+}
+
+#: Default "solved" return per domain (ours; the thesis states them in words).
+THRESHOLDS: dict[str, float] = {
+    "mountain-car": -200.0,  # goal within 200 steps
+    "acrobot": -200.0,  # foot over the line within 200 steps
+    "cartpole": 1000.0,  # balanced all 1000 steps (only the bonus takes a return past 1000)
+    "arm": -100.0,  # tip in the goal region quickly (the reference controller: about -57)
+    "bicycle": -1.0,  # did not fall (a fall costs 10)
+}
+
+
+@dataclass(frozen=True)
+class PolicySearchConfig:
+    """Settings of the ``policy-search`` experiment."""
+
+    env: EnvName = "cartpole"
+    """Benchmark domain, chapter-5 variant: mountain-car, acrobot, cartpole, arm, bicycle."""
+    episodes: int = 200
+    """Evaluation budget: episodes of experience each algorithm may use."""
+    episodes_per_policy: int = 1
+    """Episodes that estimate the return of one candidate policy (random search, CMA-ES)."""
+    horizon: int = 0
+    """Maximum steps per episode; 0 uses the domain's cap (400, 500, 1000, 200, 60000)."""
+    gamma: float = 1.0
+    """Discount of the return that is maximised and reported."""
+    eval_every: int = 10
+    """Episodes of experience between two points of the learning curve."""
+    eval_episodes: int = 10
+    """Fresh episodes estimating the recommended policy's return at each curve point."""
+    threshold: float = math.nan
+    """Return that counts as solved in the headline metric; NaN uses the domain's default."""
+    random_search: RandomSearchSettings = field(default_factory=RandomSearchSettings)
+    """Settings of random-search."""
+    cma_es: CMAESSettings = field(default_factory=CMAESSettings)
+    """Settings of cma-es."""
+    olpomdp: OLPOMDPSettings = field(default_factory=OLPOMDPSettings)
+    """Settings of olpomdp."""
+    q_cmac: QCMACSettings = field(default_factory=QCMACSettings)
+    """Settings of q-cmac."""
+    lspi: LSPISettings = field(default_factory=LSPISettings)
+    """Settings of lspi."""
+    ppo: PPOSettings = field(default_factory=PPOSettings)
+    """Settings of ppo."""
+
+    def validate(self) -> None:
+        positive_int("episodes", self.episodes)
+        positive_int("episodes_per_policy", self.episodes_per_policy)
+        positive_int("eval_every", self.eval_every)
+        positive_int("eval_episodes", self.eval_episodes)
+        if isinstance(self.horizon, bool) or not isinstance(self.horizon, int) or self.horizon < 0:
+            raise ConfigError(f"horizon must be a non-negative integer, got {self.horizon!r}")
+        in_range("gamma", self.gamma, 0.0, 1.0)
+        if self.eval_every > self.episodes:
+            raise ConfigError(
+                f"eval_every must not exceed episodes ({self.episodes}), got {self.eval_every}"
+            )
+        if self.episodes_per_policy > self.episodes:
+            raise ConfigError(
+                f"episodes_per_policy must not exceed episodes ({self.episodes}), "
+                f"got {self.episodes_per_policy}"
+            )
+
+    @property
+    def solved_return(self) -> float:
+        return THRESHOLDS[self.env] if math.isnan(self.threshold) else self.threshold
+
+
+LEARNERS = {
+    "random-search": (random_search, "random_search"),
+    "cma-es": (cma_es, "cma_es"),
+    "olpomdp": (olpomdp, "olpomdp"),
+    "q-cmac": (q_cmac, "q_cmac"),
+    "lspi": (lspi, "lspi"),
+    "ppo": (ppo, "ppo"),
+}
+
+ALGORITHMS = {
+    "random-search": "uniform random policies in [-1, 1]^d, best so far",
+    "cma-es": "CMA-ES direct policy search with pycma (Hansen 2006)",
+    "olpomdp": "online policy gradient (Baxter, Bartlett & Weaver 2001)",
+    "q-cmac": "Q-learning with CMAC tile coding, annealed epsilon-greedy (Watkins & Dayan 1992)",
+    "lspi": "least-squares policy iteration, RBF features (Lagoudakis & Parr 2003)",
+    "ppo": "stable-baselines3 PPO (Schulman et al. 2017; Raffin et al. 2021)",
+}
+
+
+def make_problem(config: PolicySearchConfig) -> PolicySearchProblem:
+    env_id, kwargs = ENV_SPECS[config.env]
+    core: BatchedCore = make_core(env_id, **kwargs)
+    return PolicySearchProblem(
+        core=core,
+        policy=policy_for(core),
+        episodes=config.episodes,
+        episodes_per_policy=config.episodes_per_policy,
+        horizon=config.horizon or None,
+        gamma=config.gamma,
+    )
+
+
+def run_cell(
+    config: PolicySearchConfig, algorithm: str, rng: np.random.Generator, progress: bool = False
+) -> CellResult:
+    """One run of ``algorithm``: its learning curve and per-run metrics.
+
+    The value at x is the mean return of ``eval_episodes`` fresh episodes of the policy
+    recommended by the last checkpoint with at most x episodes of experience.
+    """
+    problem = make_problem(config)
+    learner, settings_key = LEARNERS[algorithm]
+    learn_rng, eval_rng = rng.spawn(2)
+    grid = list(range(config.eval_every, config.episodes + 1, config.eval_every))
+    rows: list[tuple[float, float]] = []
+
+    def record(x: int, checkpoint: Checkpoint) -> None:
+        value = evaluate(
+            problem.core,
+            checkpoint.controller,
+            config.eval_episodes,
+            eval_rng,
+            problem.max_steps,
+            problem.gamma,
+        )
+        rows.append((float(x), value))
+
+    latest: Checkpoint | None = None
+    bar = tqdm(total=config.episodes, desc=algorithm, unit="ep", leave=False, disable=not progress)
+    for checkpoint in learner(problem, getattr(config, settings_key), learn_rng):
+        if checkpoint.episodes > config.episodes:
+            raise RuntimeError(
+                f"{algorithm} used {checkpoint.episodes} episodes, "
+                f"over the budget {config.episodes}"
+            )
+        while grid and grid[0] < checkpoint.episodes:
+            if latest is None:
+                raise RuntimeError(
+                    f"{algorithm} skipped past x={grid[0]} before its first checkpoint"
+                )
+            record(grid.pop(0), latest)
+        if grid and grid[0] == checkpoint.episodes:
+            record(grid.pop(0), checkpoint)
+        bar.update(checkpoint.episodes - (latest.episodes if latest else 0))
+        latest = checkpoint
+    bar.close()
+    if latest is None:
+        raise RuntimeError(f"{algorithm} yielded no checkpoint")
+    for x in grid:  # a learner that stopped early keeps its last recommendation
+        record(x, latest)
+
+    reached = [x for x, v in rows if v >= config.solved_return]
+    return CellResult(
+        rows=rows,
+        metrics={
+            "episodes_to_threshold": reached[0] if reached else None,
+            "final_value": rows[-1][1],
+        },
+    )
+
+
+def headline(
+    config: PolicySearchConfig, cells: Mapping[str, Sequence[CellResult]]
+) -> dict[str, Any]:
+    """Per algorithm: episodes until the solved return is first reached (median over runs,
+    unreached runs counting as never), the fraction of runs that reach it, final value."""
+    out: dict[str, Any] = {"threshold": config.solved_return}
+    for algorithm, results in cells.items():
+        reached = [r.metrics.get("episodes_to_threshold") for r in results]
+        hits = sorted(float(x) for x in reached if x is not None)
+        finals = [
+            float(r.metrics["final_value"])
+            for r in results
+            if r.metrics.get("final_value") is not None
+        ]  # type: ignore[arg-type]
+        median = (
+            float(np.median([*hits, *([math.inf] * (len(reached) - len(hits)))]))
+            if reached
+            else math.inf
+        )
+        out[algorithm] = {
+            "median_episodes_to_threshold": median if math.isfinite(median) else None,
+            "fraction_reaching_threshold": len(hits) / len(reached) if reached else 0.0,
+            "final_value_mean": float(np.mean(finals)) if finals else None,
+        }
+    return out
+
+
+EXPERIMENT = Experiment(
+    name="policy-search",
+    title="policy search on the chapter-5 benchmarks (model-free baselines)",
+    config_cls=PolicySearchConfig,
+    algorithms=ALGORITHMS,
+    run_cell=run_cell,
+    x_label="episodes of experience",
+    value_label="return of the recommended policy",
+    value_definition=(
+        "mean return (discounted by gamma) of eval_episodes fresh episodes of the policy "
+        "the algorithm recommends after x episodes of experience: the incumbent (highest "
+        "estimated return so far) for random-search and cma-es, the current parameters for "
+        "olpomdp, the greedy policy of the current Q for q-cmac and lspi, the current "
+        "policy for ppo; evaluation episodes are not experience"
+    ),
+    headline=headline,
+)
+
+_MODEL_FREE = ("random-search", "cma-es", "olpomdp", "q-cmac", "ppo")
+
+FIGURES = (
+    Figure(
+        id="fig5.4",
+        title="mountain car: return per episode (thesis: 40 runs, 200 episodes)",
+        experiment="policy-search",
+        algorithms=_MODEL_FREE,
+        settings={"env": "mountain-car", "episodes": 200, "eval_every": 10},
+        runs=40,
+        quick_settings={"episodes": 40, "eval_every": 10, "eval_episodes": 4},
+        quick_runs=2,
+    ),
+    Figure(
+        id="fig5.5",
+        title="acrobot: return per episode (thesis: 40 runs)",
+        experiment="policy-search",
+        algorithms=(*_MODEL_FREE, "lspi"),
+        settings={"env": "acrobot", "episodes": 200, "eval_every": 10},
+        runs=40,
+        quick_settings={"episodes": 40, "eval_every": 10, "eval_episodes": 4},
+        quick_runs=2,
+    ),
+    Figure(
+        id="fig5.6",
+        title="cart-pole: return per episode (Q-learning and OLPOMDP need >= 1250 episodes)",
+        experiment="policy-search",
+        algorithms=(*_MODEL_FREE, "lspi"),
+        settings={"env": "cartpole", "episodes": 1500, "eval_every": 50},
+        runs=20,
+        quick_settings={"episodes": 60, "eval_every": 10, "eval_episodes": 4},
+        quick_runs=2,
+    ),
+    Figure(
+        id="fig5.7",
+        title="planar arm: return per episode (model-free methods need about 1000 episodes)",
+        experiment="policy-search",
+        algorithms=_MODEL_FREE,
+        settings={"env": "arm", "episodes": 1200, "eval_every": 50},
+        runs=20,
+        quick_settings={"episodes": 60, "eval_every": 10, "eval_episodes": 4},
+        quick_runs=2,
+    ),
+    Figure(
+        id="fig5.8",
+        title="bicycle balancing: return per episode (LSPI; thesis: 300 episodes)",
+        experiment="policy-search",
+        algorithms=(*_MODEL_FREE, "lspi"),
+        settings={"env": "bicycle", "episodes": 300, "eval_every": 20, "gamma": 0.99},
+        runs=20,
+        quick_settings={"episodes": 20, "eval_every": 10, "eval_episodes": 2, "horizon": 2000},
+        quick_runs=2,
+    ),
+)

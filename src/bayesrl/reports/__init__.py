@@ -1,0 +1,1 @@
+"""Diagnostics reports (HTML) and thesis-style figures."""

@@ -1,0 +1,207 @@
+"""A self-contained HTML diagnostics report of a results directory.
+
+``write_report(DIR)`` writes ``DIR/report.html`` with every image embedded: the learning
+curves, the summary table and headline metrics, and for each stored posterior the ArviZ
+summary (R-hat, bulk and tail ESS, MCSE), the divergence count and trace and rank plots.
+Values failing the usual thresholds — R-hat > 1.01, bulk ESS < 400, any divergence — are
+listed in a warning box at the top and highlighted where they occur.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+import json
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import arviz as az
+import matplotlib.pyplot as plt
+import numpy as np
+import pandas as pd
+
+from bayesrl.experiments.base import ConfigError
+
+RHAT_MAX = 1.01
+ESS_BULK_MIN = 400
+MAX_PLOTTED_VARIABLES = 6
+
+STYLE = """
+body { font-family: system-ui, sans-serif; margin: 2em auto; max-width: 1100px; color: #222; }
+h1 { font-size: 1.6em; } h2 { border-bottom: 1px solid #ccc; padding-bottom: .2em; }
+table { border-collapse: collapse; font-size: .9em; margin: .5em 0 1.5em; }
+th, td { border: 1px solid #ddd; padding: .25em .6em; text-align: right; }
+th { background: #f3f3f3; } td:first-child, th:first-child { text-align: left; }
+.flags { background: #fff3f0; border: 2px solid #d33; padding: .6em 1.2em; margin: 1em 0; }
+.ok { background: #f0fff3; border: 2px solid #3a3; padding: .6em 1.2em; margin: 1em 0; }
+.bad { background: #ffd6d0; font-weight: bold; }
+img { max-width: 100%; } code { background: #f5f5f5; padding: 0 .2em; }
+"""
+
+
+def _png(fig: Any) -> str:
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=90, bbox_inches="tight")
+    plt.close(fig)
+    return base64.b64encode(buffer.getvalue()).decode()
+
+
+def _img(data: str, alt: str) -> str:
+    return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{data}">'
+
+
+def posterior_diagnostics(idata: az.InferenceData) -> tuple[pd.DataFrame, int, list[str]]:
+    """ArviZ summary, divergence count and the list of threshold failures of one posterior."""
+    summary = az.summary(idata, kind="all")
+    divergences = 0
+    if hasattr(idata, "sample_stats") and "diverging" in idata.sample_stats:
+        divergences = int(idata.sample_stats["diverging"].values.sum())
+    failures = [
+        f"{name}: r_hat = {row['r_hat']:.3f} > {RHAT_MAX}"
+        for name, row in summary.iterrows()
+        if row["r_hat"] > RHAT_MAX
+    ]
+    failures += [
+        f"{name}: ess_bulk = {row['ess_bulk']:.0f} < {ESS_BULK_MIN}"
+        for name, row in summary.iterrows()
+        if row["ess_bulk"] < ESS_BULK_MIN
+    ]
+    if divergences:
+        failures.append(f"{divergences} divergent transitions")
+    return summary, divergences, failures
+
+
+def _summary_html(summary: pd.DataFrame) -> str:
+    table = summary.round(3)
+    rows = []
+    header = "".join(f"<th>{html.escape(str(c))}</th>" for c in ["", *table.columns])
+    for name, row in table.iterrows():
+        cells = [f"<td>{html.escape(str(name))}</td>"]
+        for column, value in row.items():
+            bad = (column == "r_hat" and value > RHAT_MAX) or (
+                column == "ess_bulk" and value < ESS_BULK_MIN
+            )
+            cells.append(f'<td class="{"bad" if bad else ""}">{value}</td>')
+        rows.append("<tr>" + "".join(cells) + "</tr>")
+    return f"<table><tr>{header}</tr>{''.join(rows)}</table>"
+
+
+def _results_table(summary: dict[str, Any]) -> str:
+    headline = summary.get("headline", {})
+    metric_names: list[str] = sorted(
+        {
+            k
+            for alg in summary["algorithms"]
+            for k in headline.get(alg, {})
+            if isinstance(headline.get(alg), dict)
+        }
+    )
+    head = ["algorithm", "runs", "final mean", "95% interval", *metric_names]
+    rows = []
+    for alg, stats in summary["algorithms"].items():
+        last = stats["curve"][-1] if stats["curve"] else None
+        values = [
+            alg,
+            str(len(stats["runs"])),
+            "" if last is None else f"{last['mean']:.2f}",
+            "" if last is None else f"[{last['ci95_low']:.2f}, {last['ci95_high']:.2f}]",
+        ]
+        for m in metric_names:
+            v = headline.get(alg, {}).get(m)
+            values.append("—" if v is None else (f"{v:.3g}" if isinstance(v, float) else str(v)))
+        rows.append("<tr>" + "".join(f"<td>{html.escape(v)}</td>" for v in values) + "</tr>")
+    header = "".join(f"<th>{html.escape(h)}</th>" for h in head)
+    return f"<table><tr>{header}</tr>{''.join(rows)}</table>"
+
+
+def write_report(root: Path | str) -> Path:
+    """Write ``root/report.html`` for a results directory and return its path.
+
+    Raises:
+        ConfigError: ``root`` is not a results directory with a ``summary.json``.
+    """
+    root = Path(root)
+    summary_path = root / "summary.json"
+    if not summary_path.exists():
+        raise ConfigError(
+            f"{root} holds no summary.json; run an experiment with --out {root} first"
+        )
+    summary = json.loads(summary_path.read_text())
+
+    sections: list[str] = []
+    all_failures: list[str] = []
+    posterior_paths = (
+        sorted((root / "posteriors").glob("*.nc")) if (root / "posteriors").exists() else []
+    )
+    for path in posterior_paths:
+        idata = az.from_netcdf(path)
+        table, divergences, failures = posterior_diagnostics(idata)
+        all_failures += [f"{path.stem} — {f}" for f in failures]
+        names = list(idata.posterior.data_vars)[:MAX_PLOTTED_VARIABLES]
+        trace = az.plot_trace(idata, var_names=names, compact=True)
+        rank = az.plot_rank(idata, var_names=names)
+        sections.append(
+            f"<h3>{html.escape(path.stem)}</h3>"
+            f"<p>chains × draws: {idata.posterior.sizes.get('chain', 1)} × "
+            f"{idata.posterior.sizes.get('draw', 0)}; divergences: "
+            f'<span class="{"bad" if divergences else ""}">{divergences}</span></p>'
+            + _summary_html(table)
+            + _img(_png(np.ravel(trace)[0].figure), f"trace plot {path.stem}")
+            + _img(_png(np.ravel(rank)[0].figure), f"rank plot {path.stem}")
+        )
+
+    if all_failures:
+        flags = (
+            f'<div class="flags"><strong>{len(all_failures)} diagnostic(s) fail the '
+            "thresholds</strong>"
+            f" (R-hat &gt; {RHAT_MAX}, bulk ESS &lt; {ESS_BULK_MIN}, any divergence):<ul>"
+            + "".join(f"<li>{html.escape(f)}</li>" for f in all_failures)
+            + "</ul></div>"
+        )
+    elif posterior_paths:
+        flags = (
+            f'<div class="ok">All {len(posterior_paths)} posterior(s) pass the R-hat, ESS '
+            "and divergence checks.</div>"
+        )
+    else:
+        flags = (
+            '<div class="ok">This experiment stores no posteriors; no MCMC diagnostics apply.</div>'
+        )
+
+    curves = root / "curves.png"
+    curves_html = (
+        _img(base64.b64encode(curves.read_bytes()).decode(), "learning curves")
+        if curves.exists()
+        else ""
+    )
+    config = html.escape(json.dumps(summary["config"], indent=1))
+    body = (
+        f"<h1>bayesrl report: {html.escape(summary['experiment'])}</h1>"
+        + flags
+        + f"<h2>Learning curves</h2>{curves_html}"
+        + f"<p><strong>value</strong>: {html.escape(summary.get('value_definition', ''))}</p>"
+        + "<h2>Summary</h2>"
+        + _results_table(summary)
+        + "<h2>Posteriors</h2>"
+        + ("".join(sections) if sections else "<p>None stored.</p>")
+        + "<h2>Run</h2>"
+        + f"<p>seed {summary['seed']}, commit "
+        + f"<code>{html.escape(str(summary.get('git_commit')))}</code>, "
+        + f"Python {html.escape(str(summary.get('python')))}</p>"
+        + f"<details><summary>config</summary><pre>{config}</pre></details>"
+        + "<details><summary>package versions</summary><pre>"
+        + html.escape(json.dumps(summary.get("versions", {}), indent=1))
+        + "</pre></details>"
+    )
+    page = (
+        "<!DOCTYPE html><html><head><meta charset='utf-8'>"
+        f"<title>bayesrl report: {html.escape(summary['experiment'])}</title>"
+        f"<style>{STYLE}</style></head><body>{body}</body></html>"
+    )
+    out = root / "report.html"
+    out.write_text(page, encoding="utf-8")
+    return out

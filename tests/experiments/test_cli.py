@@ -1,0 +1,165 @@
+"""The ``bayesrl`` command line: commands, exit codes and one-line errors."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from bayesrl.experiments import cli
+from bayesrl.experiments.cli import main
+
+FAST = [
+    "--set",
+    "env=cartpole",
+    "--set",
+    "episodes=16",
+    "--set",
+    "eval_every=8",
+    "--set",
+    "eval_episodes=2",
+]
+
+
+def test_list_names_experiments_envs_and_figures(capsys) -> None:
+    assert main(["list"]) == 0
+    out = capsys.readouterr().out
+    for word in ("policy-search", "olpomdp", "q-cmac", "lspi", "cma-es", "random-search", "ppo"):
+        assert word in out
+    assert "bayesrl/Bicycle-v0" in out
+    assert "fig5.6" in out
+    assert "fig3.4   not yet: experiment 'mtrl'" in out
+
+
+def test_show_prints_keys_types_defaults_and_meaning(capsys) -> None:
+    assert main(["show", "policy-search"]) == 0
+    out = capsys.readouterr().out
+    line = next(ln for ln in out.splitlines() if ln.startswith("episodes "))
+    assert "int" in line and "200" in line and "Evaluation budget" in line
+    assert any(ln.startswith("cma_es.sigma0") for ln in out.splitlines())
+
+
+def test_run_writes_results_and_prints_a_table(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "r"
+    argv = [
+        "run",
+        "policy-search",
+        "--algorithms",
+        "random-search",
+        "--runs",
+        "2",
+        "--quiet",
+        "--out",
+        str(out),
+        *FAST,
+    ]
+    assert main(argv) == 0
+    printed = capsys.readouterr().out
+    assert "random-search" in printed and "2 cells run, 0 skipped" in printed
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["config"]["episodes"] == 16
+    assert main(argv) == 0
+    assert "0 cells run, 2 skipped" in capsys.readouterr().out
+
+
+BAD = [
+    (["run", "nope"], "unknown experiment 'nope'; expected one of policy-search"),
+    (
+        ["run", "policy-search", "--algorithms", "dqn"],
+        "unknown algorithm 'dqn' for experiment 'policy-search'",
+    ),
+    (["run", "policy-search", "--set", "episodes=lots"], "episodes='lots' is not an integer"),
+    (["run", "policy-search", "--set", "gamma=2"], r"gamma must lie in [0.0, 1.0], got 2.0"),
+    (["run", "policy-search", "--set", "colour=red"], "unknown key 'colour'"),
+    (["run", "policy-search", "--set", "episodes"], "--set expects key=value, got 'episodes'"),
+    (["run", "policy-search", "--runs", "0"], "--runs must be a positive integer, got 0"),
+    (
+        ["run", "policy-search", "--backend", "dask"],
+        "--backend must be one of local, ray, got 'dask'",
+    ),
+    (["reproduce", "fig9.9"], "unknown figure 'fig9.9'"),
+    (["reproduce", "fig6.1"], "figure 'fig6.1' cannot be reproduced yet: experiment 'preference'"),
+    (["show", "mtrl"], "unknown experiment 'mtrl'"),
+]
+
+
+@pytest.mark.parametrize(("argv", "message"), BAD, ids=[" ".join(a) for a, _ in BAD])
+def test_bad_input_exits_2_with_one_line_and_writes_nothing(
+    argv, message, tmp_path: Path, capsys
+) -> None:
+    out = tmp_path / "never"
+    assert main([*argv, "--out", str(out)] if argv[0] in ("run", "reproduce") else argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and message in err
+    assert not out.exists()
+
+
+def test_out_holding_another_config_is_refused(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "r"
+    base = [
+        "run",
+        "policy-search",
+        "--algorithms",
+        "random-search",
+        "--quiet",
+        "--out",
+        str(out),
+        *FAST,
+    ]
+    assert main(base) == 0
+    before = sorted(p.name for p in out.rglob("*"))
+    assert main([*base, "--set", "gamma=0.5"]) == 2
+    err = capsys.readouterr().err
+    assert "holds results of a different config: gamma=1.0 there, 0.5 now" in err
+    assert sorted(p.name for p in out.rglob("*")) == before
+    assert main([*base, "--seed", "3"]) == 2
+    assert "holds results of seed=0, not 3" in capsys.readouterr().err
+
+
+def test_report_on_a_directory_without_results_exits_2(tmp_path: Path, capsys) -> None:
+    assert main(["report", str(tmp_path)]) == 2
+    assert "holds no summary.json" in capsys.readouterr().err
+
+
+def test_reproduce_quick_uses_the_figure_settings(tmp_path: Path, capsys, monkeypatch) -> None:
+    from bayesrl.experiments import registry
+
+    figure = registry.get_figure("fig5.6")
+    small = type(figure)(**{**figure.__dict__, "algorithms": ("random-search",), "quick_runs": 1})
+    monkeypatch.setitem(registry.figures(), "fig5.6", small)
+    assert main(["reproduce", "fig5.6", "--quick", "--quiet", "--out", str(tmp_path)]) == 0
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["config"]["env"] == "cartpole"
+    assert summary["config"]["episodes"] == figure.quick_settings["episodes"]
+
+
+def test_demo_writes_table_plots_and_report(tmp_path: Path, capsys, monkeypatch) -> None:
+    monkeypatch.setattr(
+        cli,
+        "DEMO_RUNS",
+        (
+            (
+                "policy-search",
+                ("random-search", "cma-es"),
+                {"env": "cartpole", "episodes": 16, "eval_every": 8, "eval_episodes": 2},
+                1,
+            ),
+        ),
+    )
+    assert main(["demo", "--quiet", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "bayesrl/CartPole-v0" in out and "cma-es" in out and "demo wall time" in out
+    assert (tmp_path / "policy-search" / "report.html").exists()
+    assert (tmp_path / "policy-search" / "curves.png").exists()
+
+
+def test_console_script_is_installed() -> None:
+    result = subprocess.run(
+        [str(Path(sys.executable).parent / "bayesrl"), "--help"], capture_output=True, text=True
+    )
+    assert result.returncode == 0
+    for command in ("list", "show", "run", "reproduce", "report", "demo"):
+        assert command in result.stdout

@@ -1,0 +1,59 @@
+"""Config keys, their documentation, parsing and validation."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from bayesrl.experiments.base import (
+    ConfigError,
+    apply_settings,
+    config_from_dict,
+    config_keys,
+    config_to_dict,
+)
+from bayesrl.experiments.policy_search import PolicySearchConfig
+
+
+def test_every_key_is_documented_with_its_default() -> None:
+    keys = {k.name: k for k in config_keys(PolicySearchConfig)}
+    for name in ("env", "episodes", "episodes_per_policy", "horizon", "gamma", "cma_es.sigma0"):
+        assert name in keys
+    assert all(k.doc for k in keys.values()), [k.name for k in keys.values() if not k.doc]
+    assert keys["episodes"].default == 200 and keys["episodes"].type is int
+    assert keys["env"].type_name == "{mountain-car,acrobot,cartpole,arm,bicycle}"
+    assert "Evaluation budget" in keys["episodes"].doc
+
+
+def test_settings_are_parsed_by_type_and_nested() -> None:
+    config = apply_settings(
+        PolicySearchConfig(),
+        {"env": "arm", "episodes": "50", "gamma": "0.9", "cma_es.sigma0": "0.25"},
+    )
+    assert config.env == "arm" and config.episodes == 50 and config.gamma == 0.9
+    assert config.cma_es.sigma0 == 0.25
+    assert config_from_dict(PolicySearchConfig, config_to_dict(config)) == config
+
+
+@pytest.mark.parametrize(
+    ("settings", "message"),
+    [
+        ({"episodez": "3"}, "unknown key 'episodez'"),
+        ({"episodes": "many"}, "episodes='many' is not an integer"),
+        ({"episodes": "-4"}, "episodes must be a positive integer, got -4"),
+        ({"gamma": "1.5"}, r"gamma must lie in \[0.0, 1.0\], got 1.5"),
+        ({"env": "pong"}, "env='pong' is not allowed; expected one of mountain-car"),
+        ({"eval_every": "500"}, "eval_every must not exceed episodes"),
+        ({"cma_es.sigma0": "x"}, "cma_es.sigma0='x' is not a number"),
+    ],
+)
+def test_bad_settings_name_the_key(settings: dict, message: str) -> None:
+    with pytest.raises(ConfigError, match=message):
+        apply_settings(PolicySearchConfig(), settings)
+
+
+def test_threshold_defaults_per_domain() -> None:
+    assert math.isnan(PolicySearchConfig().threshold)
+    assert PolicySearchConfig(env="cartpole").solved_return == 1000.0
+    assert PolicySearchConfig(threshold=5.0).solved_return == 5.0

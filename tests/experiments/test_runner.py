@@ -1,0 +1,140 @@
+"""Cells, seeds, resume, backends: identical numbers whatever runs them."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bayesrl.experiments.base import apply_settings
+from bayesrl.experiments.registry import get_experiment
+from bayesrl.experiments.runner import cell_rng, run_experiment
+from bayesrl.experiments.store import mean_interval
+
+FAST = {"env": "cartpole", "episodes": 24, "eval_every": 8, "eval_episodes": 3}
+
+
+def _run(out: Path, **kwargs) -> dict:
+    experiment = get_experiment("policy-search")
+    config = apply_settings(experiment.default_config(), FAST)
+    options = {"algorithms": ["random-search", "cma-es"], "runs": 2, "seed": 7, "quiet": True}
+    options.update(kwargs)
+    return run_experiment(experiment, config, out=out, log=lambda _: None, **options).summary
+
+
+def test_outputs_and_their_shape(tmp_path: Path) -> None:
+    summary = _run(tmp_path)
+    lines = (tmp_path / "curves.csv").read_text().splitlines()
+    assert lines[0] == "experiment,algorithm,run,x,value"
+    assert len(lines) == 1 + 2 * 2 * 3  # algorithms x runs x curve points
+    assert {line.split(",")[3] for line in lines[1:]} == {"8.0", "16.0", "24.0"}
+    assert (tmp_path / "curves.png").stat().st_size > 10_000
+    assert len(list((tmp_path / "cells").glob("*.json"))) == 4
+    curve = summary["algorithms"]["cma-es"]["curve"]
+    assert [p["x"] for p in curve] == [8.0, 16.0, 24.0]
+    rows = [line.split(",") for line in lines[1:]]
+    values = [float(r[4]) for r in rows if r[1] == "cma-es" and r[3] == "24.0"]
+    assert len(values) == 2
+    mean, low, high = mean_interval(values)
+    assert curve[-1]["mean"] == pytest.approx(mean)
+    assert (curve[-1]["ci95_low"], curve[-1]["ci95_high"]) == pytest.approx((low, high))
+    assert set(summary["wall_time_per_cell"]) == {
+        "random-search/run0",
+        "random-search/run1",
+        "cma-es/run0",
+        "cma-es/run1",
+    }
+    assert summary["versions"]["numpy"] == np.__version__
+    assert "incumbent" in summary["value_definition"]
+    assert summary["headline"]["threshold"] == 1000.0
+
+
+def test_mean_interval_by_hand() -> None:
+    mean, low, high = mean_interval([1.0, 2.0, 3.0])
+    # t_{0.975, 2} = 4.302653, sd = 1, n = 3
+    assert mean == 2.0
+    assert high - mean == pytest.approx(4.302653 / np.sqrt(3), rel=1e-6)
+    assert mean - low == pytest.approx(high - mean)
+    assert mean_interval([5.0]) == (5.0, 5.0, 5.0)
+
+
+def test_cell_seeds_come_from_seed_sequence_spawn() -> None:
+    expected = np.random.default_rng(np.random.SeedSequence(3).spawn(5)[4]).random()
+    assert cell_rng(3, 4).random() == expected
+    assert cell_rng(3, 1).random() != cell_rng(3, 2).random()
+
+
+def test_resume_skips_finished_cells_and_changes_nothing(tmp_path: Path) -> None:
+    _run(tmp_path, runs=1)
+    first_cell = (tmp_path / "cells" / "cma-es__run000.json").read_text()
+    messages: list[str] = []
+    experiment = get_experiment("policy-search")
+    config = apply_settings(experiment.default_config(), FAST)
+    report = run_experiment(
+        experiment,
+        config,
+        ["random-search", "cma-es"],
+        runs=2,
+        seed=7,
+        out=tmp_path,
+        quiet=True,
+        log=messages.append,
+    )
+    assert report.skipped == 2 and report.ran == 2
+    assert messages == [f"skipping 2 finished cells found in {tmp_path}"]
+    assert (tmp_path / "cells" / "cma-es__run000.json").read_text() == first_cell
+    fresh = tmp_path.parent / "fresh"
+    _run(fresh)
+    assert (fresh / "curves.csv").read_text() == (tmp_path / "curves.csv").read_text()
+
+
+def test_local_one_and_two_workers_are_bit_identical(tmp_path: Path) -> None:
+    _run(tmp_path / "one", workers=1)
+    _run(tmp_path / "two", workers=2)
+    assert (tmp_path / "one" / "curves.csv").read_text() == (
+        tmp_path / "two" / "curves.csv"
+    ).read_text()
+
+
+def test_ray_backend_is_bit_identical_to_local(tmp_path: Path) -> None:
+    pytest.importorskip("ray")
+    _run(tmp_path / "local")
+    _run(tmp_path / "ray", backend="ray", workers=2)
+    assert (tmp_path / "local" / "curves.csv").read_text() == (
+        tmp_path / "ray" / "curves.csv"
+    ).read_text()
+
+
+def test_sigkill_loses_only_cells_in_flight(tmp_path: Path) -> None:
+    out = tmp_path / "killed"
+    args = [
+        str(Path(sys.executable).parent / "bayesrl"), "run", "policy-search",
+        "--algorithms", "cma-es", "--runs", "5", "--seed", "1", "--quiet", "--out", str(out),
+        "--set", "env=cartpole", "--set", "episodes=100", "--set", "eval_every=50",
+    ]  # fmt: skip
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while (
+        time.time() < deadline
+        and len(list((out / "cells").glob("*.json")) if (out / "cells").exists() else []) < 2
+    ):
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    survivors = sorted((out / "cells").glob("*.json"))
+    assert 2 <= len(survivors) < 5, "the run should be killed part-way"
+    for path in survivors:
+        assert json.loads(path.read_text())["algorithm"] == "cma-es"  # whole files only
+    resumed = subprocess.run(args, capture_output=True, text=True, check=True)
+    assert f"skipping {len(survivors)} finished cell" in resumed.stdout + resumed.stderr
+    reference = tmp_path / "reference"
+    ref_args = [a if a != str(out) else str(reference) for a in args]
+    subprocess.run(ref_args, check=True, capture_output=True)
+    assert (out / "curves.csv").read_text() == (reference / "curves.csv").read_text()
