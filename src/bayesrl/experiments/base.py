@@ -162,7 +162,8 @@ def config_keys(cls: type, prefix: str = "") -> list[ConfigKey]:
     keys: list[ConfigKey] = []
     for f in dataclasses.fields(cls):
         kind = hints[f.name]
-        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+        factory: Callable[[], Any] = f.default_factory  # type: ignore[assignment]
+        default = f.default if f.default is not dataclasses.MISSING else factory()
         if dataclasses.is_dataclass(kind):
             keys.extend(config_keys(typing.cast(type, kind), prefix=f"{prefix}{f.name}."))
         else:

@@ -38,7 +38,7 @@ from bayesrl.policies.baselines.lspi import LSPISettings, lspi
 from bayesrl.policies.baselines.olpomdp import OLPOMDPSettings, olpomdp
 from bayesrl.policies.baselines.ppo import PPOSettings, ppo
 from bayesrl.policies.baselines.q_cmac import QCMACSettings, q_cmac
-from bayesrl.policies.learners import Checkpoint, PolicySearchProblem, evaluate
+from bayesrl.policies.learners import Checkpoint, Learner, PolicySearchProblem, evaluate
 
 EnvName = Literal["mountain-car", "acrobot", "cartpole", "arm", "bicycle"]
 
@@ -117,7 +117,7 @@ class PolicySearchConfig:
         return THRESHOLDS[self.env] if math.isnan(self.threshold) else self.threshold
 
 
-LEARNERS = {
+LEARNERS: dict[str, tuple[Learner, str]] = {
     "random-search": (random_search, "random_search"),
     "cma-es": (cma_es, "cma_es"),
     "olpomdp": (olpomdp, "olpomdp"),
@@ -217,11 +217,7 @@ def headline(
     for algorithm, results in cells.items():
         reached = [r.metrics.get("episodes_to_threshold") for r in results]
         hits = sorted(float(x) for x in reached if x is not None)
-        finals = [
-            float(r.metrics["final_value"])
-            for r in results
-            if r.metrics.get("final_value") is not None
-        ]  # type: ignore[arg-type]
+        finals = [v for r in results if (v := r.metrics.get("final_value")) is not None]
         median = (
             float(np.median([*hits, *([math.inf] * (len(reached) - len(hits)))]))
             if reached

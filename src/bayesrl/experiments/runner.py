@@ -197,7 +197,8 @@ def _run_ray(
     try:
         remote = ray.remote(num_cpus=1)(execute_cell)
         refs = {
-            remote.remote(experiment, algorithm=c.algorithm, run=c.run, **args): c for c in cells
+            remote.remote(experiment, algorithm=c.algorithm, run=c.run, **args): c  # type: ignore[call-arg]
+            for c in cells
         }
         while refs:
             done, _ = ray.wait(list(refs), num_returns=1)
