@@ -30,7 +30,7 @@ DEMO_RUNS: tuple[tuple[str, tuple[str, ...], dict[str, Any], int], ...] = (
         "policy-search",
         ("random-search", "cma-es", "olpomdp", "q-cmac", "lspi", "ppo"),
         {"env": "cartpole", "episodes": 60, "eval_every": 10, "eval_episodes": 5},
-        2,
+        4,
     ),
 )
 
