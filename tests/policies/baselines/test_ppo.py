@@ -63,8 +63,9 @@ def test_ppo_balances_the_cart_pole() -> None:
 
 def test_checkpoints_count_the_running_episode_and_stop_at_the_budget() -> None:
     # The untrained policy comes first, at 0 episodes. 10-step episodes, rollouts of 64
-    # steps: after 64, 128 and 192 steps 7, 13 and 20 episodes have started. The 20th ends at step 200, inside the 4th rollout, which is cut
-    # there and not learned from, so the last policy is the third's.
+    # steps: after 64, 128 and 192 steps 7, 13 and 20 episodes have started. The 20th ends
+    # at step 200, inside the 4th rollout, which is cut there and not learned from, so the
+    # last policy is the third's.
     problem = arm(episodes=20)
     settings = PPOSettings(n_steps=64, batch_size=32, deterministic=False)
     checkpoints = list(ppo(problem, settings, np.random.default_rng(0)))
