@@ -260,7 +260,7 @@ FIGURES = (
         settings={"env": "mountain-car", "episodes": 200, "eval_every": 10},
         runs=40,
         quick_settings={"episodes": 40, "eval_every": 10, "eval_episodes": 4},
-        quick_runs=2,
+        quick_runs=4,
     ),
     Figure(
         id="fig5.5",
@@ -270,7 +270,7 @@ FIGURES = (
         settings={"env": "acrobot", "episodes": 200, "eval_every": 10},
         runs=40,
         quick_settings={"episodes": 40, "eval_every": 10, "eval_episodes": 4},
-        quick_runs=2,
+        quick_runs=4,
     ),
     Figure(
         id="fig5.6",
@@ -280,7 +280,7 @@ FIGURES = (
         settings={"env": "cartpole", "episodes": 1500, "eval_every": 50},
         runs=20,
         quick_settings={"episodes": 60, "eval_every": 10, "eval_episodes": 4},
-        quick_runs=2,
+        quick_runs=4,
     ),
     Figure(
         id="fig5.7",
@@ -290,7 +290,7 @@ FIGURES = (
         settings={"env": "arm", "episodes": 1200, "eval_every": 50},
         runs=20,
         quick_settings={"episodes": 60, "eval_every": 10, "eval_episodes": 4},
-        quick_runs=2,
+        quick_runs=4,
     ),
     Figure(
         id="fig5.8",
@@ -300,6 +300,6 @@ FIGURES = (
         settings={"env": "bicycle", "episodes": 300, "eval_every": 20, "gamma": 0.99},
         runs=20,
         quick_settings={"episodes": 20, "eval_every": 10, "eval_episodes": 2, "horizon": 2000},
-        quick_runs=2,
+        quick_runs=4,
     ),
 )
