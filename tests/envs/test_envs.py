@@ -8,6 +8,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from bayesrl.envs import ENVIRONMENTS, make_core
+from bayesrl.policies.reference import reference_controller
 from tests.conftest import ENV_IDS
 
 
@@ -77,6 +78,30 @@ def test_batch_rows_are_independent_systems(env_id: str) -> None:
             np.testing.assert_array_equal(single.state[0], batched.state[i])
             assert single.reward[0] == batched.reward[i]
         state = batched.state
+
+
+@pytest.mark.parametrize("env_id", ENV_IDS)
+def test_terminal_predicate_agrees_with_step(env_id: str) -> None:
+    """``core.terminal`` on the next observation is exactly ``step``'s termination.
+
+    Half the systems act at random (they fail), half with the reference controller (it
+    reaches the goals), so both kinds of terminal state occur.
+    """
+    core = make_core(env_id)
+    controller = reference_controller(core)
+    rng = np.random.default_rng(2)
+    state = core.reset(64, rng)
+    core.action_space.seed(2)
+    seen = 0
+    for _ in range(400):
+        action = controller(core.observe(state))
+        random_rows = np.arange(len(state)) % 2 == 0
+        action[random_rows] = np.stack([np.asarray(core.action_space.sample()) for _ in range(32)])
+        result = core.step(state, action, rng)
+        np.testing.assert_array_equal(core.terminal(core.observe(result.state)), result.terminated)
+        seen += int(result.terminated.sum())
+        state = np.where(result.terminated[:, None], core.reset(len(state), rng), result.state)
+    assert seen > 0
 
 
 @pytest.mark.parametrize("env_id", ENV_IDS)

@@ -123,15 +123,17 @@ class AcrobotCore(BatchedCore):
         ns[:, 1] = _wrap(ns[:, 1], -np.pi, np.pi)
         ns[:, 2] = np.minimum(np.maximum(ns[:, 2], -MAX_VEL_1), MAX_VEL_1)
         ns[:, 3] = np.minimum(np.maximum(ns[:, 3], -MAX_VEL_2), MAX_VEL_2)
-        foot = foot_position(ns)
         if self.reward_mode == "swing-up":
-            terminated = foot[:, 1] > 1.0
             reward = np.full(len(ns), -1.0)
         else:
-            terminated = np.zeros(len(ns), dtype=bool)
             target = np.array([0.0, 2.0])
-            reward = -self.distance_penalty * np.linalg.norm(foot - target, axis=-1)
-        return StepResult(ns, reward, terminated)
+            reward = -self.distance_penalty * np.linalg.norm(foot_position(ns) - target, axis=-1)
+        return StepResult(ns, reward, self.terminal(ns))
+
+    def terminal(self, obs: FloatArray) -> NDArray[np.bool_]:
+        if self.reward_mode == "handstand":
+            return np.zeros(obs.shape[:-1], dtype=bool)
+        return np.asarray(foot_position(obs)[..., 1] > 1.0)
 
     def observe(self, state: FloatArray) -> FloatArray:
         return state

@@ -211,6 +211,9 @@ class BicycleCore(BatchedCore):
     def features(self, obs: FloatArray) -> FloatArray:
         return bicycle_features(obs, self.n_features)
 
+    def terminal(self, obs: FloatArray) -> NDArray[np.bool_]:
+        return np.asarray(np.abs(obs[..., 0]) > FALL_ANGLE)
+
     def info(self, state: FloatArray) -> dict[str, FloatArray]:
         return {
             "front_tyre": state[:, [X_F, Y_F]],

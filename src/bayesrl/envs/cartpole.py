@@ -106,7 +106,7 @@ class CartPoleCore(BatchedCore):
         theta = theta + TAU * theta_dot
         theta_dot = theta_dot + TAU * thetaacc
         t = t + 1.0
-        failed = (np.abs(x) > X_THRESHOLD) | (np.abs(theta) > THETA_THRESHOLD)
+        failed = self.terminal(np.stack([x, x_dot, theta, theta_dot], axis=-1))
         cost = self.angle_cost * theta**2 + self.position_cost * x**2
         if self.reward_mode == "balance":
             reward = 1.0 - cost + np.where(~failed & (t == self.max_steps), self.bonus, 0.0)
@@ -117,6 +117,11 @@ class CartPoleCore(BatchedCore):
 
     def observe(self, state: FloatArray) -> FloatArray:
         return state[:, :4]
+
+    def terminal(self, obs: FloatArray) -> NDArray[np.bool_]:
+        return np.asarray(
+            (np.abs(obs[..., 0]) > X_THRESHOLD) | (np.abs(obs[..., 2]) > THETA_THRESHOLD)
+        )
 
     def features(self, obs: FloatArray) -> FloatArray:
         return cartpole_features(obs)

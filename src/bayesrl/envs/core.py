@@ -113,6 +113,14 @@ class BatchedCore(abc.ABC):
     def features(self, obs: FloatArray) -> FloatArray:
         """The thesis's policy features φ(s): ``... x obs_dim`` → ``... x n_features``."""
 
+    @abc.abstractmethod
+    def terminal(self, obs: FloatArray) -> NDArray[np.bool_]:
+        """Whether observations ``... x obs_dim`` lie in the terminal set (goal or failure).
+
+        ``step`` terminates exactly where this holds for the next observation; learned
+        models (MBOA, ch. 5) use it to end simulated episodes.
+        """
+
     def info(self, state: FloatArray) -> dict[str, FloatArray]:
         """Extra per-system quantities for :class:`CoreEnv`'s ``info`` (none by default)."""
         return {}

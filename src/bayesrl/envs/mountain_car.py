@@ -77,8 +77,11 @@ class MountainCarCore(BatchedCore):
         v = np.clip(v + push * FORCE - GRAVITY * np.cos(3.0 * x), -MAX_SPEED, MAX_SPEED)
         x = np.clip(x + v, MIN_POSITION, MAX_POSITION)
         v = np.where((x == MIN_POSITION) & (v < 0.0), 0.0, v)
-        terminated = x >= self.goal_position
-        return StepResult(np.stack([x, v], axis=-1), np.full(x.shape, -1.0), terminated)
+        next_state = np.stack([x, v], axis=-1)
+        return StepResult(next_state, np.full(x.shape, -1.0), self.terminal(next_state))
+
+    def terminal(self, obs: FloatArray) -> NDArray[np.bool_]:
+        return np.asarray(obs[..., 0] >= self.goal_position)
 
     def observe(self, state: FloatArray) -> FloatArray:
         return state

@@ -101,6 +101,9 @@ class PlanarArmCore(BatchedCore):
     def features(self, obs: FloatArray) -> FloatArray:
         return planar_arm_features(obs)
 
+    def terminal(self, obs: FloatArray) -> NDArray[np.bool_]:
+        return np.asarray(np.linalg.norm(obs[..., 6:8], axis=-1) <= self.goal_radius)
+
     def info(self, state: FloatArray) -> dict[str, FloatArray]:
         return {"tip": tip_position(state[:, :3])}
 

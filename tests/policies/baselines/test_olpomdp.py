@@ -49,6 +49,9 @@ class _LoggingCore(BatchedCore):
     def features(self, obs: np.ndarray) -> np.ndarray:
         return np.concatenate([np.ones_like(obs), obs], axis=-1)  # φ(s) = (1, x)
 
+    def terminal(self, obs: np.ndarray) -> np.ndarray:
+        return np.zeros(obs.shape[:-1], dtype=bool)
+
 
 def _softmax_grad(theta: np.ndarray, phi: np.ndarray, a: int) -> np.ndarray:
     w = theta.reshape(2, 2)

@@ -130,7 +130,7 @@ class _OneStepCore(BatchedCore):
     observation_names: ClassVar[tuple[str, ...]] = ("x",)
 
     def __init__(self, terminal: bool) -> None:
-        self.terminal = terminal
+        self.ends = terminal
         self.max_steps = 10
         self.n_features = 1
         self.observation_space = spaces.Box(0.0, 1.0, shape=(1,), dtype=np.float64)
@@ -141,13 +141,16 @@ class _OneStepCore(BatchedCore):
 
     def step(self, state: np.ndarray, action: Any, rng: np.random.Generator) -> StepResult:
         n = len(state)
-        return StepResult(np.full((n, 1), 0.8), -1.0 - action, np.full(n, self.terminal))
+        return StepResult(np.full((n, 1), 0.8), -1.0 - action, np.full(n, self.ends))
 
     def observe(self, state: np.ndarray) -> np.ndarray:
         return state
 
     def features(self, obs: np.ndarray) -> np.ndarray:
         return obs
+
+    def terminal(self, obs: np.ndarray) -> np.ndarray:
+        return np.full(obs.shape[:-1], self.ends) & (obs[..., 0] == 0.8)
 
 
 @pytest.mark.parametrize("terminal", [False, True])
