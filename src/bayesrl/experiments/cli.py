@@ -32,6 +32,12 @@ DEMO_RUNS: tuple[tuple[str, tuple[str, ...], dict[str, Any], int], ...] = (
         {"env": "cartpole", "episodes": 60, "eval_every": 10, "eval_episodes": 5},
         4,
     ),
+    (
+        "policy-search",
+        ("random-search", "cma-es", "olpomdp", "q-cmac", "ppo"),
+        {"env": "arm", "episodes": 100, "eval_every": 10, "eval_episodes": 5},
+        4,
+    ),
 )
 
 
@@ -222,7 +228,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     print("Reference controllers and random policies of the thesis's policy classes:")
     print(controller_table(16, args.seed))
     for name, algorithms, settings, runs in DEMO_RUNS:
-        target = out / name
+        target = out / f"{name}-{settings.get('env', 'default')}"
         print(f"\n{name} {settings} x {runs} runs:")
         report = _run(name, list(algorithms), runs, args.seed, settings, target, args)
         _print_report(report)
