@@ -93,6 +93,32 @@ class Learner(Protocol):
     ) -> Iterator[Checkpoint]: ...
 
 
+class Incumbent:
+    """The best evaluated candidate so far (highest η̂) and the checkpoints it produces.
+
+    Used by every learner that recommends its incumbent: direct search and BO. Feed it the
+    candidates in evaluation order; it yields one checkpoint per candidate.
+    """
+
+    def __init__(self, problem: PolicySearchProblem) -> None:
+        self.problem = problem
+        self.theta: FloatArray = np.zeros(problem.policy.dim)
+        self.value = -np.inf
+        self.episodes = 0
+
+    def observe(self, thetas: FloatArray, values: FloatArray) -> Iterator[Checkpoint]:
+        for theta, value in zip(thetas, values, strict=True):
+            self.episodes += self.problem.episodes_per_policy
+            if value > self.value:
+                self.theta, self.value = theta.copy(), float(value)
+            controller = parametric_controller(self.problem.policy, self.theta, self.problem.core)
+            yield Checkpoint(self.episodes, controller, {"incumbent_estimate": self.value})
+
+    def remaining(self) -> int:
+        """Candidates that still fit in the episode budget."""
+        return (self.problem.episodes - self.episodes) // self.problem.episodes_per_policy
+
+
 def parametric_controller(policy: Policy, theta: FloatArray, core: BatchedCore) -> Controller:
     """The stochastic policy π_θ as a controller (actions sampled, as the policy defines)."""
     theta = np.array(theta, dtype=np.float64)

@@ -14,8 +14,7 @@ from dataclasses import dataclass
 import cma
 import numpy as np
 
-from bayesrl.envs.core import FloatArray
-from bayesrl.policies.learners import Checkpoint, PolicySearchProblem, parametric_controller
+from bayesrl.policies.learners import Checkpoint, Incumbent, PolicySearchProblem
 
 
 @dataclass(frozen=True)
@@ -36,28 +35,6 @@ class CMAESSettings:
     """Candidates per generation; 0 uses pycma's default 4 + ⌊3 ln d⌋."""
 
 
-class _Incumbent:
-    """The best candidate seen so far, and the checkpoints it produces."""
-
-    def __init__(self, problem: PolicySearchProblem) -> None:
-        self.problem = problem
-        self.theta: FloatArray = np.zeros(problem.policy.dim)
-        self.value = -np.inf
-        self.episodes = 0
-
-    def observe(self, thetas: FloatArray, values: FloatArray) -> Iterator[Checkpoint]:
-        for theta, value in zip(thetas, values, strict=True):
-            self.episodes += self.problem.episodes_per_policy
-            if value > self.value:
-                self.theta, self.value = theta.copy(), float(value)
-            controller = parametric_controller(self.problem.policy, self.theta, self.problem.core)
-            yield Checkpoint(self.episodes, controller, {"incumbent_estimate": self.value})
-
-    def remaining(self) -> int:
-        """Candidates that still fit in the episode budget."""
-        return (self.problem.episodes - self.episodes) // self.problem.episodes_per_policy
-
-
 def random_search(
     problem: PolicySearchProblem, settings: RandomSearchSettings, rng: np.random.Generator
 ) -> Iterator[Checkpoint]:
@@ -66,7 +43,7 @@ def random_search(
     The simplest global search of the thesis's policy space; a floor every method should
     beat (ch. 5's random-exploration argument).
     """
-    incumbent = _Incumbent(problem)
+    incumbent = Incumbent(problem)
     while (n := min(settings.batch, incumbent.remaining())) > 0:
         thetas = rng.uniform(-1.0, 1.0, size=(n, problem.policy.dim))
         values = problem.run_policies(thetas, rng).mean_returns(problem.gamma)
@@ -92,7 +69,7 @@ def cma_es(
     if settings.popsize > 0:
         options["popsize"] = settings.popsize
     strategy = cma.CMAEvolutionStrategy(np.zeros(dim), settings.sigma0, options)
-    incumbent = _Incumbent(problem)
+    incumbent = Incumbent(problem)
     while (room := incumbent.remaining()) > 0:
         candidates = np.asarray(strategy.ask())
         values = problem.run_policies(candidates[:room], rng).mean_returns(problem.gamma)
