@@ -38,6 +38,7 @@ from bayesrl.policies.baselines.lspi import LSPISettings, lspi
 from bayesrl.policies.baselines.olpomdp import OLPOMDPSettings, olpomdp
 from bayesrl.policies.baselines.ppo import PPOSettings, ppo
 from bayesrl.policies.baselines.q_cmac import QCMACSettings, q_cmac
+from bayesrl.policies.bo import BOSettings, boa, boa_bbk, mboa, mboa_bbk, mboa_hand
 from bayesrl.policies.learners import Checkpoint, Learner, PolicySearchProblem, evaluate
 
 EnvName = Literal["mountain-car", "acrobot", "cartpole", "arm", "bicycle"]
@@ -93,6 +94,8 @@ class PolicySearchConfig:
     """Settings of lspi."""
     ppo: PPOSettings = field(default_factory=PPOSettings)
     """Settings of ppo."""
+    bo: BOSettings = field(default_factory=BOSettings)
+    """Settings of the BO searches: boa-se, boa-bbk, mboa, mboa-hand, mboa-bbk."""
 
     def validate(self) -> None:
         positive_int("episodes", self.episodes)
@@ -124,6 +127,11 @@ LEARNERS: dict[str, tuple[Learner, str]] = {
     "q-cmac": (q_cmac, "q_cmac"),
     "lspi": (lspi, "lspi"),
     "ppo": (ppo, "ppo"),
+    "boa-se": (boa, "bo"),
+    "boa-bbk": (boa_bbk, "bo"),
+    "mboa": (mboa, "bo"),
+    "mboa-hand": (mboa_hand, "bo"),
+    "mboa-bbk": (mboa_bbk, "bo"),
 }
 
 ALGORITHMS = {
@@ -133,6 +141,11 @@ ALGORITHMS = {
     "q-cmac": "Q-learning with CMAC tile coding, annealed epsilon-greedy (Watkins & Dayan 1992)",
     "lspi": "least-squares policy iteration, RBF features (Lagoudakis & Parr 2003)",
     "ppo": "stable-baselines3 PPO (Schulman et al. 2017; Raffin et al. 2021)",
+    "boa-se": "BOA, algorithm 10: GP with the squared-exponential kernel (eq. 5.3), max EI",
+    "boa-bbk": "BOA with the behaviour-based kernel (sec. 5.2.1)",
+    "mboa": "MBOA, algorithm 11: model-based mean from learned linear models (eq. 5.2, 5.4)",
+    "mboa-hand": "MBOA with hand-constructed model features (mountain car, fig. 5.4(e))",
+    "mboa-bbk": "Combined: MBOA's model-based mean with the behaviour-based kernel",
 }
 
 
@@ -242,7 +255,8 @@ EXPERIMENT = Experiment(
     value_definition=(
         "mean return (discounted by gamma) of eval_episodes fresh episodes of the policy "
         "the algorithm recommends after x episodes of experience: the incumbent (highest "
-        "estimated return so far) for random-search and cma-es, the current parameters for "
+        "estimated return so far) for random-search, cma-es and the BO searches, the current "
+        "parameters for "
         "olpomdp, the greedy policy of the current Q for q-cmac and lspi, the current "
         "policy for ppo; evaluation episodes are not experience"
     ),
@@ -250,56 +264,65 @@ EXPERIMENT = Experiment(
 )
 
 _MODEL_FREE = ("random-search", "cma-es", "olpomdp", "q-cmac", "ppo")
+_BO = ("boa-se", "boa-bbk", "mboa")
+_QUICK = {"eval_every": 10, "eval_episodes": 4, "bo.max_policies": 40}
 
 FIGURES = (
     Figure(
         id="fig5.4",
-        title="mountain car: return per episode (thesis: 40 runs, 200 episodes)",
+        title="mountain car: BOA (SE, BBK), MBOA (poor, hand features), Combined; 40 runs",
         experiment="policy-search",
-        algorithms=_MODEL_FREE,
+        algorithms=(*_BO, "mboa-hand", "mboa-bbk", *_MODEL_FREE),
         settings={"env": "mountain-car", "episodes": 200, "eval_every": 10},
         runs=40,
-        quick_settings={"episodes": 40, "eval_every": 10, "eval_episodes": 4},
+        quick_settings={**_QUICK, "episodes": 40},
         quick_runs=4,
     ),
     Figure(
         id="fig5.5",
-        title="acrobot: return per episode (thesis: 40 runs)",
+        title="acrobot: BOA (SE, BBK), MBOA, Combined, model-free baselines; 40 runs",
         experiment="policy-search",
-        algorithms=(*_MODEL_FREE, "lspi"),
+        algorithms=(*_BO, "mboa-bbk", *_MODEL_FREE, "lspi"),
         settings={"env": "acrobot", "episodes": 200, "eval_every": 10},
         runs=40,
-        quick_settings={"episodes": 40, "eval_every": 10, "eval_episodes": 4},
+        quick_settings={**_QUICK, "episodes": 40},
         quick_runs=4,
     ),
     Figure(
         id="fig5.6",
-        title="cart-pole: return per episode (Q-learning and OLPOMDP need >= 1250 episodes)",
+        title="cart-pole: MBOA and BOA-BBK balance in ~30 episodes, Q/OLPOMDP need >= 1250",
         experiment="policy-search",
-        algorithms=(*_MODEL_FREE, "lspi"),
+        algorithms=(*_BO, *_MODEL_FREE, "lspi"),
         settings={"env": "cartpole", "episodes": 1500, "eval_every": 50},
         runs=20,
-        quick_settings={"episodes": 60, "eval_every": 10, "eval_episodes": 4},
+        quick_settings={**_QUICK, "episodes": 60},
         quick_runs=4,
     ),
     Figure(
         id="fig5.7",
-        title="planar arm: return per episode (model-free methods need about 1000 episodes)",
+        title="planar arm: BBK fixes on a near-optimal policy almost immediately",
         experiment="policy-search",
-        algorithms=_MODEL_FREE,
+        algorithms=(*_BO, *_MODEL_FREE),
         settings={"env": "arm", "episodes": 1200, "eval_every": 50},
         runs=20,
-        quick_settings={"episodes": 60, "eval_every": 10, "eval_episodes": 4},
+        quick_settings={**_QUICK, "episodes": 60},
         quick_runs=4,
     ),
     Figure(
         id="fig5.8",
-        title="bicycle balancing: return per episode (LSPI; thesis: 300 episodes)",
+        title="bicycle: MBOA (linear ARD kernel, 20 initial policies) against LSPI; 300 episodes",
         experiment="policy-search",
-        algorithms=(*_MODEL_FREE, "lspi"),
-        settings={"env": "bicycle", "episodes": 300, "eval_every": 20, "gamma": 0.99},
+        algorithms=("mboa", "lspi", "boa-bbk", "mboa-bbk", *_MODEL_FREE),
+        settings={
+            "env": "bicycle",
+            "episodes": 300,
+            "eval_every": 20,
+            "gamma": 0.99,
+            "bo.se_kernel": "linear-ard",
+            "bo.initial_policies": 20,
+        },
         runs=20,
-        quick_settings={"episodes": 20, "eval_every": 10, "eval_episodes": 2, "horizon": 2000},
+        quick_settings={**_QUICK, "episodes": 30, "horizon": 2000, "eval_episodes": 2},
         quick_runs=4,
     ),
 )

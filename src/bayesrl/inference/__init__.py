@@ -1,0 +1,1 @@
+"""Inference behind the library's Bayesian models: estimators, surrogates and acquisition."""

@@ -1,0 +1,124 @@
+"""Maximising an acquisition function over the policy box [−1, 1]^d (thesis sec. 5.3.1).
+
+Three optimisers behind one function, :func:`maximize_acquisition`:
+
+- ``"lbfgs"`` — BoTorch's ``optimize_acqf`` (multi-start L-BFGS-B from ``raw_samples``
+  quasi-random points), for models differentiable in θ (SE kernel, behaviour kernel);
+- ``"direct"`` — ``scipy.optimize.direct`` (DIRECT, Jones et al. 1993), the thesis's choice
+  for every domain but the bicycle; gradient-free, one point per evaluation;
+- ``"cma-es"`` — pycma's CMA-ES (Hansen 2006), the thesis's choice for the 100-dimensional
+  bicycle; gradient-free, whole generations evaluated as one batch.
+
+``"auto"`` picks L-BFGS-B when the model is differentiable, else CMA-ES. The thesis used
+DIRECT up to 15 dimensions ("DIRECT is poorly suited for problems with more than 15
+dimensions"), and ``"direct"`` remains available; but a non-differentiable model here is
+MBOA's, whose every acquisition value runs N model roll-outs, and CMA-ES scores a whole
+generation in one batched roll-out where DIRECT asks for one point at a time (measured on
+cart-pole: DIRECT's 2000 evaluations took minutes per BO iteration).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import cma
+import numpy as np
+import torch
+from botorch.acquisition import AcquisitionFunction
+from botorch.optim import optimize_acqf
+from scipy.optimize import direct
+
+Optimizer = Literal["auto", "lbfgs", "direct", "cma-es"]
+
+
+@dataclass(frozen=True)
+class AcquisitionSettings:
+    """How the acquisition function is maximised."""
+
+    optimizer: Optimizer = "auto"
+    """auto, lbfgs (BoTorch optimize_acqf), direct (scipy DIRECT) or cma-es (pycma)."""
+    restarts: int = 8
+    """L-BFGS-B starts kept from the raw samples (optimize_acqf's num_restarts)."""
+    raw_samples: int = 256
+    """Quasi-random points scored to choose the L-BFGS-B starts."""
+    direct_evaluations: int = 2000
+    """DIRECT's budget of acquisition evaluations (maxfun)."""
+    cma_generations: int = 30
+    """CMA-ES generations per acquisition maximisation."""
+    cma_sigma0: float = 0.5
+    """CMA-ES initial step size in units of the box."""
+
+    def __post_init__(self) -> None:
+        if self.optimizer not in ("auto", "lbfgs", "direct", "cma-es"):
+            raise ValueError(
+                f"optimizer must be auto, lbfgs, direct or cma-es, got {self.optimizer!r}"
+            )
+        for name in ("restarts", "raw_samples", "direct_evaluations", "cma_generations"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value <= 0:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        if not self.cma_sigma0 > 0:
+            raise ValueError(f"cma_sigma0 must be positive, got {self.cma_sigma0!r}")
+
+
+def resolve_optimizer(settings: AcquisitionSettings, dim: int, differentiable: bool) -> str:
+    """The optimiser ``"auto"`` stands for, given the dimension and the model."""
+    if settings.optimizer != "auto":
+        return settings.optimizer
+    return "lbfgs" if differentiable else "cma-es"
+
+
+def maximize_acquisition(
+    acq: AcquisitionFunction,
+    dim: int,
+    settings: AcquisitionSettings,
+    rng: np.random.Generator,
+    differentiable: bool = True,
+) -> tuple[np.ndarray, float]:
+    """argmax of ``acq`` over [−1, 1]^dim with q = 1; returns (θ, acquisition value).
+
+    All randomness (start points, CMA-ES) is drawn from ``rng``.
+    """
+    method = resolve_optimizer(settings, dim, differentiable)
+    bounds = torch.tensor([[-1.0] * dim, [1.0] * dim], dtype=torch.float64)
+
+    def batch_value(x: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            tensor = torch.as_tensor(np.atleast_2d(x), dtype=torch.float64)[:, None, :]
+            return acq(tensor).detach().numpy().astype(np.float64)
+
+    if method == "lbfgs":
+        with torch.random.fork_rng():
+            torch.manual_seed(int(rng.integers(2**31 - 1)))
+            candidate, value = optimize_acqf(
+                acq,
+                bounds=bounds,
+                q=1,
+                num_restarts=settings.restarts,
+                raw_samples=settings.raw_samples,
+            )
+        assert value is not None  # return_acq_values defaults to True
+        return candidate.detach().numpy().reshape(dim), float(value)
+    if method == "direct":
+        result = direct(
+            lambda x: -float(batch_value(x)[0]),
+            [(-1.0, 1.0)] * dim,
+            maxfun=settings.direct_evaluations,
+        )
+        return np.asarray(result.x, dtype=np.float64), -float(result.fun)
+    if method == "cma-es":
+        strategy = cma.CMAEvolutionStrategy(
+            rng.uniform(-0.5, 0.5, size=dim),
+            settings.cma_sigma0,
+            {"bounds": [-1.0, 1.0], "seed": int(rng.integers(1, 2**31 - 1)), "verbose": -9},
+        )
+        best_x, best_v = np.zeros(dim), -np.inf
+        for _ in range(settings.cma_generations):
+            population = np.asarray(strategy.ask())
+            values = batch_value(population)
+            strategy.tell(list(population), list(-values))
+            if values.max() > best_v:
+                best_x, best_v = population[values.argmax()].copy(), float(values.max())
+        return best_x, best_v
+    raise ValueError(f"unknown acquisition optimizer {method!r}")

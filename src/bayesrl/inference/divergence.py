@@ -1,0 +1,520 @@
+"""Trajectory-density divergences behind the behaviour-based kernel (thesis sec. 5.2.1–5.2.2).
+
+The behaviour-based kernel (BBK) compares policies by their trajectory densities P(ξ | θ):
+
+    D(θ_i, θ_j) = √KL(P(ξ|θ_i) ‖ P(ξ|θ_j)) + √KL(P(ξ|θ_j) ‖ P(ξ|θ_i)),
+    K(θ_i, θ_j) = exp(−α · D(θ_i, θ_j))                                   (sec. 5.2.1).
+
+This module only *estimates* D from trajectory data; no model of the dynamics is needed,
+because in log P(ξ|θ_i) − log P(ξ|θ_j) the start-state and transition terms cancel and what
+remains is Σ_t log π(a_t | s_t, θ_i) − log π(a_t | s_t, θ_j) (sec. 5.2.2). The estimators:
+
+- :func:`trajectory_log_likelihood`: the policy part of log P(ξ | θ) for every trajectory of
+  a :class:`TrajectoryBank`, for a batch of θ (``... x d`` → ``... x N``), through the same
+  ``policy.log_prob`` that roll-outs, BoTorch and PyMC use, differentiable in θ.
+- :func:`observed_kl` / :func:`observed_divergence`: between two *observed* policies, the
+  Monte-Carlo estimate from each policy's own trajectories ξ_i,
+
+      KL̂(i ‖ j) = (1/|ξ_i|) Σ_{ξ∈ξ_i} [log P(ξ|θ_i) − log P(ξ|θ_j)],
+      D̂(θ_i, θ_j) = √max(KL̂(i‖j), 0) + √max(KL̂(j‖i), 0)             (``n x n``).
+
+  The thesis writes the two terms as plain sums and without the roots; we average (the
+  estimate of the expectation, so D̂ does not grow with the number of episodes E) and keep
+  the roots of the definition of D. A finite sample can give KL̂ < 0, hence the max.
+- :func:`new_policy_kl` / :func:`new_policy_divergence`: between a *new* θ with no
+  trajectories (a candidate of the expected-improvement search) and each observed θ_j,
+  importance sampling with ξ_j only. With w(ξ) = P(ξ|θ)/P(ξ|θ_j) (again only the policy
+  terms) and w̃ the weights normalised within ξ_j,
+
+      KL̂(θ ‖ θ_j) = Σ_{ξ∈ξ_j} w̃(ξ) log w(ξ),     KL̂(θ_j ‖ θ) = (1/|ξ_j|) Σ_{ξ∈ξ_j} −log w(ξ),
+
+  and D̂(θ, θ_j) from both through the smoothed root below (``batch x n``). The thesis uses
+  the plain ratio, Σ w log w. We self-normalise because w is a product of T per-step
+  ratios: its spread grows exponentially with the horizon, so the plain average is dominated
+  by one trajectory and overflows for long episodes, while the self-normalised (ratio)
+  estimator is consistent, bounded by max |log w| and computed stably with log-sum-exp. The
+  price is an O(1/|ξ_j|) bias. The reverse direction needs no weights: ξ_j are samples of
+  P(ξ|θ_j) already.
+
+Square roots: √x has an infinite derivative at 0, and gradients of the acquisition function
+w.r.t. θ pass through D̂, so both directions use r_ε(x) = √(max(x, 0) + ε) − √ε: r_ε(0) = 0,
+the derivative is at most 1/(2√ε), and |r_ε(x) − √x| ≤ √ε. ``eps = 0`` gives the exact root.
+Both D̂ functions share the default ε, so K(X, X) and K(x, X) apply the same map from KL̂
+to D̂.
+
+Not a kernel: the estimated matrix exp(−α D̂) need not be positive semi-definite (D is not
+a Hilbertian metric and D̂ is noisy; sec. 5.2.1 notes the divergence itself is not PSD). The
+kernel class that consumes these estimates is responsible for that; this module estimates D.
+
+Shapes: N trajectories in the bank, of at most T steps, owned by n observed policies; θ is
+``... x d`` (any batch shape, usually ``batch x d``), log-likelihoods ``... x N``,
+divergences ``... x n``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from functools import partial
+
+import numpy as np
+import torch
+from numpy.typing import ArrayLike, NDArray
+from torch.utils.checkpoint import checkpoint
+
+from bayesrl.policies.parametric import LinearGaussianPolicy, Policy, SoftmaxPolicy
+from bayesrl.policies.rollout import Trajectories
+
+#: ``features(observations ... x obs_dim) -> ... x n_features``: φ(s), e.g. ``core.features``.
+FeatureFn = Callable[[NDArray[np.float64]], NDArray[np.float64]]
+
+#: Default ε of the smoothed square root r_ε(x) = √(max(x, 0) + ε) − √ε (bias ≤ 1e-4).
+DEFAULT_EPS = 1e-8
+
+#: Default cap on the elements of the largest intermediate of one log-likelihood chunk
+#: (2**24 float64 ≈ 134 MB); see :func:`trajectory_log_likelihood`.
+DEFAULT_MAX_ELEMENTS = 2**24
+
+
+@dataclass
+class TrajectoryBank:
+    """The trajectories of n observed policies, flat, for the divergence estimators.
+
+    Layout: the N trajectories of all policies are rows of one flat array, labelled by
+    ``owner``; policy i owns ``E_i = (owner == i).sum() ≥ 1`` rows, in any order, so E may
+    differ between policies without padding whole policies. Steps are padded to the longest
+    trajectory T; padded steps have ``mask`` false, zero features and zero actions (finite
+    log-probabilities, so they can be masked out without NaNs in gradients).
+
+    The constructor converts the arrays to torch tensors (float64, int64 actions for
+    discrete policies, bool mask) and checks their shapes. A bank with n = 0 is valid (a
+    Bayesian-optimisation run before its first evaluation) but the estimators reject it.
+
+    Attributes:
+        features: ``N x T x F`` φ(s_t) at each step.
+        actions: ``N x T`` (one softmax controller), ``N x T x k`` (k controllers, int64) or
+            ``N x T x action_dim`` (linear-Gaussian, float64), as sampled.
+        mask: ``N x T``, true for real steps.
+        owner: ``N`` index in ``[0, n)`` of the policy that generated each trajectory.
+        theta: ``n x d`` parameters θ_i of the observed policies.
+        log_likelihood: ``N`` the policy part of log P(ξ | θ_owner(ξ)), Σ_t mask · log π.
+    """
+
+    features: torch.Tensor
+    actions: torch.Tensor
+    mask: torch.Tensor
+    owner: torch.Tensor
+    theta: torch.Tensor
+    log_likelihood: torch.Tensor
+
+    def __post_init__(self) -> None:
+        self.features = torch.as_tensor(self.features, dtype=torch.float64)
+        actions = torch.as_tensor(self.actions)
+        self.actions = actions.to(torch.float64 if actions.is_floating_point() else torch.int64)
+        self.mask = torch.as_tensor(self.mask).to(torch.bool)
+        self.owner = torch.as_tensor(self.owner).to(torch.int64)
+        self.theta = torch.as_tensor(self.theta, dtype=torch.float64)
+        self.log_likelihood = torch.as_tensor(self.log_likelihood, dtype=torch.float64)
+        if self.features.ndim != 3:
+            raise ValueError(f"features must be N x T x F, got shape {tuple(self.features.shape)}")
+        if self.theta.ndim != 2:
+            raise ValueError(f"theta must be n x d, got shape {tuple(self.theta.shape)}")
+        n_traj, horizon = self.features.shape[:2]
+        checks = {
+            "actions": (tuple(self.actions.shape[:2]), (n_traj, horizon)),
+            "mask": (tuple(self.mask.shape), (n_traj, horizon)),
+            "owner": (tuple(self.owner.shape), (n_traj,)),
+            "log_likelihood": (tuple(self.log_likelihood.shape), (n_traj,)),
+        }
+        for name, (got, expected) in checks.items():
+            if got != expected:
+                raise ValueError(f"{name} has shape {got}, expected {expected}")
+        if self.actions.ndim not in (2, 3):
+            raise ValueError(
+                f"actions must be N x T or N x T x k, got shape {tuple(self.actions.shape)}"
+            )
+        n = self.n_policies
+        if n_traj and (int(self.owner.min()) < 0 or int(self.owner.max()) >= n):
+            raise ValueError(f"owner must index the {n} rows of theta")
+        if bool((self.counts == 0).any()):
+            missing = torch.nonzero(self.counts == 0).flatten().tolist()
+            raise ValueError(
+                f"owner: every policy needs a trajectory, policies {missing} have none"
+            )
+
+    @property
+    def n_policies(self) -> int:
+        """n, the number of observed policies."""
+        return int(self.theta.shape[0])
+
+    @property
+    def n_trajectories(self) -> int:
+        """N, the number of trajectories of all policies."""
+        return int(self.features.shape[0])
+
+    @property
+    def horizon(self) -> int:
+        """T, the padded number of steps."""
+        return int(self.features.shape[1])
+
+    @property
+    def counts(self) -> torch.Tensor:
+        """``n`` int64: E_i, the number of trajectories of each policy."""
+        return torch.bincount(self.owner, minlength=self.n_policies)
+
+    @classmethod
+    def from_trajectories(
+        cls, trajectories: Trajectories | Sequence[Trajectories], features: FeatureFn
+    ) -> TrajectoryBank:
+        """Build a bank from roll-outs; every row of each record's ``theta`` is a policy.
+
+        Args:
+            trajectories: one :class:`~bayesrl.policies.rollout.Trajectories` (its
+                ``theta_index`` says which of its P policies generated each episode) or a
+                sequence of them (e.g. one per observed policy); policies are numbered in
+                order, record by record.
+            features: φ(s), normally the core's ``features``; evaluated at s_0 … s_{T−1}.
+
+        Returns:
+            A bank whose ``log_likelihood`` is the recorded behaviour log-probability
+            Σ_t mask · ``log_probs`` of each episode.
+
+        Raises:
+            ValueError: if ``trajectories`` is empty or a policy of a record has no episode.
+        """
+        records = [trajectories] if isinstance(trajectories, Trajectories) else trajectories
+        if len(records) == 0:
+            raise ValueError("trajectories must contain at least one Trajectories record")
+        banks = [_bank_from_record(record, features) for record in records]
+        bank = banks[0]
+        for other in banks[1:]:
+            bank = _concatenate(bank, other)
+        return bank
+
+    def append(
+        self, trajectories: Trajectories | Sequence[Trajectories], features: FeatureFn
+    ) -> None:
+        """Add newly evaluated policies in place (policy indices continue after n).
+
+        Args:
+            trajectories: as for :meth:`from_trajectories`.
+            features: φ(s), as for :meth:`from_trajectories`.
+
+        Raises:
+            ValueError: if the new trajectories have other feature, parameter or action
+                shapes than the bank. The step axis is padded to the longer of the two.
+        """
+        merged = _concatenate(self, TrajectoryBank.from_trajectories(trajectories, features))
+        self.features, self.actions, self.mask = merged.features, merged.actions, merged.mask
+        self.owner, self.theta = merged.owner, merged.theta
+        self.log_likelihood = merged.log_likelihood
+
+
+def _bank_from_record(record: Trajectories, features: FeatureFn) -> TrajectoryBank:
+    phi = np.asarray(features(record.observations[:, :-1]), dtype=np.float64)
+    if phi.ndim != 3 or phi.shape[:2] != record.mask.shape:
+        raise ValueError(
+            f"features must map B x (T+1) x obs_dim observations to B x T x F, "
+            f"got shape {phi.shape} for mask shape {record.mask.shape}"
+        )
+    theta = np.atleast_2d(np.asarray(record.theta, dtype=np.float64))
+    counts = np.bincount(record.theta_index, minlength=len(theta))
+    if len(counts) > len(theta) or np.any(counts == 0):
+        raise ValueError(
+            f"trajectories: every row of theta needs an episode and theta_index must index "
+            f"the {len(theta)} rows, got episode counts {counts.tolist()}"
+        )
+    actions = np.where(_broadcast_mask(record.mask, record.actions), record.actions, 0)
+    return TrajectoryBank(
+        features=torch.from_numpy(np.where(record.mask[..., None], phi, 0.0)),
+        actions=torch.from_numpy(actions),
+        mask=torch.from_numpy(record.mask),
+        owner=torch.from_numpy(np.asarray(record.theta_index, dtype=np.int64)),
+        theta=torch.from_numpy(theta),
+        log_likelihood=torch.from_numpy(np.where(record.mask, record.log_probs, 0.0).sum(axis=1)),
+    )
+
+
+def _broadcast_mask(mask: NDArray[np.bool_], actions: NDArray[np.generic]) -> NDArray[np.bool_]:
+    return mask.reshape(mask.shape + (1,) * (actions.ndim - 2))
+
+
+def _pad_steps(x: torch.Tensor, horizon: int) -> torch.Tensor:
+    pad = torch.zeros((x.shape[0], horizon - x.shape[1], *x.shape[2:]), dtype=x.dtype)
+    return torch.cat([x, pad], dim=1)
+
+
+def _concatenate(first: TrajectoryBank, second: TrajectoryBank) -> TrajectoryBank:
+    """``first`` then ``second``; ``second``'s policies are renumbered after ``first``'s."""
+    for name, a, b in (
+        ("features", first.features.shape[2:], second.features.shape[2:]),
+        ("theta", first.theta.shape[1:], second.theta.shape[1:]),
+        ("actions", first.actions.shape[2:], second.actions.shape[2:]),
+    ):
+        if a != b:
+            raise ValueError(
+                f"{name}: trailing shape {tuple(b)} does not match the bank's {tuple(a)}"
+            )
+    if first.actions.dtype != second.actions.dtype:
+        raise ValueError(
+            f"actions: dtype {second.actions.dtype} does not match the bank's {first.actions.dtype}"
+        )
+    horizon = max(first.horizon, second.horizon)
+    return TrajectoryBank(
+        features=torch.cat([_pad_steps(b.features, horizon) for b in (first, second)]),
+        actions=torch.cat([_pad_steps(b.actions, horizon) for b in (first, second)]),
+        mask=torch.cat([_pad_steps(b.mask, horizon) for b in (first, second)]),
+        owner=torch.cat([first.owner, second.owner + first.n_policies]),
+        theta=torch.cat([first.theta, second.theta]),
+        log_likelihood=torch.cat([first.log_likelihood, second.log_likelihood]),
+    )
+
+
+def _check_bank(policy: Policy, bank: TrajectoryBank) -> None:
+    if bank.n_policies == 0:
+        raise ValueError("bank holds no observed policies; append trajectories first")
+    if policy.n_features != bank.features.shape[-1]:
+        raise ValueError(
+            f"policy has {policy.n_features} features but the bank's features have "
+            f"{bank.features.shape[-1]}"
+        )
+    if policy.dim != bank.theta.shape[-1]:
+        raise ValueError(
+            f"policy has {policy.dim} parameters but the bank's theta has {bank.theta.shape[-1]}"
+        )
+    if isinstance(policy, SoftmaxPolicy):
+        expected = () if policy.n_factors == 1 else (policy.n_factors,)
+        discrete = True
+    else:
+        assert isinstance(policy, LinearGaussianPolicy)
+        expected, discrete = (policy.action_dim,), False
+    got = tuple(bank.actions.shape[2:])
+    if got != expected or bank.actions.is_floating_point() == discrete:
+        kind = "integer" if discrete else "float"
+        raise ValueError(
+            f"policy expects {kind} actions of per-step shape {expected}, the bank holds "
+            f"{bank.actions.dtype} actions of per-step shape {got}"
+        )
+
+
+def _as_theta(policy: Policy, theta: torch.Tensor | ArrayLike) -> torch.Tensor:
+    tensor = theta if isinstance(theta, torch.Tensor) else torch.as_tensor(np.asarray(theta))
+    tensor = tensor.to(torch.float64)
+    if tensor.ndim == 0 or tensor.shape[-1] != policy.dim:
+        raise ValueError(
+            f"theta must have shape ... x {policy.dim} (policy parameters), "
+            f"got {tuple(tensor.shape)}"
+        )
+    if not bool(torch.isfinite(tensor).all()):
+        raise ValueError("theta must be finite")
+    return tensor
+
+
+def _check_eps(eps: float) -> float:
+    if not (math.isfinite(eps) and eps >= 0):
+        raise ValueError(f"eps must be a non-negative finite number, got {eps!r}")
+    return float(eps)
+
+
+def _smooth_root(x: torch.Tensor, eps: float) -> torch.Tensor:
+    """r_ε(x) = √(max(x, 0) + ε) − √ε: 0 at x ≤ 0, derivative ≤ 1/(2√ε)."""
+    return torch.sqrt(torch.clamp(x, min=0.0) + eps) - math.sqrt(eps)
+
+
+def _log_likelihood_chunk(
+    policy: Policy, bank: TrajectoryBank, theta: torch.Tensor
+) -> torch.Tensor:
+    # b x 1 x 1 x d against 1 x N x T x F: log-probs b x N x T. ``where`` rather than a product
+    # so that a non-finite value at a padded step could not leak into the gradient.
+    log_prob = policy.log_prob(theta[:, None, None, :], bank.features[None], bank.actions[None])
+    return torch.where(bank.mask, log_prob, 0.0).sum(dim=-1)
+
+
+def trajectory_log_likelihood(
+    policy: Policy,
+    theta: torch.Tensor | ArrayLike,
+    bank: TrajectoryBank,
+    *,
+    max_elements: int = DEFAULT_MAX_ELEMENTS,
+) -> torch.Tensor:
+    """The policy part of log P(ξ | θ), Σ_t mask · log π(a_t | s_t, θ), for every ξ in the bank.
+
+    Thesis sec. 5.2.2: the start-state and transition terms of log P(ξ | θ) do not depend on
+    θ and cancel in every ratio the estimators use, so they are left out.
+
+    Memory: the largest intermediate of ``policy.log_prob`` (logits before the reduction over
+    features) has about b · N · T · d elements for b parameter vectors. The batch is split into
+    chunks of at most ``max_elements`` such elements. Without gradients this bounds the peak
+    memory to a few times ``max_elements`` float64 values. With gradients each chunk is
+    checkpointed (its intermediates are recomputed in the backward pass), so the bound still
+    holds at the cost of a second forward pass; a single chunk is never checkpointed.
+
+    Args:
+        policy: the policy class of the bank's trajectories.
+        theta: ``... x d`` parameters (torch tensors keep their autograd graph).
+        bank: the trajectories.
+        max_elements: budget per chunk, see above; one θ is always evaluated whole.
+
+    Returns:
+        ``... x N`` float64 log-likelihoods, differentiable in ``theta``.
+
+    Raises:
+        ValueError: if ``theta``'s last dimension is not ``policy.dim``, ``bank`` is empty or
+            ``policy`` does not match the bank's features, parameters or actions.
+    """
+    theta = _as_theta(policy, theta)
+    _check_bank(policy, bank)
+    if isinstance(max_elements, bool) or not isinstance(max_elements, int) or max_elements <= 0:
+        raise ValueError(f"max_elements must be a positive integer, got {max_elements!r}")
+    flat = theta.reshape(-1, policy.dim)
+    per_theta = bank.n_trajectories * bank.horizon * policy.dim
+    size = max(1, max_elements // max(per_theta, 1))
+    chunk_fn = partial(_log_likelihood_chunk, policy, bank)
+    if size >= flat.shape[0]:
+        out = chunk_fn(flat)
+    else:
+        recompute = torch.is_grad_enabled() and flat.requires_grad
+        parts = [
+            checkpoint(chunk_fn, part, use_reentrant=False) if recompute else chunk_fn(part)
+            for part in torch.split(flat, size)
+        ]
+        out = torch.cat(parts)
+    return out.reshape(*theta.shape[:-1], bank.n_trajectories)
+
+
+def observed_kl(
+    policy: Policy, bank: TrajectoryBank, *, max_elements: int = DEFAULT_MAX_ELEMENTS
+) -> torch.Tensor:
+    """Monte-Carlo KL̂(i ‖ j) between the bank's observed policies (thesis sec. 5.2.2).
+
+    KL̂(i ‖ j) = mean over ξ ∈ ξ_i of [log P(ξ | θ_i) − log P(ξ | θ_j)], with log P(ξ | θ_i)
+    the bank's recorded ``log_likelihood``. The diagonal is exactly zero. Costs n · N · T
+    log-probabilities.
+
+    Args:
+        policy: the policy class of the bank's trajectories.
+        bank: n ≥ 1 observed policies.
+        max_elements: chunk budget of :func:`trajectory_log_likelihood`.
+
+    Returns:
+        ``n x n`` float64; row i is the policy whose trajectories are averaged. Entries can
+        be negative for finite samples.
+    """
+    others = trajectory_log_likelihood(policy, bank.theta, bank, max_elements=max_elements)
+    log_ratio = bank.log_likelihood[None, :] - others  # [j, ξ] = log P(ξ|θ_owner) − log P(ξ|θ_j)
+    n = bank.n_policies
+    sums = torch.zeros((n, n), dtype=torch.float64).index_add(1, bank.owner, log_ratio)
+    kl = (sums / bank.counts).T
+    return kl.masked_fill(torch.eye(n, dtype=torch.bool), 0.0)
+
+
+def observed_divergence(
+    policy: Policy,
+    bank: TrajectoryBank,
+    *,
+    eps: float = DEFAULT_EPS,
+    max_elements: int = DEFAULT_MAX_ELEMENTS,
+) -> torch.Tensor:
+    """D̂(θ_i, θ_j) = r_ε(KL̂(i‖j)) + r_ε(KL̂(j‖i)) between observed policies (sec. 5.2.2).
+
+    Args:
+        policy: the policy class of the bank's trajectories.
+        bank: n ≥ 1 observed policies.
+        eps: ε of the smoothed root r_ε(x) = √(max(x, 0) + ε) − √ε; 0 for the exact root.
+        max_elements: chunk budget of :func:`trajectory_log_likelihood`.
+
+    Returns:
+        ``n x n`` float64, non-negative, exactly symmetric, zero diagonal.
+    """
+    eps = _check_eps(eps)
+    kl = observed_kl(policy, bank, max_elements=max_elements)
+    return _smooth_root(kl, eps) + _smooth_root(kl.T, eps)
+
+
+def new_policy_kl(
+    policy: Policy,
+    theta: torch.Tensor | ArrayLike,
+    bank: TrajectoryBank,
+    *,
+    max_elements: int = DEFAULT_MAX_ELEMENTS,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Importance-sampled KL estimates between new θ and each observed θ_j (sec. 5.2.2).
+
+    With log w(ξ) = log P(ξ | θ) − log P(ξ | θ_j) over ξ ∈ ξ_j and w̃ = w / Σ_{ξ_j} w,
+
+    - forward: KL̂(θ ‖ θ_j) = Σ_{ξ∈ξ_j} w̃(ξ) log w(ξ) (self-normalised, see the module
+      docstring for why not the thesis's plain ratio);
+    - reverse: KL̂(θ_j ‖ θ) = mean_{ξ∈ξ_j} −log w(ξ).
+
+    The normalisation is a log-sum-exp within each policy's trajectories, so it is finite
+    for any log-weights. At θ = θ_j, w ≡ 1 and both are 0.
+
+    Args:
+        policy: the policy class of the bank's trajectories.
+        theta: ``... x d`` new parameters.
+        bank: n ≥ 1 observed policies.
+        max_elements: chunk budget of :func:`trajectory_log_likelihood`.
+
+    Returns:
+        ``(forward, reverse)``, each ``... x n`` float64, differentiable in ``theta``.
+    """
+    log_lik = trajectory_log_likelihood(policy, theta, bank, max_elements=max_elements)
+    log_w = (log_lik - bank.log_likelihood).reshape(-1, bank.n_trajectories)
+    n, owner = bank.n_policies, bank.owner
+    # Per-policy max as the log-sum-exp shift. Detached: log-sum-exp does not depend on the
+    # shift, so its gradient is exact without differentiating through the max.
+    shift = torch.full((log_w.shape[0], n), -math.inf, dtype=torch.float64).scatter_reduce(
+        1, owner.expand_as(log_w), log_w.detach(), reduce="amax"
+    )
+    scaled = torch.exp(log_w - shift[:, owner])
+    zeros = torch.zeros((log_w.shape[0], n), dtype=torch.float64)
+    log_norm = shift + torch.log(zeros.index_add(1, owner, scaled))
+    weights = torch.exp(log_w - log_norm[:, owner])
+    forward = zeros.index_add(1, owner, weights * log_w)
+    reverse = zeros.index_add(1, owner, -log_w) / bank.counts
+    batch = log_lik.shape[:-1]
+    return forward.reshape(*batch, n), reverse.reshape(*batch, n)
+
+
+def new_policy_divergence(
+    policy: Policy,
+    theta: torch.Tensor | ArrayLike,
+    bank: TrajectoryBank,
+    *,
+    eps: float = DEFAULT_EPS,
+    max_elements: int = DEFAULT_MAX_ELEMENTS,
+) -> torch.Tensor:
+    """Importance-sampled D̂(θ, θ_j) = r_ε(KL̂(θ‖θ_j)) + r_ε(KL̂(θ_j‖θ)) (sec. 5.2.2).
+
+    For candidate policies without trajectories, e.g. inside the expected-improvement
+    search of Bayesian optimisation; only ξ_j is used for the pair (θ, θ_j).
+
+    Args:
+        policy: the policy class of the bank's trajectories.
+        theta: ``... x d`` new parameters (usually ``batch x d``).
+        bank: n ≥ 1 observed policies.
+        eps: ε of the smoothed root r_ε(x) = √(max(x, 0) + ε) − √ε; > 0 keeps the gradient
+            finite where an estimate is 0 (e.g. at θ = θ_j).
+        max_elements: chunk budget of :func:`trajectory_log_likelihood`.
+
+    Returns:
+        ``... x n`` float64, non-negative, differentiable in ``theta``.
+
+    >>> import numpy as np
+    >>> from bayesrl.envs import MountainCarCore
+    >>> from bayesrl.policies import policy_for, rollout
+    >>> core = MountainCarCore(max_steps=20)
+    >>> policy = policy_for(core)
+    >>> rng = np.random.default_rng(0)
+    >>> thetas = rng.normal(size=(3, policy.dim))
+    >>> bank = TrajectoryBank.from_trajectories(
+    ...     rollout(core, policy, thetas, 5, rng), core.features)
+    >>> new_policy_divergence(policy, torch.zeros(4, policy.dim), bank).shape
+    torch.Size([4, 3])
+    >>> round(float(new_policy_divergence(policy, thetas[1], bank)[1]), 9)  # w ≡ 1 at θ_1
+    0.0
+    """
+    eps = _check_eps(eps)
+    forward, reverse = new_policy_kl(policy, theta, bank, max_elements=max_elements)
+    return _smooth_root(forward, eps) + _smooth_root(reverse, eps)

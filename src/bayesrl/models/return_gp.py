@@ -1,0 +1,291 @@
+"""The return GP of thesis chapter 5: η(θ) ~ GP(m(θ), k(θ, θ′)) over policy parameters.
+
+Declared with BoTorch/GPyTorch so that BoTorch's acquisition functions and ``optimize_acqf``
+work on it unchanged:
+
+- :func:`squared_exponential_kernel` — eq. 5.3, exp(−½ρ‖θ − θ′‖²), GPyTorch's RBF kernel
+  with lengthscale 1/√ρ (fixed, as in the thesis, or fitted per dimension);
+- :class:`ARDLinearKernel` — Σ_i v_i θ_i θ′_i, the linear kernel with automatic relevance
+  determination used for the 100-dimensional bicycle (sec. 5.3.6);
+- :class:`BehaviourKernel` — the behaviour-based kernel of sec. 5.2.1,
+  K(θ_i, θ_j) = exp(−α D(θ_i, θ_j)) with D the symmetrised root-KL divergence of the
+  trajectory densities, estimated from the observed trajectories (sec. 5.2.2);
+- :class:`ModelBasedMean` — MBOA's mean β·m(θ), m(θ) the mean return of N roll-outs of π_θ
+  in learned domain models (eq. 5.2), β by maximum likelihood (sec. 5.2.3);
+- :func:`return_gp` — the ``SingleTaskGP`` that combines them (zero mean: BOA; model mean:
+  MBOA; model mean with the BBK: "Combined", fig. 5.4).
+
+Observed returns are standardised by BoTorch's ``Standardize`` outcome transform; kernels
+are scaled by a fitted output scale. This module declares; :mod:`bayesrl.inference.return_gp`
+fits.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import torch
+from botorch.models import SingleTaskGP
+from botorch.models.transforms.outcome import Standardize
+from gpytorch.constraints import Positive
+from gpytorch.kernels import Kernel, RBFKernel, ScaleKernel
+from gpytorch.means import Mean, ZeroMean
+from torch import Tensor
+
+from bayesrl.inference.divergence import (
+    TrajectoryBank,
+    new_policy_divergence,
+    observed_divergence,
+)
+from bayesrl.policies.parametric import Policy
+
+
+def squared_exponential_kernel(dim: int, rho: float | None = None) -> ScaleKernel:
+    """Eq. 5.3, k(θ_i, θ_j) = exp(−½ ρ (θ_i − θ_j)ᵀ(θ_i − θ_j)), times a fitted output scale.
+
+    GPyTorch's ``RBFKernel`` is exp(−½‖θ − θ′‖² / ℓ²), so ρ = 1/ℓ². With ``rho`` given the
+    lengthscale is fixed at 1/√ρ, shared by all dimensions, as in the thesis ("a single
+    scaling parameter ρ ... tuned for each experiment"); with ``rho=None`` there is one
+    lengthscale per dimension (ARD), to be fitted with the other hyper-parameters.
+
+    Args:
+        dim: d, the number of policy parameters.
+        rho: the thesis's ρ > 0, or None for fitted ARD lengthscales.
+    """
+    if rho is None:
+        return ScaleKernel(RBFKernel(ard_num_dims=dim))
+    if not rho > 0:
+        raise ValueError(f"rho must be positive, got {rho!r}")
+    base = RBFKernel()
+    base.lengthscale = 1.0 / np.sqrt(rho)
+    base.raw_lengthscale.requires_grad_(False)
+    return ScaleKernel(base)
+
+
+class ARDLinearKernel(Kernel):
+    """k(θ, θ′) = Σ_i v_i θ_i θ′_i with one positive variance v_i per dimension.
+
+    GPyTorch's ``LinearKernel`` has a single variance; the bicycle experiment (sec. 5.3.6)
+    uses "a linear kernel function with automatic relevance determination", whose variances
+    are fitted by maximum likelihood.
+
+    Shapes: ``x1`` ``... x n x d``, ``x2`` ``... x m x d`` → ``... x n x m``.
+    """
+
+    has_lengthscale = False
+
+    def __init__(self, dim: int, **kwargs: Any) -> None:
+        super().__init__(**kwargs)
+        self.register_parameter("raw_variances", torch.nn.Parameter(torch.zeros(dim)))
+        self.register_constraint("raw_variances", Positive())
+
+    @property
+    def variances(self) -> Tensor:
+        return self.raw_variances_constraint.transform(self.raw_variances)
+
+    def forward(self, x1: Tensor, x2: Tensor, diag: bool = False, **params: Any) -> Tensor:
+        scaled = x1 * self.variances
+        if diag:
+            return (scaled * x2).sum(-1)
+        return scaled @ x2.transpose(-1, -2)
+
+
+class BehaviourKernel(Kernel):
+    """The behaviour-based kernel (BBK), K(θ_i, θ_j) = exp(−α D(θ_i, θ_j)) (sec. 5.2.1).
+
+    D = √KL(P(ξ|θ_i)‖P(ξ|θ_j)) + √KL(P(ξ|θ_j)‖P(ξ|θ_i)) compares policies by the
+    trajectories they produce, not by their parameters. Between two observed policies D is
+    the Monte-Carlo estimate from their own trajectories; between a new θ and an observed
+    θ_j it is the importance-sampled estimate on θ_j's trajectories (sec. 5.2.2), which is
+    differentiable in θ through the policy's log-probabilities, so ``optimize_acqf``'s
+    gradient-based search works. A point is "observed" when it equals, exactly, one of the
+    bank's parameter vectors.
+
+    Positive-definiteness: D is not a metric of a Hilbert space, so exp(−αD̂) need not be
+    positive semi-definite (the thesis notes D is "not a proper kernel"). The Gram matrix
+    of the observed policies is therefore projected onto the PSD cone — eigenvalues clipped
+    at ``psd_floor`` — before it enters the GP; cross-covariances with new points use the raw
+    estimates, and GPyTorch clamps a negative predictive variance to its minimum.
+
+    Pairs of two distinct untried policies (a joint q > 1 batch) have no trajectories to
+    estimate D from and raise an error: use q = 1 acquisition.
+
+    Args:
+        policy: the policy class whose log-probabilities define P(ξ|θ).
+        bank: the observed policies' trajectories (grown by the BO loop).
+        alpha: the width α (the thesis fixes α = 1 after mountain car); fixed unless
+            ``fit_alpha``.
+        psd_floor: smallest eigenvalue kept in the projected Gram matrix.
+    """
+
+    has_lengthscale = False
+
+    def __init__(
+        self,
+        policy: Policy,
+        bank: TrajectoryBank,
+        alpha: float = 1.0,
+        psd_floor: float = 1e-6,
+        fit_alpha: bool = False,
+        **kwargs: Any,
+    ) -> None:
+        super().__init__(**kwargs)
+        if not alpha > 0:
+            raise ValueError(f"alpha must be positive, got {alpha!r}")
+        self.policy = policy
+        self.bank = bank
+        self.psd_floor = float(psd_floor)
+        self.register_parameter(
+            "raw_alpha", torch.nn.Parameter(torch.zeros(1, dtype=torch.float64))
+        )
+        self.register_constraint("raw_alpha", Positive())
+        self.alpha = alpha
+        self.raw_alpha.requires_grad_(fit_alpha)
+        self._observed_cache: tuple[int, Tensor] | None = None
+
+    @property
+    def alpha(self) -> Tensor:
+        return self.raw_alpha_constraint.transform(self.raw_alpha)
+
+    @alpha.setter
+    def alpha(self, value: float) -> None:
+        self.initialize(
+            raw_alpha=self.raw_alpha_constraint.inverse_transform(
+                torch.tensor([float(value)], dtype=torch.float64)
+            )
+        )
+
+    def observed_distances(self) -> Tensor:
+        """``n x n`` D̂ between the bank's policies (cached until the bank grows)."""
+        n = self.bank.n_policies
+        if self._observed_cache is None or self._observed_cache[0] != n:
+            self._observed_cache = (n, observed_divergence(self.policy, self.bank))
+        return self._observed_cache[1]
+
+    def observed_gram(self) -> Tensor:
+        """exp(−α D̂) over the bank's policies, projected onto the PSD cone."""
+        gram = torch.exp(-self.alpha * self.observed_distances())
+        values, vectors = torch.linalg.eigh(gram)
+        return (vectors * values.clamp_min(self.psd_floor)) @ vectors.transpose(-1, -2)
+
+    def _match(self, x: Tensor) -> Tensor:
+        """Index of the bank policy equal to each row of ``x`` (``... x n``), −1 if none."""
+        equal = (x[..., :, None, :] == self.bank.theta.to(x)).all(-1)
+        return torch.where(equal.any(-1), equal.to(torch.int64).argmax(-1), -1)
+
+    def forward(self, x1: Tensor, x2: Tensor, diag: bool = False, **params: Any) -> Tensor:
+        batch = torch.broadcast_shapes(x1.shape[:-2], x2.shape[:-2])
+        x1 = x1.expand(*batch, *x1.shape[-2:])
+        x2 = x2.expand(*batch, *x2.shape[-2:])
+        i1, i2 = self._match(x1), self._match(x2)
+        obs1, obs2 = i1 >= 0, i2 >= 0
+        n1, n2 = x1.shape[-2], x2.shape[-2]
+        both = obs1[..., :, None] & obs2[..., None, :]
+        gram = self.observed_gram()
+        k = gram[i1.clamp_min(0)[..., :, None], i2.clamp_min(0)[..., None, :]]
+        if not both.all():
+            alpha = self.alpha
+            if (~obs1).any():
+                d1 = new_policy_divergence(self.policy, x1, self.bank)  # ... x n1 x n_bank
+                d12 = torch.gather(d1, -1, i2.clamp_min(0)[..., None, :].expand(*batch, n1, n2))
+                k = torch.where(
+                    ~obs1[..., :, None] & obs2[..., None, :], torch.exp(-alpha * d12), k
+                )
+            if (~obs2).any():
+                d2 = new_policy_divergence(self.policy, x2, self.bank)  # ... x n2 x n_bank
+                d21 = torch.gather(d2, -1, i1.clamp_min(0)[..., None, :].expand(*batch, n2, n1))
+                k = torch.where(
+                    obs1[..., :, None] & ~obs2[..., None, :],
+                    torch.exp(-alpha * d21.transpose(-1, -2)),
+                    k,
+                )
+            new_new = ~obs1[..., :, None] & ~obs2[..., None, :]
+            if new_new.any():
+                same = (x1[..., :, None, :] == x2[..., None, :, :]).all(-1)
+                if (new_new & ~same).any():
+                    raise ValueError(
+                        "the behaviour kernel between two different untried policies is "
+                        "undefined (no trajectories of either); use q=1 acquisition"
+                    )
+                k = torch.where(new_new, torch.ones_like(k), k)
+        if diag:
+            return k.diagonal(dim1=-2, dim2=-1)
+        return k
+
+
+class ModelBasedMean(Mean):
+    """MBOA's mean β·m(θ) (sec. 5.2.3), in the GP's standardised output space.
+
+    m(θ) = (1/N) Σ_j R̂(ξ_j), the mean return of N roll-outs of π_θ in the learned domain
+    models (eq. 5.2), is supplied as ``model_returns``, a numpy function of a batch
+    ``b x d`` of parameters (no gradient: it simulates sampled actions). With observed
+    returns standardised as y_s = (y − μ)/σ, the mean is β (m(θ) − μ)/σ, so β = 1 trusts the
+    simulator fully and β = 0 falls back to BOA's zero mean — the thesis's trade-off
+    η = (1 − β) f + β g, with the GP's prior pulled towards the data mean rather than 0
+    (unit-free). β is set by :func:`bayesrl.inference.return_gp.fit_model_based_beta`.
+
+    Values at the training inputs are cached, since GPyTorch re-evaluates the mean there at
+    every step of hyper-parameter fitting.
+    """
+
+    def __init__(
+        self, model_returns: Callable[[np.ndarray], np.ndarray], beta: float = 1.0
+    ) -> None:
+        super().__init__()
+        self.model_returns = model_returns
+        self.beta = float(beta)
+        self.shift = 0.0
+        self.scale = 1.0
+        self._cache: dict[bytes, float] = {}
+
+    def simulated(self, x: Tensor) -> Tensor:
+        """m(θ) in raw return units for ``... x d`` inputs, ``...`` (cached per θ)."""
+        flat = x.detach().reshape(-1, x.shape[-1]).cpu().numpy().astype(np.float64)
+        keys = [row.tobytes() for row in flat]
+        missing = [i for i, key in enumerate(keys) if key not in self._cache]
+        if missing:
+            values = np.asarray(self.model_returns(flat[missing]), dtype=np.float64)
+            for i, v in zip(missing, values, strict=True):
+                self._cache[keys[i]] = float(v)
+        out = torch.tensor([self._cache[k] for k in keys], dtype=x.dtype, device=x.device)
+        return out.reshape(x.shape[:-1])
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.beta * (self.simulated(x) - self.shift) / self.scale
+
+
+def return_gp(
+    train_X: Tensor,
+    train_Y: Tensor,
+    covar_module: Kernel,
+    mean_module: Mean | None = None,
+) -> SingleTaskGP:
+    """The GP over policy returns: a ``SingleTaskGP`` with the given kernel and mean.
+
+    Args:
+        train_X: ``n x d`` evaluated policy parameters in [−1, 1]^d.
+        train_Y: ``n x 1`` Monte-Carlo returns η̂(θ_i).
+        covar_module: e.g. :func:`squared_exponential_kernel` or a
+            ``ScaleKernel(BehaviourKernel(...))``.
+        mean_module: ``None`` for BOA's zero mean, or a :class:`ModelBasedMean` (MBOA),
+            whose standardisation constants are set here from the outcome transform.
+    """
+    if train_X.ndim != 2 or train_Y.shape != (train_X.shape[0], 1):
+        raise ValueError(
+            f"train_X must be n x d and train_Y n x 1, got {tuple(train_X.shape)} and "
+            f"{tuple(train_Y.shape)}"
+        )
+    transform = Standardize(m=1)
+    model = SingleTaskGP(
+        train_X,
+        train_Y,
+        covar_module=covar_module,
+        mean_module=mean_module if mean_module is not None else ZeroMean(),
+        outcome_transform=transform,
+    )
+    if isinstance(mean_module, ModelBasedMean):
+        mean_module.shift = float(transform.means.squeeze())
+        mean_module.scale = float(transform.stdvs.squeeze())
+    return model

@@ -1,0 +1,204 @@
+"""BOA and MBOA: Bayesian optimisation of policy parameters (thesis algorithms 10 and 11).
+
+Each iteration: fit the return GP to every (θ_i, η̂(θ_i), ξ_i) so far, choose
+θ_{n+1} = argmax_θ E[I(θ)] (maximum expected improvement, eq. 5.1, BoTorch's analytic
+``ExpectedImprovement`` or ``LogExpectedImprovement``) over [−1, 1]^d, run π_θ for
+``episodes_per_policy`` episodes, append. MBOA (algorithm 11) refits the linear domain
+models on all trajectories and recomputes the model-based mean and β first.
+
+The recommended policy is the incumbent, the evaluated θ with the highest η̂ — the
+thesis's η_max point that expected improvement is measured against.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import torch
+from botorch.acquisition import ExpectedImprovement, LogExpectedImprovement
+from gpytorch.kernels import Kernel, ScaleKernel
+
+from bayesrl.inference.acquisition import AcquisitionSettings, maximize_acquisition
+from bayesrl.inference.divergence import TrajectoryBank
+from bayesrl.inference.linear_dynamics import LinearDynamicsModel, model_returns
+from bayesrl.inference.return_gp import fit_return_gp
+from bayesrl.models.return_gp import (
+    ARDLinearKernel,
+    BehaviourKernel,
+    ModelBasedMean,
+    return_gp,
+    squared_exponential_kernel,
+)
+from bayesrl.policies.learners import Checkpoint, Incumbent, PolicySearchProblem
+
+KernelName = Literal["se", "se-ard", "bbk", "linear-ard"]
+
+
+@dataclass(frozen=True)
+class BOSettings:
+    """Settings of the BO policy searches (BOA, MBOA and their behaviour-kernel variants)."""
+
+    initial_policies: int = 1
+    """Uniformly random policies evaluated before the first GP fit (20 on the bicycle)."""
+    rho: float = 1.0
+    """ρ of the squared-exponential kernel, eq. 5.3 (fixed, tuned per domain in the thesis)."""
+    alpha: float = 1.0
+    """α of the behaviour kernel exp(−αD) (the thesis uses 1)."""
+    se_kernel: Literal["se", "se-ard", "linear-ard"] = "se"
+    """Kernel of BOA/MBOA: se (fixed ρ), se-ard (fitted lengthscales), linear-ard (bicycle)."""
+    acquisition: Literal["ei", "logei"] = "ei"
+    """Expected improvement, analytic (ei) or its log (logei, better conditioned)."""
+    rollouts: int = 10
+    """N, roll-outs of π_θ in the learned models per model-based mean value (eq. 5.2)."""
+    model_features: Literal["poor", "hand"] = "poor"
+    """Features of the learned linear models (eq. 5.4): generic, or hand-constructed."""
+    max_policies: int = 150
+    """Policies evaluated before the search stops and keeps its incumbent (ours: a GP fit
+    costs O(n³) and the behaviour kernel O(n·E·T) per evaluation; the thesis's BO curves
+    settle within a few hundred episodes)."""
+    acq: AcquisitionSettings = field(default_factory=AcquisitionSettings)
+    """How expected improvement is maximised."""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.initial_policies, int) or self.initial_policies <= 0:
+            raise ValueError(
+                f"initial_policies must be a positive integer, got {self.initial_policies!r}"
+            )
+        for name in ("rho", "alpha"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)!r}")
+        for name in ("rollouts", "max_policies"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value <= 0:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+
+
+def _parameter_kernel(name: str, dim: int, rho: float) -> Kernel:
+    if name == "se":
+        return squared_exponential_kernel(dim, rho)
+    if name == "se-ard":
+        return squared_exponential_kernel(dim, None)
+    if name == "linear-ard":
+        return ScaleKernel(ARDLinearKernel(dim))
+    raise ValueError(f"unknown kernel {name!r}")
+
+
+def bayesian_optimisation(
+    problem: PolicySearchProblem,
+    settings: BOSettings,
+    rng: np.random.Generator,
+    behaviour_kernel: bool,
+    model_based: bool,
+) -> Iterator[Checkpoint]:
+    """The BO policy search of algorithm 10 (``model_based=False``) or 11 (``True``).
+
+    Args:
+        problem: domain, policy class and episode budget.
+        settings: kernel, mean, acquisition and optimiser settings.
+        rng: every random draw (initial policies, episodes, optimiser starts, roll-outs).
+        behaviour_kernel: use the behaviour-based kernel instead of ``settings.se_kernel``.
+        model_based: use MBOA's model-based mean β·m(θ) instead of the zero mean.
+
+    Yields:
+        A checkpoint after each evaluated policy; ``info`` holds the incumbent's η̂ and,
+        for MBOA, β.
+    """
+    dim = problem.policy.dim
+    incumbent = Incumbent(problem)
+    count = min(settings.initial_policies, incumbent.remaining())
+    thetas = rng.uniform(-1.0, 1.0, size=(count, dim))
+    trajectories = [problem.run_policies(thetas, rng)]
+    values = trajectories[0].mean_returns(problem.gamma)
+    yield from incumbent.observe(thetas, values)
+    bank = TrajectoryBank.from_trajectories(trajectories[0], problem.core.features)
+
+    while incumbent.remaining() > 0 and len(thetas) < settings.max_policies:
+        train_x = torch.as_tensor(thetas, dtype=torch.float64)
+        train_y = torch.as_tensor(values, dtype=torch.float64)[:, None]
+        if behaviour_kernel:
+            kernel: Kernel = ScaleKernel(BehaviourKernel(problem.policy, bank, settings.alpha))
+        else:
+            kernel = _parameter_kernel(settings.se_kernel, dim, settings.rho)
+        mean = None
+        if model_based:
+            dynamics = LinearDynamicsModel.fit(
+                trajectories,
+                problem.core,
+                settings.model_features,
+                env_action=problem.policy.env_action,
+            )
+            # One seed per iteration: common random numbers make m(θ) a function of θ.
+            seed = int(rng.integers(2**31 - 1))
+
+            def simulated(
+                batch: np.ndarray, dynamics: LinearDynamicsModel = dynamics, seed: int = seed
+            ) -> np.ndarray:
+                return model_returns(
+                    dynamics,
+                    problem.core,
+                    problem.policy,
+                    batch,
+                    settings.rollouts,
+                    problem.max_steps,
+                    seed,
+                    problem.gamma,
+                )
+
+            mean = ModelBasedMean(simulated)
+        model = fit_return_gp(return_gp(train_x, train_y, kernel, mean))
+        best = float(train_y.max())
+        acq = (LogExpectedImprovement if settings.acquisition == "logei" else ExpectedImprovement)(
+            model, best_f=best
+        )
+        theta, _ = maximize_acquisition(acq, dim, settings.acq, rng, differentiable=not model_based)
+        new = problem.run_policies(theta[None], rng)
+        value = new.mean_returns(problem.gamma)
+        thetas = np.vstack([thetas, theta[None]])
+        values = np.concatenate([values, value])
+        trajectories.append(new)
+        bank.append(new, problem.core.features)
+        info = {"beta": mean.beta} if mean is not None else {}
+        for checkpoint in incumbent.observe(theta[None], value):
+            yield Checkpoint(
+                checkpoint.episodes, checkpoint.controller, {**(checkpoint.info or {}), **info}
+            )
+
+
+def boa(
+    problem: PolicySearchProblem, settings: BOSettings, rng: np.random.Generator
+) -> Iterator[Checkpoint]:
+    """BOA (algorithm 10) with the parameter kernel ``settings.se_kernel`` and zero mean."""
+    return bayesian_optimisation(problem, settings, rng, behaviour_kernel=False, model_based=False)
+
+
+def boa_bbk(
+    problem: PolicySearchProblem, settings: BOSettings, rng: np.random.Generator
+) -> Iterator[Checkpoint]:
+    """BOA (algorithm 10) with the behaviour-based kernel (sec. 5.2.1) and zero mean."""
+    return bayesian_optimisation(problem, settings, rng, behaviour_kernel=True, model_based=False)
+
+
+def mboa(
+    problem: PolicySearchProblem, settings: BOSettings, rng: np.random.Generator
+) -> Iterator[Checkpoint]:
+    """MBOA (algorithm 11): model-based mean β·m(θ), parameter kernel."""
+    return bayesian_optimisation(problem, settings, rng, behaviour_kernel=False, model_based=True)
+
+
+def mboa_hand(
+    problem: PolicySearchProblem, settings: BOSettings, rng: np.random.Generator
+) -> Iterator[Checkpoint]:
+    """MBOA with the hand-constructed model features (mountain car, fig. 5.4(e))."""
+    hand = dataclasses.replace(settings, model_features="hand")
+    return bayesian_optimisation(problem, hand, rng, behaviour_kernel=False, model_based=True)
+
+
+def mboa_bbk(
+    problem: PolicySearchProblem, settings: BOSettings, rng: np.random.Generator
+) -> Iterator[Checkpoint]:
+    """ "Combined" (fig. 5.4(e)): MBOA's model-based mean with the behaviour-based kernel."""
+    return bayesian_optimisation(problem, settings, rng, behaviour_kernel=True, model_based=True)

@@ -1,0 +1,72 @@
+"""Expected improvement against the thesis's closed form; the three acquisition optimisers."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from botorch.acquisition import AcquisitionFunction, ExpectedImprovement
+from scipy.stats import norm
+
+from bayesrl.inference.acquisition import (
+    AcquisitionSettings,
+    maximize_acquisition,
+    resolve_optimizer,
+)
+from bayesrl.models.return_gp import return_gp, squared_exponential_kernel
+
+
+class NegativeDistance(AcquisitionFunction):
+    """A known acquisition surface, −‖x − x0‖², maximised at x0 (``b x 1 x d`` → ``b``)."""
+
+    def __init__(self, target: torch.Tensor) -> None:
+        super().__init__(model=None)  # type: ignore[arg-type]
+        self.target = target
+
+    def forward(self, X: torch.Tensor) -> torch.Tensor:
+        return -((X[..., 0, :] - self.target) ** 2).sum(-1)
+
+
+def test_expected_improvement_matches_the_closed_form_of_sec_5_1_1() -> None:
+    torch.manual_seed(0)
+    x = torch.rand(6, 2, dtype=torch.float64) * 2 - 1
+    y = torch.sin(3 * x[:, :1]) + x[:, 1:] ** 2
+    model = return_gp(x, y, squared_exponential_kernel(2, rho=4.0))
+    model.eval()
+    eta_max = float(y.max())
+    points = torch.tensor([[0.1, -0.3], [0.9, 0.9], [-0.5, 0.2]], dtype=torch.float64)
+    ei = ExpectedImprovement(model, best_f=eta_max)(points[:, None, :]).detach().numpy()
+    posterior = model.posterior(points)
+    mu = posterior.mean.detach().numpy().ravel()
+    sigma = posterior.variance.sqrt().detach().numpy().ravel()
+    z = (mu - eta_max) / sigma
+    expected = sigma * (z * norm.cdf(z) + norm.pdf(z))
+    # rtol: the batched (b x 1 x d) and joint posteriors differ by solver round-off only.
+    np.testing.assert_allclose(ei, expected, rtol=1e-5)
+    assert (ei > 0).all()
+
+
+@pytest.mark.parametrize("optimizer", ["lbfgs", "direct", "cma-es"])
+def test_optimizers_find_a_known_maximiser_in_2d(optimizer: str) -> None:
+    target = torch.tensor([0.3, -0.55], dtype=torch.float64)
+    settings = AcquisitionSettings(optimizer=optimizer)
+    theta, value = maximize_acquisition(
+        NegativeDistance(target), 2, settings, np.random.default_rng(0)
+    )
+    np.testing.assert_allclose(theta, target.numpy(), atol=2e-3)
+    assert value == pytest.approx(0.0, abs=1e-5)
+    assert np.all(np.abs(theta) <= 1.0)
+
+
+def test_auto_picks_gradients_when_differentiable_else_cma() -> None:
+    auto = AcquisitionSettings()
+    assert resolve_optimizer(auto, 16, differentiable=True) == "lbfgs"
+    assert resolve_optimizer(auto, 15, differentiable=False) == "cma-es"
+    assert resolve_optimizer(AcquisitionSettings(optimizer="direct"), 100, True) == "direct"
+
+
+def test_bad_acquisition_settings() -> None:
+    with pytest.raises(ValueError, match="optimizer must be"):
+        AcquisitionSettings(optimizer="adam")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="restarts must be a positive integer"):
+        AcquisitionSettings(restarts=0)

@@ -1,0 +1,126 @@
+"""The return-GP declarations: kernels by hand, the model-based mean, the builder."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from bayesrl.models.return_gp import (
+    ARDLinearKernel,
+    ModelBasedMean,
+    return_gp,
+    squared_exponential_kernel,
+)
+
+
+def test_squared_exponential_is_eq_5_3_with_a_single_rho() -> None:
+    kernel = squared_exponential_kernel(3, rho=2.5)
+    a = torch.tensor([[0.1, -0.2, 0.3]], dtype=torch.float64)
+    b = torch.tensor([[0.5, 0.0, -0.1]], dtype=torch.float64)
+    base = kernel.base_kernel(a, b).to_dense().item()
+    assert base == pytest.approx(np.exp(-0.5 * 2.5 * (0.16 + 0.04 + 0.16)))
+    assert not kernel.base_kernel.raw_lengthscale.requires_grad
+    ard = squared_exponential_kernel(3)
+    assert ard.base_kernel.lengthscale.shape == (1, 3)
+    with pytest.raises(ValueError, match="rho must be positive"):
+        squared_exponential_kernel(3, rho=0.0)
+
+
+def test_ard_linear_kernel_by_hand() -> None:
+    kernel = ARDLinearKernel(2)
+    kernel.initialize(
+        raw_variances=kernel.raw_variances_constraint.inverse_transform(torch.tensor([2.0, 0.5]))
+    )
+    a = torch.tensor([[1.0, 2.0], [0.0, -1.0]])
+    b = torch.tensor([[3.0, -1.0]])
+    np.testing.assert_allclose(
+        kernel(a, b).to_dense().detach().numpy(), [[2 * 3 - 0.5 * 2], [0.5]], rtol=1e-6
+    )
+    np.testing.assert_allclose(
+        kernel(a, a, diag=True).detach().numpy(), [2 + 0.5 * 4, 0.5], rtol=1e-6
+    )
+
+
+def test_model_based_mean_with_an_exact_simulator_predicts_the_returns() -> None:
+    """β = 1 and m(θ) = η(θ): the posterior mean is the simulator, even far from the data."""
+
+    def eta(theta: np.ndarray) -> np.ndarray:
+        return 10.0 * np.sin(2 * theta[:, 0]) - 3.0 * theta[:, 1] ** 2
+
+    x = torch.tensor([[0.1, 0.2], [-0.4, 0.5], [0.7, -0.9]], dtype=torch.float64)
+    y = torch.as_tensor(eta(x.numpy()))[:, None]
+    mean = ModelBasedMean(eta, beta=1.0)
+    model = return_gp(x, y, squared_exponential_kernel(2, rho=1.0), mean)
+    model.eval()
+    assert mean.shift == pytest.approx(float(y.mean()))
+    assert mean.scale == pytest.approx(float(y.std()))
+    test = torch.tensor([[-0.9, -0.9], [0.95, 0.3]], dtype=torch.float64)
+    predicted = model.posterior(test).mean.detach().numpy().ravel()
+    np.testing.assert_allclose(predicted, eta(test.numpy()), rtol=1e-6)
+    mean.beta = 0.0  # no simulator: the prior falls back to the data mean
+    far = model.posterior(torch.tensor([[5.0, 5.0]], dtype=torch.float64)).mean.item()
+    assert far == pytest.approx(float(y.mean()), rel=1e-3)
+
+
+def test_model_based_mean_caches_simulations() -> None:
+    calls: list[int] = []
+
+    def simulate(theta: np.ndarray) -> np.ndarray:
+        calls.append(len(theta))
+        return theta.sum(-1)
+
+    mean = ModelBasedMean(simulate)
+    x = torch.tensor([[0.1, 0.2], [0.3, 0.4]], dtype=torch.float64)
+    mean(x)
+    mean(x)
+    mean(torch.tensor([[0.1, 0.2], [0.0, 0.0]], dtype=torch.float64))
+    assert calls == [2, 1]
+
+
+def test_builder_checks_shapes() -> None:
+    with pytest.raises(ValueError, match="train_Y n x 1"):
+        return_gp(torch.zeros(3, 2), torch.zeros(3), squared_exponential_kernel(2, 1.0))
+
+
+def _bank_and_kernel(alpha: float = 1.0):
+    from bayesrl.envs import MountainCarCore
+    from bayesrl.inference.divergence import TrajectoryBank
+    from bayesrl.models.return_gp import BehaviourKernel
+    from bayesrl.policies import policy_for, rollout
+
+    core = MountainCarCore(max_steps=30)
+    policy = policy_for(core)
+    rng = np.random.default_rng(0)
+    thetas = rng.uniform(-1, 1, size=(4, policy.dim))
+    bank = TrajectoryBank.from_trajectories(rollout(core, policy, thetas, 3, rng), core.features)
+    return policy, bank, BehaviourKernel(policy, bank, alpha=alpha), torch.as_tensor(thetas)
+
+
+def test_behaviour_kernel_on_observed_policies_is_the_projected_exp_minus_alpha_d() -> None:
+    from bayesrl.inference.divergence import observed_divergence
+
+    policy, bank, kernel, x = _bank_and_kernel(alpha=0.5)
+    gram = kernel(x, x).to_dense().detach()
+    raw = torch.exp(-0.5 * observed_divergence(policy, bank))
+    assert torch.linalg.eigvalsh(gram).min() >= kernel.psd_floor * (1 - 1e-9)
+    if torch.linalg.eigvalsh(raw).min() > kernel.psd_floor:  # already PSD: unchanged
+        torch.testing.assert_close(gram, raw)
+    np.testing.assert_allclose(np.diag(gram.numpy()), 1.0, atol=1e-6)
+
+
+def test_behaviour_kernel_for_new_policies_uses_the_importance_sampled_divergence() -> None:
+    from bayesrl.inference.divergence import new_policy_divergence
+
+    policy, bank, kernel, x = _bank_and_kernel()
+    new = torch.zeros(1, policy.dim, dtype=torch.float64, requires_grad=True)
+    cross = kernel(new, x).to_dense()
+    expected = torch.exp(-new_policy_divergence(policy, new, bank))
+    torch.testing.assert_close(cross, expected)
+    torch.testing.assert_close(kernel(x, new).to_dense(), expected.transpose(-1, -2))
+    assert kernel(new, new).to_dense().item() == 1.0
+    cross.sum().backward()
+    assert new.grad is not None and torch.isfinite(new.grad).all() and new.grad.abs().sum() > 0
+    two_new = torch.stack([torch.zeros(policy.dim), torch.ones(policy.dim)]).double()
+    with pytest.raises(ValueError, match="use q=1 acquisition"):
+        kernel(two_new, two_new).to_dense()

@@ -1,0 +1,101 @@
+"""BOA and MBOA loops (algorithms 10, 11) on a synthetic return surface and a real domain."""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import numpy as np
+import pytest
+from gymnasium import spaces
+
+from bayesrl.envs import CartPoleCore
+from bayesrl.envs.core import BatchedCore, StepResult
+from bayesrl.policies import LinearGaussianPolicy, policy_for
+from bayesrl.policies.bo import BOSettings, boa, boa_bbk, mboa
+from bayesrl.policies.learners import PolicySearchProblem
+
+OPTIMUM = np.array([0.35, -0.6])
+
+
+def smooth_return(a: np.ndarray) -> np.ndarray:
+    """A smooth 2-D surface on [-1, 1]^2 with its maximum 1 at OPTIMUM and a lesser bump."""
+    main = np.exp(-3.0 * ((a - OPTIMUM) ** 2).sum(-1))
+    side = 0.5 * np.exp(-8.0 * ((a - np.array([-0.7, 0.7])) ** 2).sum(-1))
+    return main + side
+
+
+class OneShotCore(BatchedCore):
+    """A one-step episode whose reward is ``smooth_return`` of the 2-D action: with the policy
+    a = θ·φ + ε, φ = (1), the expected return of θ is (almost exactly) smooth_return(θ)."""
+
+    observation_names: ClassVar[tuple[str, ...]] = ("one",)
+
+    def __init__(self) -> None:
+        self.max_steps = 1
+        self.n_features = 1
+        self.observation_space = spaces.Box(0.0, 1.0, shape=(1,), dtype=np.float64)
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float64)
+
+    def reset(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        return np.ones((n, 1))
+
+    def step(self, state: np.ndarray, action: Any, rng: np.random.Generator) -> StepResult:
+        return StepResult(state, smooth_return(np.asarray(action)), np.ones(len(state), bool))
+
+    def observe(self, state: np.ndarray) -> np.ndarray:
+        return state
+
+    def features(self, obs: np.ndarray) -> np.ndarray:
+        return obs
+
+    def terminal(self, obs: np.ndarray) -> np.ndarray:
+        return np.zeros(obs.shape[:-1], dtype=bool)
+
+
+def test_boa_finds_the_maximum_of_a_smooth_2d_return() -> None:
+    core = OneShotCore()
+    policy = LinearGaussianPolicy(n_features=1, action_dim=2, noise_std=1e-3, low=-1.0, high=1.0)
+    problem = PolicySearchProblem(core, policy, episodes=25)
+    settings = BOSettings(initial_policies=3, rho=4.0)
+    checkpoints = list(boa(problem, settings, np.random.default_rng(3)))
+    assert [c.episodes for c in checkpoints] == list(range(1, 26))
+    best = [c.info["incumbent_estimate"] for c in checkpoints]
+    assert best == sorted(best)  # the incumbent never gets worse
+    assert best[-1] > 0.99  # within 25 evaluations: |θ - optimum| ≲ 0.06
+    first_good = next(i for i, v in enumerate(best) if v > 0.95) + 1
+    assert first_good <= 15
+    # Far better than 25 uniform draws typically do (P(max > 0.99) ≈ 0.4% per draw).
+    rng = np.random.default_rng(3)
+    assert smooth_return(rng.uniform(-1, 1, size=(25, 2))).max() < best[-1]
+
+
+def test_bbk_and_mboa_run_on_cartpole_and_report_beta() -> None:
+    core = CartPoleCore(max_steps=200)
+    problem = PolicySearchProblem(core, policy_for(core), episodes=6)
+    settings = BOSettings(initial_policies=2, rollouts=4)
+    bbk = list(boa_bbk(problem, settings, np.random.default_rng(0)))
+    assert [c.episodes for c in bbk] == list(range(1, 7))
+    model_based = list(mboa(problem, settings, np.random.default_rng(0)))
+    assert all("beta" in (c.info or {}) for c in model_based[2:])
+    assert all(np.isfinite(c.info["beta"]) for c in model_based[2:])
+    # Same initial policies (same seed) before the searches diverge.
+    assert bbk[1].info["incumbent_estimate"] == model_based[1].info["incumbent_estimate"]
+
+
+def test_max_policies_stops_the_search_early() -> None:
+    core = OneShotCore()
+    policy = LinearGaussianPolicy(n_features=1, action_dim=2, noise_std=1e-3, low=-1.0, high=1.0)
+    problem = PolicySearchProblem(core, policy, episodes=50)
+    checkpoints = list(
+        boa(problem, BOSettings(initial_policies=2, max_policies=5), np.random.default_rng(0))
+    )
+    assert [c.episodes for c in checkpoints] == [1, 2, 3, 4, 5]
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [("initial_policies", 0), ("rho", -1.0), ("rollouts", 0), ("max_policies", 0)],
+)
+def test_bad_bo_settings_name_the_field(field: str, value: float) -> None:
+    with pytest.raises(ValueError, match=field):
+        BOSettings(**{field: value})
