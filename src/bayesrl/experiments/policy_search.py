@@ -34,6 +34,7 @@ from bayesrl.policies.baselines.direct_search import (
     cma_es,
     random_search,
 )
+from bayesrl.policies.baselines.dyna_q import DynaQSettings, dyna_q
 from bayesrl.policies.baselines.lspi import LSPISettings, lspi
 from bayesrl.policies.baselines.olpomdp import OLPOMDPSettings, olpomdp
 from bayesrl.policies.baselines.ppo import PPOSettings, ppo
@@ -94,6 +95,8 @@ class PolicySearchConfig:
     """Settings of lspi."""
     ppo: PPOSettings = field(default_factory=PPOSettings)
     """Settings of ppo."""
+    dyna_q: DynaQSettings = field(default_factory=DynaQSettings)
+    """Settings of dyna-q."""
     bo: BOSettings = field(default_factory=BOSettings)
     """Settings of the BO searches: boa-se, boa-bbk, mboa, mboa-hand, mboa-bbk."""
 
@@ -127,6 +130,7 @@ LEARNERS: dict[str, tuple[Learner, str]] = {
     "q-cmac": (q_cmac, "q_cmac"),
     "lspi": (lspi, "lspi"),
     "ppo": (ppo, "ppo"),
+    "dyna-q": (dyna_q, "dyna_q"),
     "boa-se": (boa, "bo"),
     "boa-bbk": (boa_bbk, "bo"),
     "mboa": (mboa, "bo"),
@@ -141,6 +145,7 @@ ALGORITHMS = {
     "q-cmac": "Q-learning with CMAC tile coding, annealed epsilon-greedy (Watkins & Dayan 1992)",
     "lspi": "least-squares policy iteration, RBF features (Lagoudakis & Parr 2003)",
     "ppo": "stable-baselines3 PPO (Schulman et al. 2017; Raffin et al. 2021)",
+    "dyna-q": "DYNA-Q (Sutton 1990) with MBOA's linear models, planning between trials",
     "boa-se": "BOA, algorithm 10: GP with the squared-exponential kernel (eq. 5.3), max EI",
     "boa-bbk": "BOA with the behaviour-based kernel (sec. 5.2.1)",
     "mboa": "MBOA, algorithm 11: model-based mean from learned linear models (eq. 5.2, 5.4)",
@@ -246,7 +251,7 @@ def headline(
 
 EXPERIMENT = Experiment(
     name="policy-search",
-    title="policy search on the chapter-5 benchmarks (model-free baselines)",
+    title="policy search on the chapter-5 benchmarks: BOA, MBOA, DYNA-Q and baselines",
     config_cls=PolicySearchConfig,
     algorithms=ALGORITHMS,
     run_cell=run_cell,
@@ -257,14 +262,14 @@ EXPERIMENT = Experiment(
         "the algorithm recommends after x episodes of experience: the incumbent (highest "
         "estimated return so far) for random-search, cma-es and the BO searches, the current "
         "parameters for "
-        "olpomdp, the greedy policy of the current Q for q-cmac and lspi, the current "
+        "olpomdp, the greedy policy of the current Q for q-cmac, dyna-q and lspi, the current "
         "policy for ppo; evaluation episodes are not experience"
     ),
     headline=headline,
 )
 
 _MODEL_FREE = ("random-search", "cma-es", "olpomdp", "q-cmac", "ppo")
-_BO = ("boa-se", "boa-bbk", "mboa")
+_THESIS_METHODS = ("boa-se", "boa-bbk", "mboa", "dyna-q")
 _QUICK = {"eval_every": 10, "eval_episodes": 4, "bo.max_policies": 40}
 
 FIGURES = (
@@ -272,7 +277,7 @@ FIGURES = (
         id="fig5.4",
         title="mountain car: BOA (SE, BBK), MBOA (poor, hand features), Combined; 40 runs",
         experiment="policy-search",
-        algorithms=(*_BO, "mboa-hand", "mboa-bbk", *_MODEL_FREE),
+        algorithms=(*_THESIS_METHODS, "mboa-hand", "mboa-bbk", *_MODEL_FREE),
         settings={"env": "mountain-car", "episodes": 200, "eval_every": 10},
         runs=40,
         quick_settings={**_QUICK, "episodes": 40},
@@ -282,7 +287,7 @@ FIGURES = (
         id="fig5.5",
         title="acrobot: BOA (SE, BBK), MBOA, Combined, model-free baselines; 40 runs",
         experiment="policy-search",
-        algorithms=(*_BO, "mboa-bbk", *_MODEL_FREE, "lspi"),
+        algorithms=(*_THESIS_METHODS, "mboa-bbk", *_MODEL_FREE, "lspi"),
         settings={"env": "acrobot", "episodes": 200, "eval_every": 10},
         runs=40,
         quick_settings={**_QUICK, "episodes": 40},
@@ -292,7 +297,7 @@ FIGURES = (
         id="fig5.6",
         title="cart-pole: MBOA and BOA-BBK balance in ~30 episodes, Q/OLPOMDP need >= 1250",
         experiment="policy-search",
-        algorithms=(*_BO, *_MODEL_FREE, "lspi"),
+        algorithms=(*_THESIS_METHODS, *_MODEL_FREE, "lspi"),
         settings={"env": "cartpole", "episodes": 1500, "eval_every": 50},
         runs=20,
         quick_settings={**_QUICK, "episodes": 60},
@@ -302,7 +307,7 @@ FIGURES = (
         id="fig5.7",
         title="planar arm: BBK fixes on a near-optimal policy almost immediately",
         experiment="policy-search",
-        algorithms=(*_BO, *_MODEL_FREE),
+        algorithms=(*_THESIS_METHODS, *_MODEL_FREE),
         settings={"env": "arm", "episodes": 1200, "eval_every": 50},
         runs=20,
         quick_settings={**_QUICK, "episodes": 60},
@@ -312,7 +317,7 @@ FIGURES = (
         id="fig5.8",
         title="bicycle: MBOA (linear ARD kernel, 20 initial policies) against LSPI; 300 episodes",
         experiment="policy-search",
-        algorithms=("mboa", "lspi", "boa-bbk", "mboa-bbk", *_MODEL_FREE),
+        algorithms=("mboa", "lspi", "boa-bbk", "mboa-bbk", "dyna-q", *_MODEL_FREE),
         settings={
             "env": "bicycle",
             "episodes": 300,

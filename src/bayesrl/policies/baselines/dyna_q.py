@@ -1,0 +1,266 @@
+"""DYNA-Q with a CMAC and learned linear models, the thesis's model-based baseline (sec. 5.3.1).
+
+DYNA-Q (Sutton 1990, "Integrated architectures for learning, planning, and reacting based on
+approximating dynamic programming") interleaves three processes on one action-value function:
+direct Q-learning from real experience, learning a model of the domain, and *planning*,
+Q-learning updates on transitions the model simulates from previously visited states.
+
+Wilson (2012, sec. 5.3.1) makes two changes, both kept here:
+
+- The model is the one MBOA uses, the linear transition and reward models of eq. 5.4
+  (:class:`~bayesrl.inference.linear_dynamics.LinearDynamicsModel`), refitted on all real
+  data after every episode. Continuous states cannot be enumerated for planning, so the
+  learner keeps a dictionary of past observations and samples the states to plan from it;
+  the action values over these continuous states are the CMAC of Q-CMAC
+  (:mod:`bayesrl.policies.baselines.q_cmac`).
+- Planning happens only between episodes, never between steps: after each real episode the
+  learner performs :attr:`DynaQSettings.planning_samples` (200,000 in the thesis) simulated
+  one-step updates.
+
+The real steps are exactly those of :func:`~bayesrl.policies.baselines.q_cmac.q_cmac`
+(ε-greedy actions, a Q-learning update and an ε annealing step after each), so with no planning
+samples the learner reproduces Q-CMAC. Planning runs in vectorised batches,
+:func:`planning_update`, an approximation of sequential updates explained there.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from bayesrl.envs.core import FloatArray, check_choice, check_positive_int
+from bayesrl.inference.linear_dynamics import (
+    FEATURE_KINDS,
+    LinearDynamicsModel,
+    default_features,
+)
+from bayesrl.policies.baselines.q_cmac import (
+    GreedyController,
+    QCMACSettings,
+    TileQFunction,
+    _tile_coder,
+    action_set,
+)
+from bayesrl.policies.learners import Checkpoint, PolicySearchProblem
+from bayesrl.policies.rollout import Trajectories
+
+
+@dataclass(frozen=True)
+class DynaQSettings:
+    """Settings of :func:`dyna_q`.
+
+    The thesis gives only the number of planning samples; the CMAC, learning rate and
+    exploration defaults are those of :class:`~bayesrl.policies.baselines.q_cmac.QCMACSettings`.
+    """
+
+    q: QCMACSettings = field(default_factory=QCMACSettings)
+    """The action-value function, its learning rate, discount and ε-greedy exploration; used
+    alike by the real and the planning updates."""
+    planning_samples: int = 200_000
+    """Simulated one-step updates after each real episode (200,000 in sec. 5.3.1); 0 turns
+    planning off, leaving Q-CMAC."""
+    planning_batch: int = 1000
+    """Simulated transitions per vectorised planning update (see :func:`planning_update`);
+    the last batch of an episode takes the remainder of ``planning_samples``."""
+    model_features: Literal["poor", "hand"] = "poor"
+    """Feature maps of the linear model (sec. 5.3.2): ``"poor"`` generic linear features for
+    any domain, ``"hand"`` the hand-constructed ones (mountain car only); see
+    :func:`~bayesrl.inference.linear_dynamics.default_features`."""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.q, QCMACSettings):
+            raise ValueError(f"q must be a QCMACSettings, got {self.q!r}")
+        if (
+            isinstance(self.planning_samples, bool)
+            or not isinstance(self.planning_samples, int | np.integer)
+            or self.planning_samples < 0
+        ):
+            raise ValueError(
+                f"planning_samples must be a non-negative integer, got {self.planning_samples!r}"
+            )
+        check_positive_int("planning_batch", self.planning_batch)
+        check_choice("model_features", self.model_features, FEATURE_KINDS)
+
+
+def planning_update(
+    q: TileQFunction,
+    tiles: NDArray[np.int64],
+    actions: NDArray[np.int64],
+    rewards: FloatArray,
+    next_tiles: NDArray[np.int64],
+    terminal: NDArray[np.bool_],
+    discount: float,
+    learning_rate: float,
+) -> FloatArray:
+    """One batch of Q-learning updates on simulated transitions, applied to ``q`` in place.
+
+    Every sample j = (s, a, r, s′) gets the TD error of the weights before the batch,
+
+        δ_j = r + γ max_a′ Q(s′, a′) − Q(s, a)    (δ_j = r − Q(s, a) if s′ is terminal).
+
+    A sequential update moves each of the ``n_tilings`` active weights of (s, a) by
+    α δ_j / n_tilings (α = ``learning_rate``). Simply summing these moves over a batch
+    overshoots: c samples sharing a weight act like one step of size c α, which diverges once
+    c α > 2, and a batch of 1000 samples from a few hundred visited tiles exceeds that (on
+    mountain car the summed updates take the weights to 1e67 within one episode's planning).
+    So a weight touched c_i times instead moves by
+
+        Δw_i = (1 − (1 − α)^c_i) / n_tilings · mean of δ_j over the c_i samples,
+
+    which is what c_i sequential updates of one state towards a fixed target do to its value.
+    With c_i = 1 this is the sequential update, so the batch equals sequential updates when
+    its samples touch disjoint weights; otherwise it is a semi-synchronous approximation
+    (Sutton & Barto 1998, sec. 4.5) whose targets lag by at most one batch.
+
+    Args:
+        q: the action values, updated in place.
+        tiles: ``B x n_tilings`` active tiles of the sampled states s.
+        actions: ``B`` action indices a.
+        rewards: ``B`` rewards r.
+        next_tiles: ``B x n_tilings`` active tiles of the next states s′.
+        terminal: ``B`` booleans, true where s′ is terminal.
+        discount: γ.
+        learning_rate: α, the fraction of δ one update removes at (s, a).
+
+    Returns:
+        ``B`` TD errors δ_j before the update.
+    """
+    n_actions = q.weights.shape[1]
+    bootstrap = np.where(terminal, 0.0, q.values(next_tiles).max(axis=-1))
+    current = q.weights[tiles, actions[:, None]].sum(axis=-1)
+    delta = rewards + discount * bootstrap - current
+    # Flat indices into q.weights (row-major, n_features x n_actions), one per active tile.
+    flat = (tiles * n_actions + actions[:, None]).ravel()
+    touched, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
+    sums = np.bincount(inverse, weights=np.repeat(delta, tiles.shape[1]), minlength=touched.size)
+    factor = (1.0 - (1.0 - learning_rate) ** counts) / tiles.shape[1]
+    q.weights.reshape(-1)[touched] += factor * sums / counts
+    return delta
+
+
+def dyna_q(
+    problem: PolicySearchProblem, settings: DynaQSettings, rng: np.random.Generator
+) -> Iterator[Checkpoint]:
+    """DYNA-Q (Sutton 1990) with a CMAC, learned linear models and planning between episodes.
+
+    Each episode runs one system of ``problem.core`` for up to ``problem.max_steps`` steps
+    exactly as :func:`~bayesrl.policies.baselines.q_cmac.q_cmac` does: ε-greedy actions with
+    a direct Q-learning update and an ε annealing step after every real step (DYNA-Q's
+    direct reinforcement learning). After the episode:
+
+    1. the linear model (eq. 5.4, ``settings.model_features``) is refitted from scratch on
+       every real step so far, as MBOA does;
+    2. ``settings.planning_samples`` simulated transitions are drawn in batches of
+       ``settings.planning_batch``: states uniformly from the dictionary of past observations
+       (every observation at which a real action was taken), actions uniformly from the
+       action set, (s′, r) predicted by the model, s′ terminal where ``core.terminal`` holds;
+       each batch updates Q by :func:`planning_update`.
+
+    Planning does not anneal ε, which counts real steps. ``problem``'s policy class is not
+    used: the policy is greedy in Q. A checkpoint follows every episode, after its planning,
+    with the greedy policy of a snapshot of Q; its ``info`` holds the real episode's return
+    Σ_t γ^t r_t (``problem.gamma``), its length, the current ε and the mean |δ| of the last
+    planning batch (0 without planning).
+
+    Args:
+        problem: the task; ``problem.episodes`` real episodes are run.
+        settings: the learner's settings.
+        rng: every random choice (start states, exploration, ties, dynamics, planning
+            samples).
+
+    Yields:
+        One :class:`~bayesrl.policies.learners.Checkpoint` per episode; its controller is a
+        :class:`~bayesrl.policies.baselines.q_cmac.GreedyController`.
+
+    Raises:
+        ValueError: for ``model_features="hand"`` on a domain without hand features, or bad
+            tile-coder ranges, before any episode is run.
+    """
+    core = problem.core
+    qs = settings.q
+    # Fail before the first episode rather than at the first model fit.
+    features = default_features(core, settings.model_features)
+    actions = action_set(core.action_space, qs.box_actions)
+    n_actions = len(actions)
+    coder = _tile_coder(problem, qs)
+    q = TileQFunction(
+        coder, np.full((coder.n_features, n_actions), qs.initial_value / coder.n_tilings)
+    )
+    step_size = qs.learning_rate / coder.n_tilings
+    epsilon = qs.epsilon
+    history: list[Trajectories] = []
+    visited: list[FloatArray] = []
+
+    for episode in range(1, problem.episodes + 1):
+        state = core.reset(1, rng)
+        observations = [core.observe(state)[0].copy()]
+        taken: list[int] = []
+        rewards: list[float] = []
+        tiles = coder(observations[0])
+        ret, gamma_t, terminal = 0.0, 1.0, False
+        while len(taken) < problem.max_steps and not terminal:
+            if rng.random() < epsilon:
+                a = int(rng.integers(n_actions))
+            else:
+                a = int(q.greedy(tiles, rng))
+            result = core.step(state, actions[a : a + 1], rng)
+            state = result.state
+            observations.append(core.observe(state)[0].copy())
+            next_tiles = coder(observations[-1])
+            reward, terminal = float(result.reward[0]), bool(result.terminated[0])
+            target = reward if terminal else reward + qs.discount * q.values(next_tiles).max()
+            q.td_update(tiles, a, target, step_size)
+            epsilon = max(qs.epsilon_min, epsilon * qs.epsilon_decay)
+            taken.append(a)
+            rewards.append(reward)
+            ret += gamma_t * reward
+            gamma_t *= problem.gamma
+            tiles = next_tiles
+        obs = np.array(observations)
+        history.append(_episode_record(obs, actions[taken], np.array(rewards), terminal))
+        visited.append(obs[:-1])
+
+        mean_abs_delta = 0.0
+        if settings.planning_samples > 0:
+            model = LinearDynamicsModel.fit(history, core, features)
+            states = np.concatenate(visited)
+            remaining = settings.planning_samples
+            while remaining > 0:
+                size = min(settings.planning_batch, remaining)
+                remaining -= size
+                s = states[rng.integers(len(states), size=size)]
+                b = rng.integers(n_actions, size=size)
+                s_next, r = model.predict(s, actions[b])
+                delta = planning_update(
+                    q, coder(s), b, r, coder(s_next), core.terminal(s_next),
+                    qs.discount, qs.learning_rate,
+                )  # fmt: skip
+            mean_abs_delta = float(np.abs(delta).mean())
+        info = {
+            "return": ret,
+            "steps": float(len(taken)),
+            "epsilon": epsilon,
+            "planning_td_error": mean_abs_delta,
+        }
+        yield Checkpoint(episode, GreedyController(q.copy(), actions), info)
+
+
+def _episode_record(
+    observations: FloatArray, env_actions: NDArray[Any], rewards: FloatArray, terminated: bool
+) -> Trajectories:
+    """One real episode as a batch-of-one :class:`Trajectories`, the model fit's input."""
+    steps = len(rewards)
+    return Trajectories(
+        observations=observations[None],
+        actions=env_actions[None],
+        rewards=rewards[None],
+        log_probs=np.zeros((1, steps)),
+        mask=np.ones((1, steps), dtype=bool),
+        terminated=np.array([terminated]),
+        theta=np.zeros((1, 0)),
+        theta_index=np.zeros(1, dtype=np.int64),
+    )
