@@ -337,3 +337,28 @@ def test_bad_input_raises_value_error_naming_the_argument(rng) -> None:
         )
     with pytest.raises(ValueError, match="features"):
         bank.append(sample(THETAS[:1], 2, rng), lambda obs: features(obs)[..., :2])
+
+
+def test_gaussian_sufficient_statistics_equal_the_step_by_step_log_likelihood() -> None:
+    """The linear-Gaussian fast path is an identity: same values and gradients as log_prob."""
+    from bayesrl.envs import CartPoleCore
+    from bayesrl.inference.divergence import _log_likelihood_chunk
+    from bayesrl.policies import policy_for, rollout
+
+    core = CartPoleCore(max_steps=80)
+    policy = policy_for(core)
+    rng = np.random.default_rng(4)
+    traj = rollout(core, policy, rng.uniform(-1, 1, size=(3, policy.dim)), 4, rng)
+    bank = TrajectoryBank.from_trajectories(traj, core.features)
+    theta = torch.tensor(rng.uniform(-1, 1, size=(5, policy.dim)), requires_grad=True)
+    fast = trajectory_log_likelihood(policy, theta, bank)
+    slow = _log_likelihood_chunk(policy, bank, theta)
+    torch.testing.assert_close(fast, slow, rtol=1e-10, atol=1e-8)
+    (g_fast,) = torch.autograd.grad(fast.sum(), theta)
+    (g_slow,) = torch.autograd.grad(slow.sum(), theta)
+    torch.testing.assert_close(g_fast, g_slow, rtol=1e-10, atol=1e-8)
+    # The recorded behaviour log-likelihood of each episode is recovered at its own θ.
+    own = trajectory_log_likelihood(policy, torch.as_tensor(traj.theta), bank)
+    torch.testing.assert_close(
+        own[bank.owner, torch.arange(bank.n_trajectories)], bank.log_likelihood
+    )

@@ -331,6 +331,46 @@ def _log_likelihood_chunk(
     return torch.where(bank.mask, log_prob, 0.0).sum(dim=-1)
 
 
+def _gaussian_statistics(
+    policy: LinearGaussianPolicy, bank: TrajectoryBank
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per-trajectory sufficient statistics of a linear-Gaussian policy's log-likelihood.
+
+    Σ_t ‖a_t − Wφ_t‖² = Σ_t ‖a_t‖² − 2⟨W, Σ_t a_t φ_tᵀ⟩ + ⟨W Σ_t φ_t φ_tᵀ, W⟩, so the
+    log-likelihood of any W needs only (Σ‖a‖², Σ aφᵀ, Σ φφᵀ, T) per trajectory: O(D·F²)
+    per candidate instead of O(T·D·F). Cached on the bank until it grows.
+    """
+    cached = getattr(bank, "_gaussian_cache", None)
+    if cached is not None and cached[0] == bank.n_trajectories:
+        return cached[1]
+    mask = bank.mask.to(torch.float64)
+    actions = bank.actions.reshape(*bank.mask.shape, policy.action_dim) * mask[..., None]
+    phi = bank.features * mask[..., None]
+    stats = (
+        (actions**2).sum(dim=(-1, -2)),
+        torch.einsum("ntd,ntf->ndf", actions, phi),
+        torch.einsum("ntf,ntg->nfg", phi, phi),
+        mask.sum(dim=-1),
+    )
+    bank._gaussian_cache = (bank.n_trajectories, stats)  # type: ignore[attr-defined]
+    return stats
+
+
+def _gaussian_log_likelihood(
+    policy: LinearGaussianPolicy, bank: TrajectoryBank, theta: torch.Tensor
+) -> torch.Tensor:
+    """``b x d`` → ``b x N``: the exact log-likelihood from :func:`_gaussian_statistics`."""
+    s_aa, s_aphi, s_phiphi, count = _gaussian_statistics(policy, bank)
+    w = theta.reshape(-1, policy.action_dim, policy.n_features)
+    quadratic = (
+        s_aa[None]
+        - 2.0 * torch.einsum("bdf,ndf->bn", w, s_aphi)
+        + torch.einsum("bdf,nfg,bdg->bn", w, s_phiphi, w)
+    )
+    const = policy.action_dim * (math.log(policy.noise_std) + 0.5 * math.log(2.0 * math.pi))
+    return -0.5 * quadratic / policy.noise_std**2 - const * count[None]
+
+
 def trajectory_log_likelihood(
     policy: Policy,
     theta: torch.Tensor | ArrayLike,
@@ -342,6 +382,10 @@ def trajectory_log_likelihood(
 
     Thesis sec. 5.2.2: the start-state and transition terms of log P(ξ | θ) do not depend on
     θ and cancel in every ratio the estimators use, so they are left out.
+
+    For a :class:`~bayesrl.policies.parametric.LinearGaussianPolicy` the sum is computed
+    exactly from per-trajectory sufficient statistics (a quadratic form in θ), without
+    touching the T steps again; for softmax policies it is ``policy.log_prob`` step by step.
 
     Memory: the largest intermediate of ``policy.log_prob`` (logits before the reduction over
     features) has about b · N · T · d elements for b parameter vectors. The batch is split into
@@ -368,6 +412,10 @@ def trajectory_log_likelihood(
     if isinstance(max_elements, bool) or not isinstance(max_elements, int) or max_elements <= 0:
         raise ValueError(f"max_elements must be a positive integer, got {max_elements!r}")
     flat = theta.reshape(-1, policy.dim)
+    if isinstance(policy, LinearGaussianPolicy):
+        return _gaussian_log_likelihood(policy, bank, flat).reshape(
+            *theta.shape[:-1], bank.n_trajectories
+        )
     per_theta = bank.n_trajectories * bank.horizon * policy.dim
     size = max(1, max_elements // max(per_theta, 1))
     chunk_fn = partial(_log_likelihood_chunk, policy, bank)

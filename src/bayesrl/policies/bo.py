@@ -50,8 +50,9 @@ class BOSettings:
     """α of the behaviour kernel exp(−αD) (the thesis uses 1)."""
     se_kernel: Literal["se", "se-ard", "linear-ard"] = "se"
     """Kernel of BOA/MBOA: se (fixed ρ), se-ard (fitted lengthscales), linear-ard (bicycle)."""
-    acquisition: Literal["ei", "logei"] = "ei"
-    """Expected improvement, analytic (ei) or its log (logei, better conditioned)."""
+    acquisition: Literal["ei", "logei"] = "logei"
+    """Expected improvement (eq. 5.1), analytic (ei) or its logarithm (logei: the same
+    maximiser, without the vanishing gradients of ei far from the incumbent)."""
     rollouts: int = 10
     """N, roll-outs of π_θ in the learned models per model-based mean value (eq. 5.2)."""
     model_features: Literal["poor", "hand"] = "poor"

@@ -1,0 +1,100 @@
+"""Execute every notebook in ``notebooks/`` at its SMOKE_TEST settings and check its numbers.
+
+Each notebook runs top to bottom in a kernel on this interpreter (``sys.executable``) with
+``SMOKE_TEST=1``. A final cell is appended that prints the notebook's ``results`` dict as JSON.
+The chapter-5 notebook's numbers are then checked against thresholds measured at those
+settings, with margin.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+import nbformat
+import pytest
+from jupyter_client.kernelspec import KernelSpec, KernelSpecManager
+from jupyter_client.manager import KernelManager
+from nbclient import NotebookClient
+
+NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
+RESULTS_MARKER = "__NOTEBOOK_RESULTS__"
+CELL_TIMEOUT = 120  # seconds per cell
+
+
+class _CurrentInterpreter(KernelSpecManager):
+    """Resolves every kernel name to an ipykernel on the running interpreter."""
+
+    def get_kernel_spec(self, kernel_name: str) -> KernelSpec:
+        return KernelSpec(
+            argv=[sys.executable, "-m", "ipykernel_launcher", "-f", "{connection_file}"],
+            display_name=f"Python ({sys.executable})",
+            language="python",
+        )
+
+
+def run_notebook(path: Path) -> dict[str, Any]:
+    """Execute ``path`` with SMOKE_TEST=1; return its ``results`` dict (or {} if none)."""
+    nb = nbformat.read(path, as_version=4)
+    nb.cells.append(
+        nbformat.v4.new_code_cell(
+            "import json\n"
+            "if 'results' in globals():\n"
+            f"    print({RESULTS_MARKER!r} + json.dumps(results))"
+        )
+    )
+    client = NotebookClient(
+        nb,
+        timeout=CELL_TIMEOUT,
+        km=KernelManager(kernel_spec_manager=_CurrentInterpreter()),
+        resources={"metadata": {"path": str(path.parent)}},
+    )
+    previous = os.environ.get("SMOKE_TEST")
+    os.environ["SMOKE_TEST"] = "1"  # inherited by the kernel process
+    try:
+        client.execute()
+    finally:
+        if previous is None:
+            del os.environ["SMOKE_TEST"]
+        else:
+            os.environ["SMOKE_TEST"] = previous
+    for output in nb.cells[-1].outputs:
+        for line in output.get("text", "").splitlines():
+            if line.startswith(RESULTS_MARKER):
+                return json.loads(line.removeprefix(RESULTS_MARKER))
+    return {}
+
+
+def check_ch5(results: dict[str, Any]) -> None:
+    """Numbers measured at the smoke settings (cap 200 steps, 10 episodes), with margin.
+
+    A balancing policy earns about 1200 (200 steps and the 1000 bonus), a dropped pole a few
+    tens. Measured: MBOA's incumbent 1199.9 (1199.4 on fresh episodes); BOA's GP at its
+    incumbent 1133 ± 182 against 1199 observed (the fitted noise keeps it from interpolating
+    exactly); fitted β 0.73.
+    """
+    assert results["smoke_test"] is True
+    assert results["mboa_final_estimate"] > 1000.0
+    assert results["mboa_final_evaluated"] > 1000.0
+    # The GP follows its data up to the fitted noise: the slice at t = 0 is the incumbent.
+    observed = results["boa_observed_best"]
+    assert observed > 1000.0
+    assert results["slice_posterior_mean_at_incumbent"] == pytest.approx(observed, abs=200.0)
+    assert results["slice_posterior_sd_at_incumbent"] < 400.0
+    for key in ("beta_fitted", "mboa_beta_last_iteration"):
+        assert math.isfinite(results[key])
+
+
+CHECKS = {"ch5_bayesian_optimisation.ipynb": check_ch5}
+
+
+@pytest.mark.parametrize("path", sorted(NOTEBOOKS.glob("*.ipynb")), ids=lambda p: p.name)
+def test_notebook_executes(path: Path) -> None:
+    results = run_notebook(path)
+    check = CHECKS.get(path.name)
+    if check is not None:
+        check(results)
