@@ -144,6 +144,7 @@ class BehaviourKernel(Kernel):
         self.alpha = alpha
         self.raw_alpha.requires_grad_(fit_alpha)
         self._observed_cache: tuple[int, Tensor] | None = None
+        self._gram_cache: tuple[tuple[int, float], Tensor] | None = None
 
     @property
     def alpha(self) -> Tensor:
@@ -165,10 +166,21 @@ class BehaviourKernel(Kernel):
         return self._observed_cache[1]
 
     def observed_gram(self) -> Tensor:
-        """exp(−α D̂) over the bank's policies, projected onto the PSD cone."""
+        """exp(−α D̂) over the bank's policies, projected onto the PSD cone.
+
+        Cached while the bank and a fixed α stay the same: the acquisition optimiser asks for
+        it at every evaluation, and the eigendecomposition dominates otherwise.
+        """
+        key = (self.bank.n_policies, float(self.alpha))
+        if not self.raw_alpha.requires_grad and self._gram_cache is not None:
+            if self._gram_cache[0] == key:
+                return self._gram_cache[1]
         gram = torch.exp(-self.alpha * self.observed_distances())
         values, vectors = torch.linalg.eigh(gram)
-        return (vectors * values.clamp_min(self.psd_floor)) @ vectors.transpose(-1, -2)
+        projected = (vectors * values.clamp_min(self.psd_floor)) @ vectors.transpose(-1, -2)
+        if not self.raw_alpha.requires_grad:
+            self._gram_cache = (key, projected.detach())
+        return projected
 
     def _match(self, x: Tensor) -> Tensor:
         """Index of the bank policy equal to each row of ``x`` (``... x n``), −1 if none."""
