@@ -138,3 +138,37 @@ def test_sigkill_loses_only_cells_in_flight(tmp_path: Path) -> None:
     ref_args = [a if a != str(out) else str(reference) for a in args]
     subprocess.run(ref_args, check=True, capture_output=True)
     assert (out / "curves.csv").read_text() == (reference / "curves.csv").read_text()
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
+def test_pool_workers_die_with_a_killed_parent(tmp_path: Path) -> None:
+    out = tmp_path / "orphans"
+    args = [
+        str(Path(sys.executable).parent / "bayesrl"), "run", "policy-search",
+        "--algorithms", "cma-es", "--runs", "4", "--workers", "2", "--quiet", "--out", str(out),
+        "--set", "env=cartpole", "--set", "episodes=400", "--set", "eval_every=100",
+    ]  # fmt: skip
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    children: list[int] = []
+    deadline = time.time() + 60
+    while time.time() < deadline and len(children) < 2:
+        ps = subprocess.run(
+            ["ps", "-o", "pid=", "--ppid", str(proc.pid)], capture_output=True, text=True
+        )
+        children = [int(p) for p in ps.stdout.split()]
+        time.sleep(0.2)
+    assert children, "the pool should have started workers"
+    time.sleep(3)  # let the workers import and run their initializer
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    deadline = time.time() + 10
+    alive = children
+    while time.time() < deadline and alive:
+        alive = [
+            p
+            for p in children
+            if Path(f"/proc/{p}").exists()
+            and "Z" not in Path(f"/proc/{p}/stat").read_text().split()[2]
+        ]
+        time.sleep(0.2)
+    assert alive == []

@@ -14,6 +14,7 @@ only the cells in flight.
 
 from __future__ import annotations
 
+import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -162,13 +163,29 @@ def _run_sequential(
         yield cell, execute_cell(experiment, algorithm=cell.algorithm, run=cell.run, **args)
 
 
+def _die_with_parent() -> None:
+    """Pool-worker initializer: on Linux, ask to be killed when the parent process dies.
+
+    A parent killed by a signal runs no clean-up, and its spawned workers would otherwise
+    compute their cells to the end, orphaned, results lost (PR_SET_PDEATHSIG, prctl(2)).
+    """
+    if sys.platform.startswith("linux"):
+        import ctypes
+        import signal
+
+        pr_set_pdeathsig = 1
+        ctypes.CDLL(None).prctl(pr_set_pdeathsig, signal.SIGKILL)
+
+
 def _run_pool(
     experiment: str, cells: Sequence[Cell], args: dict[str, Any], workers: int
 ) -> Iterator[tuple[Cell, tuple[CellResult, float]]]:
     if not cells:
         return
     # Spawned, not forked: torch and PyTensor hold threads and locks a fork would copy.
-    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+    with ProcessPoolExecutor(
+        max_workers=workers, mp_context=get_context("spawn"), initializer=_die_with_parent
+    ) as pool:
         futures = {
             pool.submit(execute_cell, experiment, algorithm=c.algorithm, run=c.run, **args): c
             for c in cells
