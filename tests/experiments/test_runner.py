@@ -145,8 +145,8 @@ def test_pool_workers_die_with_a_killed_parent(tmp_path: Path) -> None:
     out = tmp_path / "orphans"
     args = [
         str(Path(sys.executable).parent / "bayesrl"), "run", "policy-search",
-        "--algorithms", "cma-es", "--runs", "4", "--workers", "2", "--quiet", "--out", str(out),
-        "--set", "env=cartpole", "--set", "episodes=400", "--set", "eval_every=100",
+        "--algorithms", "cma-es", "--runs", "40", "--workers", "2", "--quiet", "--out", str(out),
+        "--set", "env=cartpole", "--set", "episodes=100", "--set", "eval_every=50",
     ]  # fmt: skip
     proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     children: list[int] = []
@@ -158,7 +158,9 @@ def test_pool_workers_die_with_a_killed_parent(tmp_path: Path) -> None:
         children = [int(p) for p in ps.stdout.split()]
         time.sleep(0.2)
     assert children, "the pool should have started workers"
-    time.sleep(3)  # let the workers import and run their initializer
+    # A finished cell means the workers ran their initializer and are taking tasks.
+    while time.time() < deadline + 120 and not list(out.glob("cells/*.json")):
+        time.sleep(0.1)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     deadline = time.time() + 10
