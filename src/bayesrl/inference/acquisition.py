@@ -19,6 +19,7 @@ cart-pole: DIRECT's 2000 evaluations took minutes per BO iteration).
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from typing import Literal
 
@@ -89,7 +90,13 @@ def maximize_acquisition(
             return acq(tensor).detach().numpy().astype(np.float64)
 
     if method == "lbfgs":
-        with torch.random.fork_rng():
+        with torch.random.fork_rng(), warnings.catch_warnings():
+            # The behaviour kernel's estimated cross-covariances can give slightly negative
+            # predictive variances, which GPyTorch clamps (documented in BehaviourKernel);
+            # L-BFGS-B then often stops "abnormally" on the kink and BoTorch retries from
+            # new starts. Both are expected here and would flood every BO iteration's output.
+            warnings.filterwarnings("ignore", message="Negative variance values detected")
+            warnings.filterwarnings("ignore", message="Optimization failed")
             torch.manual_seed(int(rng.integers(2**31 - 1)))
             candidate, value = optimize_acqf(
                 acq,
