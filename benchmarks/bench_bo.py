@@ -1,0 +1,260 @@
+"""Wall time of one Bayesian-optimisation iteration (refit + acquisition) for SE, BBK and MBOA.
+
+One iteration is assembled exactly as in :func:`bayesrl.policies.bo.bayesian_optimisation`
+with the default :class:`~bayesrl.policies.bo.BOSettings` (ρ = 1, α = 1, N = 10 model
+roll-outs, "poor" model features, BOSettings' acquisition (log expected improvement, or
+analytic EI if the default says "ei"; the "max acq" column is its value), optimiser "auto": L-BFGS-B
+through BoTorch's ``optimize_acqf`` for SE and BBK, CMA-ES for MBOA): build the kernel (and
+for MBOA refit the linear domain models and build the model-based mean), fit the return GP
+with ``fit_return_gp``, and maximise the acquisition with ``maximize_acquisition``.
+The timed span is that refit plus the acquisition optimisation; making the roll-outs and the
+behaviour kernel's trajectory bank (which the BO loop grows incrementally) is not timed.
+
+Data: n = 25, 100, 300 policies θ ~ U[−1, 1]^d (seed 0), each evaluated by ONE episode of at
+most HORIZON = 100 steps (the roll-out horizon; the MBOA model roll-outs use the same
+horizon), on d = 12 (planar arm), d = 16 (mountain car) and d = 100 (bicycle). The short
+horizon keeps data generation and the behaviour kernel (cost ∝ n·T per candidate) quick;
+the header prints the spread of the generated returns (on mountain car no random policy
+reaches the goal within 100 steps, so every return is −100).
+
+Timing: ``time.perf_counter``; each method first runs one untimed warm-up iteration; a
+cell is timed once, and when that took under REPEAT_BELOW seconds twice more, reporting the
+median. A cell whose time, extrapolated linearly in n from the previous n of its row,
+would exceed CELL_BUDGET seconds is printed as "skipped (reason)", except the two target
+cells, which are always measured.
+
+Targets: BBK at n = 100, d = 16 under 3 s; MBOA at n = 100, d = 100 under 10 s;
+``optimize_acqf`` (L-BFGS-B) at least 5x faster than DIRECT (scipy, 2000 evaluations) on the
+same SE model (n = 100, d = 12) at an equal or better acquisition value (printed as the
+ratio of the two EI values, from the difference of the log values under LogEI). The last line is
+the BBK target cell's seconds.
+
+Run: ``.venv/bin/python benchmarks/bench_bo.py``.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+
+import numpy as np
+import torch
+from botorch.acquisition import ExpectedImprovement, LogExpectedImprovement
+from botorch.exceptions.warnings import NumericsWarning
+from gpytorch.kernels import Kernel, ScaleKernel
+from gpytorch.means import Mean
+
+from bayesrl.envs import make_core
+from bayesrl.envs.core import BatchedCore
+from bayesrl.inference.acquisition import AcquisitionSettings, maximize_acquisition
+from bayesrl.inference.divergence import TrajectoryBank
+from bayesrl.inference.linear_dynamics import LinearDynamicsModel, model_returns
+from bayesrl.inference.return_gp import fit_return_gp
+from bayesrl.models.return_gp import (
+    BehaviourKernel,
+    ModelBasedMean,
+    return_gp,
+    squared_exponential_kernel,
+)
+from bayesrl.policies import Policy, Trajectories, policy_for, rollout
+from bayesrl.policies.bo import BOSettings
+
+HORIZON = 100
+EPISODES_PER_POLICY = 1
+SIZES = (25, 100, 300)
+DOMAINS = {12: "bayesrl/PlanarArm-v0", 16: "bayesrl/MountainCar-v0", 100: "bayesrl/Bicycle-v0"}
+METHODS = ("se", "bbk", "mboa")
+TARGET_CELLS = {("bbk", 100, 16): 3.0, ("mboa", 100, 100): 10.0}
+CELL_BUDGET = 45.0
+REPEAT_BELOW = 2.0
+DATA_SEED = 0
+ITERATION_SEED = 1
+SETTINGS = BOSettings()
+ACQUISITION = LogExpectedImprovement if SETTINGS.acquisition == "logei" else ExpectedImprovement
+
+warnings.filterwarnings("ignore", category=NumericsWarning)  # if BOSettings asks for legacy EI
+
+
+@dataclass(frozen=True)
+class Data:
+    """n evaluated policies of one domain, as the BO loop holds them after n evaluations."""
+
+    core: BatchedCore
+    policy: Policy
+    trajectories: Trajectories
+    bank: TrajectoryBank
+    train_x: torch.Tensor
+    train_y: torch.Tensor
+
+
+@dataclass(frozen=True)
+class Timing:
+    fit: float
+    acquisition: float
+    value: float
+
+    @property
+    def total(self) -> float:
+        return self.fit + self.acquisition
+
+
+def make_data(env_id: str, n: int, seed: int = DATA_SEED) -> Data:
+    core = make_core(env_id)
+    policy = policy_for(core)
+    rng = np.random.default_rng(seed)
+    thetas = rng.uniform(-1.0, 1.0, size=(n, policy.dim))
+    trajectories = rollout(core, policy, thetas, EPISODES_PER_POLICY, rng, HORIZON)
+    values = trajectories.mean_returns()
+    return Data(
+        core=core,
+        policy=policy,
+        trajectories=trajectories,
+        bank=TrajectoryBank.from_trajectories(trajectories, core.features),
+        train_x=torch.as_tensor(thetas, dtype=torch.float64),
+        train_y=torch.as_tensor(values, dtype=torch.float64)[:, None],
+    )
+
+
+def bo_iteration(
+    data: Data,
+    method: str,
+    acq_settings: AcquisitionSettings = SETTINGS.acq,
+    seed: int = ITERATION_SEED,
+) -> Timing:
+    """One BO iteration as in ``bayesian_optimisation``: refit, then maximise EI (timed)."""
+    rng = np.random.default_rng(seed)
+    dim = data.policy.dim
+    start = time.perf_counter()
+    kernel: Kernel
+    mean: Mean | None = None
+    if method == "bbk":
+        kernel = ScaleKernel(BehaviourKernel(data.policy, data.bank, SETTINGS.alpha))
+    else:
+        kernel = squared_exponential_kernel(dim, SETTINGS.rho)
+    if method == "mboa":
+        dynamics = LinearDynamicsModel.fit(
+            [data.trajectories],
+            data.core,
+            SETTINGS.model_features,
+            env_action=data.policy.env_action,
+        )
+        model_seed = int(rng.integers(2**31 - 1))
+
+        def simulated(batch: np.ndarray) -> np.ndarray:
+            return model_returns(
+                dynamics,
+                data.core,
+                data.policy,
+                batch,
+                SETTINGS.rollouts,
+                HORIZON,
+                model_seed,
+            )
+
+        mean = ModelBasedMean(simulated)
+    model = fit_return_gp(return_gp(data.train_x, data.train_y, kernel, mean))
+    fitted = time.perf_counter()
+    acq = ACQUISITION(model, best_f=float(data.train_y.max()))
+    _, value = maximize_acquisition(acq, dim, acq_settings, rng, differentiable=method != "mboa")
+    return Timing(fitted - start, time.perf_counter() - fitted, value)
+
+
+def timed(run: Callable[[], Timing]) -> Timing:
+    """One timing, or the median (by total) of three when the first is quick."""
+    first = run()
+    if first.total >= REPEAT_BELOW:
+        return first
+    runs = sorted([first, run(), run()], key=lambda t: t.total)
+    return runs[1]
+
+
+def main() -> None:
+    print(
+        f"bench_bo: one BO iteration (refit + EI maximisation), {EPISODES_PER_POLICY} episode "
+        f"per policy, horizon {HORIZON} steps, θ ~ U[-1, 1]^d (seed {DATA_SEED}); "
+        f"acquisition '{SETTINGS.acquisition}', optimiser 'auto' (lbfgs for se/bbk, cma-es "
+        f"for mboa), rho={SETTINGS.rho}, alpha={SETTINGS.alpha}, "
+        f"{SETTINGS.rollouts} model roll-outs; torch threads {torch.get_num_threads()}"
+    )
+    data = {(d, n): make_data(env_id, n) for d, env_id in DOMAINS.items() for n in SIZES}
+    for d, env_id in DOMAINS.items():
+        y = data[(d, max(SIZES))].train_y.squeeze(-1).numpy()
+        print(
+            f"  d={d:<3} {env_id:<24} returns of the {len(y)} policies: min {y.min():.2f}, "
+            f"max {y.max():.2f}, std {y.std():.2f}, {len(np.unique(y))} distinct"
+        )
+    for method in METHODS:  # untimed warm-up of every code path
+        bo_iteration(data[(16, min(SIZES))], method)
+
+    print(f"{'kernel':<7}{'d':>5}{'n':>6}{'fit s':>10}{'acq s':>10}{'total s':>10}{'max acq':>12}")
+    results: dict[tuple[str, int, int], Timing] = {}
+    for method in METHODS:
+        for d in DOMAINS:
+            previous: tuple[int, float] | None = None
+            for n in SIZES:
+                cell = (method, n, d)
+                head = f"{method:<7}{d:>5}{n:>6}"
+                predicted = None if previous is None else previous[1] * n / previous[0]
+                if cell not in TARGET_CELLS and predicted is not None and predicted > CELL_BUDGET:
+                    print(
+                        f"{head}  skipped (predicted {predicted:.0f} s from n={previous[0]} "
+                        f"> budget {CELL_BUDGET:.0f} s)"
+                    )
+                    previous = (n, predicted)
+                    continue
+                timing = timed(lambda data=data[(d, n)], method=method: bo_iteration(data, method))
+                results[cell] = timing
+                previous = (n, timing.total)
+                print(
+                    f"{head}{timing.fit:>10.2f}{timing.acquisition:>10.2f}"
+                    f"{timing.total:>10.2f}{timing.value:>12.4g}"
+                )
+
+    # optimize_acqf (L-BFGS-B) against DIRECT on the same fitted SE model.
+    compare = data[(12, 100)]
+    model = fit_return_gp(
+        return_gp(compare.train_x, compare.train_y, squared_exponential_kernel(12, SETTINGS.rho))
+    )
+    acq = ACQUISITION(model, best_f=float(compare.train_y.max()))
+    optimiser_times: dict[str, float] = {}
+    optimiser_values: dict[str, float] = {}
+    for optimizer in ("lbfgs", "direct"):
+        settings = replace(SETTINGS.acq, optimizer=optimizer)
+        maximize_acquisition(acq, 12, settings, np.random.default_rng(ITERATION_SEED))
+        times, values = [], []
+        for _ in range(3 if optimizer == "lbfgs" else 1):
+            start = time.perf_counter()
+            _, value = maximize_acquisition(
+                acq, 12, settings, np.random.default_rng(ITERATION_SEED)
+            )
+            times.append(time.perf_counter() - start)
+            values.append(value)
+        optimiser_times[optimizer] = statistics.median(times)
+        optimiser_values[optimizer] = values[0]
+        print(
+            f"SE n=100 d=12 EI maximisation, {optimizer:<6}: {optimiser_times[optimizer]:.3f} s, "
+            f"{SETTINGS.acquisition} {optimiser_values[optimizer]:.6g}"
+        )
+    speedup = optimiser_times["direct"] / optimiser_times["lbfgs"]
+    gap = optimiser_values["lbfgs"] - optimiser_values["direct"]
+    value_ratio = (
+        float(np.exp(gap))
+        if SETTINGS.acquisition == "logei"
+        else (optimiser_values["lbfgs"] / optimiser_values["direct"])
+    )
+    print(
+        f"lbfgs vs direct: speed-up = {speedup:.1f} (target >= 5), "
+        f"EI lbfgs / EI direct = {value_ratio:.3f} (target >= 1)"
+    )
+    for (method, n, d), target in TARGET_CELLS.items():
+        seconds = results[(method, n, d)].total
+        print(f"{method} n={n} d={d}: {seconds:.2f} s (target < {target:.0f} s)")
+    bbk = results[("bbk", 100, 16)].total
+    print(f"bench_bo: bbk n=100 d=16 seconds = {bbk:.2f}")
+
+
+if __name__ == "__main__":
+    main()
