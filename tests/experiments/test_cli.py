@@ -152,8 +152,8 @@ def test_demo_writes_table_plots_and_report(tmp_path: Path, capsys, monkeypatch)
     assert main(["demo", "--quiet", "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
     assert "bayesrl/CartPole-v0" in out and "cma-es" in out and "demo wall time" in out
-    assert (tmp_path / "policy-search-cartpole" / "report.html").exists()
-    assert (tmp_path / "policy-search-cartpole" / "curves.png").exists()
+    assert (tmp_path / "policy-search-cartpole-random-search-cma-es" / "report.html").exists()
+    assert (tmp_path / "policy-search-cartpole-random-search-cma-es" / "curves.png").exists()
 
 
 def test_console_script_is_installed() -> None:

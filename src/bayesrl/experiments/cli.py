@@ -38,6 +38,12 @@ DEMO_RUNS: tuple[tuple[str, tuple[str, ...], dict[str, Any], int], ...] = (
         {"env": "arm", "episodes": 100, "eval_every": 10, "eval_episodes": 5},
         4,
     ),
+    (
+        "policy-search",
+        ("boa-se", "mboa", "random-search"),
+        {"env": "cartpole", "episodes": 20, "eval_every": 5, "eval_episodes": 5},
+        2,
+    ),
 )
 
 
@@ -228,7 +234,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     print("Reference controllers and random policies of the thesis's policy classes:")
     print(controller_table(16, args.seed))
     for name, algorithms, settings, runs in DEMO_RUNS:
-        target = out / f"{name}-{settings.get('env', 'default')}"
+        target = out / f"{name}-{settings.get('env', 'default')}-{'-'.join(algorithms[:2])}"
         print(f"\n{name} {settings} x {runs} runs:")
         report = _run(name, list(algorithms), runs, args.seed, settings, target, args)
         _print_report(report)
