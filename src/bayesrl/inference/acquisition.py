@@ -81,6 +81,23 @@ def maximize_acquisition(
 
     All randomness (start points, CMA-ES) is drawn from ``rng``.
     """
+    with warnings.catch_warnings():
+        # Predictive variances a hair below zero — round-off at the data for any kernel, and
+        # the behaviour kernel's estimated cross-covariances (see BehaviourKernel) — are
+        # clamped by GPyTorch; L-BFGS-B then often stops "abnormally" on the kink and BoTorch
+        # retries from new starts. Both are expected and would flood every BO iteration.
+        warnings.filterwarnings("ignore", message="Negative variance values detected")
+        warnings.filterwarnings("ignore", message="Optimization failed")
+        return _maximize(acq, dim, settings, rng, differentiable)
+
+
+def _maximize(
+    acq: AcquisitionFunction,
+    dim: int,
+    settings: AcquisitionSettings,
+    rng: np.random.Generator,
+    differentiable: bool,
+) -> tuple[np.ndarray, float]:
     method = resolve_optimizer(settings, dim, differentiable)
     bounds = torch.tensor([[-1.0] * dim, [1.0] * dim], dtype=torch.float64)
 
@@ -90,13 +107,7 @@ def maximize_acquisition(
             return acq(tensor).detach().numpy().astype(np.float64)
 
     if method == "lbfgs":
-        with torch.random.fork_rng(), warnings.catch_warnings():
-            # The behaviour kernel's estimated cross-covariances can give slightly negative
-            # predictive variances, which GPyTorch clamps (documented in BehaviourKernel);
-            # L-BFGS-B then often stops "abnormally" on the kink and BoTorch retries from
-            # new starts. Both are expected here and would flood every BO iteration's output.
-            warnings.filterwarnings("ignore", message="Negative variance values detected")
-            warnings.filterwarnings("ignore", message="Optimization failed")
+        with torch.random.fork_rng():
             torch.manual_seed(int(rng.integers(2**31 - 1)))
             candidate, value = optimize_acqf(
                 acq,
