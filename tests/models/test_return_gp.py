@@ -124,3 +124,14 @@ def test_behaviour_kernel_for_new_policies_uses_the_importance_sampled_divergenc
     two_new = torch.stack([torch.zeros(policy.dim), torch.ones(policy.dim)]).double()
     with pytest.raises(ValueError, match="use q=1 acquisition"):
         kernel(two_new, two_new).to_dense()
+
+
+def test_behaviour_kernel_keeps_candidates_on_observed_policies_in_the_graph() -> None:
+    """A candidate equal to an evaluated θ uses the data-based estimate (zero gradient), and
+    a batch of only such candidates can still be differentiated (BoTorch's L-BFGS-B step)."""
+    _, _, kernel, x = _bank_and_kernel()
+    candidate = x[:2].clone().requires_grad_(True)
+    k = kernel(candidate, x).to_dense()
+    torch.testing.assert_close(k.detach(), kernel.observed_gram()[:2])
+    (grad,) = torch.autograd.grad(k.sum(), candidate)
+    assert torch.equal(grad, torch.zeros_like(grad))

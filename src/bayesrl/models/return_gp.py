@@ -222,6 +222,14 @@ class BehaviourKernel(Kernel):
                         "undefined (no trajectories of either); use q=1 acquisition"
                     )
                 k = torch.where(new_new, torch.ones_like(k), k)
+        # A candidate that lands exactly on an evaluated policy (L-BFGS-B often ends on the
+        # box's corners, where earlier picks lie too) takes the data-based estimate, which
+        # does not depend on θ; keep it in the autograd graph with a zero gradient, else a
+        # batch of such candidates has no path to θ and BoTorch's gradient call fails.
+        if x1.requires_grad:
+            k = k + 0.0 * x1.sum(-1)[..., :, None]
+        if x2.requires_grad:
+            k = k + 0.0 * x2.sum(-1)[..., None, :]
         if diag:
             return k.diagonal(dim1=-2, dim2=-1)
         return k
