@@ -60,13 +60,23 @@ def execute_cell(
     progress: bool,
 ) -> tuple[CellResult, float]:
     """Run one cell from plain data (picklable: used by every backend)."""
+    import torch
+
     from bayesrl.experiments.registry import get_experiment
 
-    experiment = get_experiment(experiment_name)
-    config = config_from_dict(experiment.config_cls, config_data)
-    start = time.perf_counter()
-    result = experiment.run_cell(config, algorithm, cell_rng(seed, run), progress=progress)
-    return result, time.perf_counter() - start
+    # One torch thread in every cell, whatever runs it: Ray workers start with one thread,
+    # local processes with one per core, and reductions split across threads round
+    # differently. Cells are the unit of parallelism anyway. The caller's setting is restored.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        experiment = get_experiment(experiment_name)
+        config = config_from_dict(experiment.config_cls, config_data)
+        start = time.perf_counter()
+        result = experiment.run_cell(config, algorithm, cell_rng(seed, run), progress=progress)
+        return result, time.perf_counter() - start
+    finally:
+        torch.set_num_threads(threads)
 
 
 @dataclass
