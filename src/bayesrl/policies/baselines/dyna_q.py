@@ -42,8 +42,9 @@ from bayesrl.policies.baselines.q_cmac import (
     GreedyController,
     QCMACSettings,
     TileQFunction,
-    _tile_coder,
     action_set,
+    q_learning_episode,
+    tile_coder,
 )
 from bayesrl.policies.learners import Checkpoint, PolicySearchProblem
 from bayesrl.policies.rollout import Trajectories
@@ -186,43 +187,21 @@ def dyna_q(
     features = default_features(core, settings.model_features)
     actions = action_set(core.action_space, qs.box_actions)
     n_actions = len(actions)
-    coder = _tile_coder(problem, qs)
+    coder = tile_coder(problem, qs)
     q = TileQFunction(
         coder, np.full((coder.n_features, n_actions), qs.initial_value / coder.n_tilings)
     )
-    step_size = qs.learning_rate / coder.n_tilings
     epsilon = qs.epsilon
     history: list[Trajectories] = []
     visited: list[FloatArray] = []
 
     for episode in range(1, problem.episodes + 1):
-        state = core.reset(1, rng)
-        observations = [core.observe(state)[0].copy()]
-        taken: list[int] = []
-        rewards: list[float] = []
-        tiles = coder(observations[0])
-        ret, gamma_t, terminal = 0.0, 1.0, False
-        while len(taken) < problem.max_steps and not terminal:
-            if rng.random() < epsilon:
-                a = int(rng.integers(n_actions))
-            else:
-                a = int(q.greedy(tiles, rng))
-            result = core.step(state, actions[a : a + 1], rng)
-            state = result.state
-            observations.append(core.observe(state)[0].copy())
-            next_tiles = coder(observations[-1])
-            reward, terminal = float(result.reward[0]), bool(result.terminated[0])
-            target = reward if terminal else reward + qs.discount * q.values(next_tiles).max()
-            q.td_update(tiles, a, target, step_size)
-            epsilon = max(qs.epsilon_min, epsilon * qs.epsilon_decay)
-            taken.append(a)
-            rewards.append(reward)
-            ret += gamma_t * reward
-            gamma_t *= problem.gamma
-            tiles = next_tiles
-        obs = np.array(observations)
-        history.append(_episode_record(obs, actions[taken], np.array(rewards), terminal))
-        visited.append(obs[:-1])
+        run = q_learning_episode(problem, q, actions, qs, epsilon, rng)
+        epsilon = run.epsilon
+        history.append(
+            _episode_record(run.observations, actions[run.actions], run.rewards, run.terminated)
+        )
+        visited.append(run.observations[:-1])
 
         mean_abs_delta = 0.0
         if settings.planning_samples > 0:
@@ -241,8 +220,8 @@ def dyna_q(
                 )  # fmt: skip
             mean_abs_delta = float(np.abs(delta).mean())
         info = {
-            "return": ret,
-            "steps": float(len(taken)),
+            "return": run.ret,
+            "steps": float(run.steps),
             "epsilon": epsilon,
             "planning_td_error": mean_abs_delta,
         }

@@ -257,7 +257,8 @@ class GreedyController:
         return self.actions[self.q.greedy(self.q.coder(obs), rng)]
 
 
-def _tile_coder(problem: PolicySearchProblem, settings: QCMACSettings) -> TileCoder:
+def tile_coder(problem: PolicySearchProblem, settings: QCMACSettings) -> TileCoder:
+    """The CMAC of ``settings`` on ``problem``'s observations (hashed past ``memory_size``)."""
     if settings.low is None or settings.high is None:
         low, high = observation_range(problem.core)
     else:
@@ -274,6 +275,76 @@ def _tile_coder(problem: PolicySearchProblem, settings: QCMACSettings) -> TileCo
     return TileCoder(
         low, high, settings.n_tilings, settings.n_tiles, settings.offsets, settings.memory_size
     )
+
+
+@dataclass(frozen=True)
+class QEpisode:
+    """One real episode of :func:`q_learning_episode`.
+
+    Attributes:
+        observations: ``(T+1) x obs_dim`` observations s_0 … s_T.
+        actions: ``T`` indices into the action set.
+        rewards: ``T`` rewards.
+        terminated: whether s_T is terminal (not a time-limit cut).
+        ret: Σ_t γ^t r_t with γ = ``problem.gamma``.
+        epsilon: ε after the episode's annealing steps.
+    """
+
+    observations: FloatArray
+    actions: NDArray[np.int64]
+    rewards: FloatArray
+    terminated: bool
+    ret: float
+    epsilon: float
+
+    @property
+    def steps(self) -> int:
+        return len(self.actions)
+
+
+def q_learning_episode(
+    problem: PolicySearchProblem,
+    q: TileQFunction,
+    actions: NDArray[Any],
+    settings: QCMACSettings,
+    epsilon: float,
+    rng: np.random.Generator,
+) -> QEpisode:
+    """One ε-greedy episode on one system of ``problem.core``, updating ``q`` after every step.
+
+    The update moves Q(s, a) towards r + γ max_a′ Q(s′, a′), or r where s′ is terminal; ε is
+    annealed after every step. Shared by :func:`q_cmac` and DYNA-Q's real steps.
+    """
+    core, coder = problem.core, q.coder
+    step_size = settings.learning_rate / coder.n_tilings
+    state = core.reset(1, rng)
+    observations = [core.observe(state)[0].copy()]
+    taken: list[int] = []
+    rewards: list[float] = []
+    tiles = coder(observations[0])
+    ret, discount, terminal = 0.0, 1.0, False
+    while len(taken) < problem.max_steps and not terminal:
+        if rng.random() < epsilon:
+            a = int(rng.integers(len(actions)))
+        else:
+            a = int(q.greedy(tiles, rng))
+        result = core.step(state, actions[a : a + 1], rng)
+        state = result.state
+        observations.append(core.observe(state)[0].copy())
+        next_tiles = coder(observations[-1])
+        reward, terminal = float(result.reward[0]), bool(result.terminated[0])
+        target = reward if terminal else reward + settings.discount * q.values(next_tiles).max()
+        q.td_update(tiles, a, target, step_size)
+        epsilon = max(settings.epsilon_min, epsilon * settings.epsilon_decay)
+        taken.append(a)
+        rewards.append(reward)
+        ret += discount * reward
+        discount *= problem.gamma
+        tiles = next_tiles
+    return QEpisode(
+        np.array(observations), np.array(taken, dtype=np.int64), np.array(rewards),
+        terminal, ret, epsilon,
+    )  # fmt: skip
 
 
 def q_cmac(
@@ -304,34 +375,13 @@ def q_cmac(
     """
     core = problem.core
     actions = action_set(core.action_space, settings.box_actions)
-    coder = _tile_coder(problem, settings)
+    coder = tile_coder(problem, settings)
     weights = np.full((coder.n_features, len(actions)), settings.initial_value / coder.n_tilings)
     q = TileQFunction(coder, weights)
-    step_size = settings.learning_rate / coder.n_tilings
     epsilon = settings.epsilon
-    n_actions = len(actions)
 
     for episode in range(1, problem.episodes + 1):
-        state = core.reset(1, rng)
-        tiles = coder(core.observe(state))[0]
-        ret, discount, steps = 0.0, 1.0, 0
-        while steps < problem.max_steps:
-            steps += 1
-            if rng.random() < epsilon:
-                a = int(rng.integers(n_actions))
-            else:
-                a = int(q.greedy(tiles, rng))
-            result = core.step(state, actions[a : a + 1], rng)
-            state = result.state
-            next_tiles = coder(core.observe(state))[0]
-            reward, terminal = float(result.reward[0]), bool(result.terminated[0])
-            target = reward if terminal else reward + settings.discount * q.values(next_tiles).max()
-            q.td_update(tiles, a, target, step_size)
-            epsilon = max(settings.epsilon_min, epsilon * settings.epsilon_decay)
-            ret += discount * reward
-            discount *= problem.gamma
-            tiles = next_tiles
-            if terminal:
-                break
-        info = {"return": ret, "steps": float(steps), "epsilon": epsilon}
+        run = q_learning_episode(problem, q, actions, settings, epsilon, rng)
+        epsilon = run.epsilon
+        info = {"return": run.ret, "steps": float(run.steps), "epsilon": epsilon}
         yield Checkpoint(episode, GreedyController(q.copy(), actions), info)
