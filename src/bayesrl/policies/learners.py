@@ -132,6 +132,24 @@ def parametric_controller(policy: Policy, theta: FloatArray, core: BatchedCore) 
     return act
 
 
+def run_controller(
+    core: BatchedCore,
+    controller: Controller,
+    n_episodes: int,
+    rng: np.random.Generator,
+    horizon: int | None = None,
+) -> Trajectories:
+    """``n_episodes`` episodes of ``controller`` in one batch (log-probabilities recorded 0)."""
+
+    def act(
+        rows: NDArray[np.int64], obs: FloatArray, rng: np.random.Generator
+    ) -> tuple[NDArray[Any], NDArray[Any], FloatArray]:
+        a = controller(obs, rng)
+        return a, a, np.zeros(len(rows))
+
+    return simulate(core, act, n_episodes, rng, horizon)
+
+
 def evaluate(
     core: BatchedCore,
     controller: Controller,
@@ -141,11 +159,4 @@ def evaluate(
     gamma: float = 1.0,
 ) -> float:
     """Mean return of ``n_episodes`` fresh episodes of ``controller``, in one batch."""
-
-    def act(
-        rows: NDArray[np.int64], obs: FloatArray, rng: np.random.Generator
-    ) -> tuple[NDArray[Any], NDArray[Any], FloatArray]:
-        a = controller(obs, rng)
-        return a, a, np.zeros(len(rows))
-
-    return float(simulate(core, act, n_episodes, rng, horizon).returns(gamma).mean())
+    return float(run_controller(core, controller, n_episodes, rng, horizon).returns(gamma).mean())

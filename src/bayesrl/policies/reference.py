@@ -19,7 +19,8 @@ from bayesrl.envs.cartpole import CartPoleCore
 from bayesrl.envs.core import BatchedCore, FloatArray
 from bayesrl.envs.mountain_car import MountainCarCore
 from bayesrl.envs.planar_arm import PlanarArmCore
-from bayesrl.policies.rollout import Trajectories, simulate
+from bayesrl.policies import learners
+from bayesrl.policies.rollout import Trajectories
 
 Controller = Callable[[FloatArray], NDArray[Any]]
 
@@ -108,12 +109,5 @@ def run_controller(
     rng: np.random.Generator,
     horizon: int | None = None,
 ) -> Trajectories:
-    """Run a deterministic controller for ``n_episodes`` episodes in one batch."""
-
-    def act(
-        rows: NDArray[np.int64], obs: FloatArray, rng: np.random.Generator
-    ) -> tuple[NDArray[Any], NDArray[Any], FloatArray]:
-        a = controller(obs)
-        return a, a, np.zeros(len(rows))
-
-    return simulate(core, act, n_episodes, rng, horizon)
+    """Run a deterministic controller ``obs -> actions`` for ``n_episodes`` in one batch."""
+    return learners.run_controller(core, lambda obs, _: controller(obs), n_episodes, rng, horizon)
