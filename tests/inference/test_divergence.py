@@ -362,3 +362,33 @@ def test_gaussian_sufficient_statistics_equal_the_step_by_step_log_likelihood() 
     torch.testing.assert_close(
         own[bank.owner, torch.arange(bank.n_trajectories)], bank.log_likelihood
     )
+
+
+@pytest.mark.parametrize(
+    ("env_id", "horizon"),
+    [
+        ("bayesrl/MountainCar-v0", 60),  # two actions (the softplus normaliser)
+        ("bayesrl/Acrobot-v0", 40),  # three actions (the shifted log-sum-exp)
+        ("bayesrl/PlanarArm-v0", 30),  # three controllers
+    ],
+)
+def test_softmax_fast_path_equals_the_step_by_step_log_likelihood(
+    env_id: str, horizon: int
+) -> None:
+    """The softmax fast path (linear statistic + real-step normaliser) is an identity."""
+    from bayesrl.inference.divergence import _log_likelihood_chunk, _softmax_statistics
+
+    core = make_core(env_id, max_steps=horizon)
+    policy = policy_for(core)
+    rng = np.random.default_rng(5)
+    traj = rollout(core, policy, rng.uniform(-1, 1, size=(4, policy.dim)), 3, rng)
+    bank = TrajectoryBank.from_trajectories(traj, core.features)
+    theta = torch.tensor(rng.uniform(-3, 3, size=(6, policy.dim)), requires_grad=True)
+    fast = trajectory_log_likelihood(policy, theta, bank)
+    slow = _log_likelihood_chunk(policy, bank, theta)
+    torch.testing.assert_close(fast, slow, rtol=1e-10, atol=1e-8)
+    (g_fast,) = torch.autograd.grad(fast.sum(), theta)
+    (g_slow,) = torch.autograd.grad(slow.sum(), theta)
+    torch.testing.assert_close(g_fast, g_slow, rtol=1e-10, atol=1e-8)
+    _, steps, _ = _softmax_statistics(policy, bank)
+    assert steps.shape[0] == int(bank.mask.sum())  # padded steps are skipped

@@ -371,6 +371,62 @@ def _gaussian_log_likelihood(
     return -0.5 * quadratic / policy.noise_std**2 - const * count[None]
 
 
+def _softmax_statistics(
+    policy: SoftmaxPolicy, bank: TrajectoryBank
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The parts of a softmax policy's log-likelihood that do not depend on θ.
+
+    Σ_t log π(a_t | s_t, θ) = ⟨θ, Σ_t e(a_t) ⊗ φ_t⟩ − Σ_t Σ_k logsumexp_b θ_{k,b} · φ_t: the
+    first term is linear in θ through one ``d``-vector per trajectory; the second needs the
+    real steps only. Returns (``N x d`` linear statistics, ``M x F`` features of the M real
+    steps, stacked without padding, ``M`` trajectory of each step). Cached until the bank
+    grows.
+    """
+    cached = getattr(bank, "_softmax_cache", None)
+    if cached is not None and cached[0] == bank.n_trajectories:
+        return cached[1]
+    actions = policy._factored(bank.actions)  # N x T x K
+    onehot = torch.nn.functional.one_hot(actions, policy.n_actions).to(torch.float64)
+    onehot = onehot * bank.mask[..., None, None]
+    linear = torch.einsum("ntka,ntf->nkaf", onehot, bank.features).reshape(-1, policy.dim)
+    step_owner = torch.arange(bank.n_trajectories)[:, None].expand_as(bank.mask)[bank.mask]
+    stats = (linear, bank.features[bank.mask], step_owner)
+    bank._softmax_cache = (bank.n_trajectories, stats)  # type: ignore[attr-defined]
+    return stats
+
+
+def _log_sum_exp_last(x: torch.Tensor) -> torch.Tensor:
+    """log Σ exp over a short last axis; several times faster than ``torch.logsumexp`` there.
+
+    Two actions: x₀ + softplus(x₁ − x₀). More: shift by the (detached) maximum — the
+    result does not depend on the shift, so its gradient is exact without the max's.
+    """
+    if x.shape[-1] == 2:
+        return x[..., 0] + torch.nn.functional.softplus(x[..., 1] - x[..., 0])
+    shift = x.detach().amax(dim=-1, keepdim=True)
+    return (x - shift).exp().sum(dim=-1).log() + shift.squeeze(-1)
+
+
+def _softmax_log_likelihood(
+    policy: SoftmaxPolicy, bank: TrajectoryBank, theta: torch.Tensor
+) -> torch.Tensor:
+    """``b x d`` → ``b x N`` from :func:`_softmax_statistics`.
+
+    The generic path evaluates ``policy.log_prob`` on the padded ``b x N x T x K x A x F``
+    broadcast; this one multiplies the ``M x F`` real-step features by the ``F x K·A``
+    weights (BLAS), so it skips padded steps and never materialises the feature axis.
+    """
+    linear, steps, step_owner = _softmax_statistics(policy, bank)
+    k, a, f = policy.n_factors, policy.n_actions, policy.n_features
+    weights = theta.reshape(-1, k * a, f).transpose(-1, -2)  # b x F x K·A
+    logits = (steps @ weights).reshape(theta.shape[0], -1, k, a)  # b x M x K x A
+    normaliser = _log_sum_exp_last(logits).sum(dim=-1)  # b x M
+    per_trajectory = torch.zeros(
+        (theta.shape[0], bank.n_trajectories), dtype=torch.float64
+    ).index_add(1, step_owner, normaliser)
+    return theta @ linear.T - per_trajectory
+
+
 def trajectory_log_likelihood(
     policy: Policy,
     theta: torch.Tensor | ArrayLike,
@@ -385,10 +441,14 @@ def trajectory_log_likelihood(
 
     For a :class:`~bayesrl.policies.parametric.LinearGaussianPolicy` the sum is computed
     exactly from per-trajectory sufficient statistics (a quadratic form in θ), without
-    touching the T steps again; for softmax policies it is ``policy.log_prob`` step by step.
+    touching the T steps again. For a :class:`~bayesrl.policies.parametric.SoftmaxPolicy`
+    the linear part is a per-trajectory statistic and the normaliser is one matrix product
+    over the M real (unpadded) steps. Any other policy class goes through
+    ``policy.log_prob`` on the padded steps.
 
-    Memory: the largest intermediate of ``policy.log_prob`` (logits before the reduction over
-    features) has about b · N · T · d elements for b parameter vectors. The batch is split into
+    Memory: the largest intermediate has about b · M · K · A elements for b parameter vectors
+    of a softmax policy (the logits of the M real steps), b · N · T · d for the generic path
+    (logits before the reduction over features). The batch is split into
     chunks of at most ``max_elements`` such elements. Without gradients this bounds the peak
     memory to a few times ``max_elements`` float64 values. With gradients each chunk is
     checkpointed (its intermediates are recomputed in the backward pass), so the bound still
@@ -416,9 +476,16 @@ def trajectory_log_likelihood(
         return _gaussian_log_likelihood(policy, bank, flat).reshape(
             *theta.shape[:-1], bank.n_trajectories
         )
-    per_theta = bank.n_trajectories * bank.horizon * policy.dim
+    chunk_fn: Callable[[torch.Tensor], torch.Tensor]
+    if isinstance(policy, SoftmaxPolicy):
+        per_theta = (
+            _softmax_statistics(policy, bank)[1].shape[0] * policy.n_factors * policy.n_actions
+        )
+        chunk_fn = partial(_softmax_log_likelihood, policy, bank)
+    else:
+        per_theta = bank.n_trajectories * bank.horizon * policy.dim
+        chunk_fn = partial(_log_likelihood_chunk, policy, bank)
     size = max(1, max_elements // max(per_theta, 1))
-    chunk_fn = partial(_log_likelihood_chunk, policy, bank)
     if size >= flat.shape[0]:
         out = chunk_fn(flat)
     else:
