@@ -135,3 +135,35 @@ def test_behaviour_kernel_keeps_candidates_on_observed_policies_in_the_graph() -
     torch.testing.assert_close(k.detach(), kernel.observed_gram()[:2])
     (grad,) = torch.autograd.grad(k.sum(), candidate)
     assert torch.equal(grad, torch.zeros_like(grad))
+
+
+def test_median_distance_is_the_median_of_the_distinct_pairs() -> None:
+    from bayesrl.inference.divergence import observed_divergence
+
+    policy, bank, kernel, _ = _bank_and_kernel()
+    d = observed_divergence(policy, bank)
+    pairs = [float(d[i, j]) for i in range(4) for j in range(i + 1, 4)]
+    assert kernel.median_distance() == pytest.approx(float(torch.tensor(pairs).median()))
+
+
+def test_output_scale_prior_keeps_a_good_mean_from_collapsing_the_kernel() -> None:
+    """MBOA with an exact simulator and pure-noise residuals (seed 1): without the output-
+    scale prior, maximum likelihood puts the output scale at 2.8e-9 (measured), so σ(θ) ≈ 0
+    and expected improvement has nothing to explore with; the prior keeps it at ~7e-4."""
+    from gpytorch.priors import GammaPrior
+
+    from bayesrl.inference.return_gp import fit_return_gp
+    from bayesrl.models.return_gp import OUTPUTSCALE_PRIOR
+
+    rng = np.random.default_rng(1)
+
+    def eta(theta: np.ndarray) -> np.ndarray:
+        return 10.0 * np.sin(2 * theta[:, 0]) - 3.0 * theta[:, 1] ** 2
+
+    x = torch.as_tensor(rng.uniform(-1, 1, size=(200, 2)))
+    y = torch.as_tensor(eta(x.numpy()) + rng.normal(0, 1.0, size=200))[:, None]
+    model = fit_return_gp(return_gp(x, y, squared_exponential_kernel(2, 1.0), ModelBasedMean(eta)))
+    prior = {name: p for name, _, p, *_ in model.covar_module.named_priors()}
+    assert isinstance(prior["outputscale_prior"], GammaPrior)
+    assert float(prior["outputscale_prior"].concentration) == OUTPUTSCALE_PRIOR[0]
+    assert float(model.covar_module.outputscale) > 1e-4

@@ -82,6 +82,32 @@ def test_bbk_and_mboa_run_on_cartpole_and_report_beta() -> None:
     assert bbk[1].info["incumbent_estimate"] == model_based[1].info["incumbent_estimate"]
 
 
+@pytest.mark.parametrize("mode", ["fixed", "median", "fitted"])
+def test_alpha_modes_of_the_behaviour_kernel(mode: str) -> None:
+    """fixed: α = alpha; median and fitted (its starting point): α·median D̂ = alpha."""
+    from bayesrl.inference.divergence import TrajectoryBank
+    from bayesrl.policies import rollout
+    from bayesrl.policies.bo import behaviour_kernel_for
+
+    core = CartPoleCore(max_steps=50)
+    problem = PolicySearchProblem(core, policy_for(core), episodes=6)
+    rng = np.random.default_rng(0)
+    thetas = rng.uniform(-1, 1, size=(5, problem.policy.dim))
+    bank = TrajectoryBank.from_trajectories(
+        rollout(core, problem.policy, thetas, 2, rng), core.features
+    )
+    kernel = behaviour_kernel_for(problem, bank, BOSettings(alpha=0.7, alpha_mode=mode))
+    alpha = float(kernel.alpha)
+    if mode == "fixed":
+        assert alpha == pytest.approx(0.7)
+    else:
+        assert alpha * kernel.median_distance() == pytest.approx(0.7)
+        assert kernel.median_distance() > 1.0  # cart-pole's D̂ is large: α = 1 is too wide
+    assert kernel.raw_alpha.requires_grad == (mode == "fitted")
+    with pytest.raises(ValueError, match="alpha_mode"):
+        BOSettings(alpha_mode="mean")  # type: ignore[arg-type]
+
+
 def test_max_policies_stops_the_search_early() -> None:
     core = OneShotCore()
     policy = LinearGaussianPolicy(n_features=1, action_dim=2, noise_std=1e-3, low=-1.0, high=1.0)

@@ -22,6 +22,7 @@ fits.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import Any
 
@@ -32,6 +33,7 @@ from botorch.models.transforms.outcome import Standardize
 from gpytorch.constraints import Positive
 from gpytorch.kernels import Kernel, RBFKernel, ScaleKernel
 from gpytorch.means import Mean, ZeroMean
+from gpytorch.priors import GammaPrior
 from torch import Tensor
 
 from bayesrl.inference.divergence import (
@@ -165,6 +167,20 @@ class BehaviourKernel(Kernel):
             self._observed_cache = (n, observed_divergence(self.policy, self.bank))
         return self._observed_cache[1]
 
+    def median_distance(self) -> float:
+        """The median D̂ over pairs of distinct observed policies (NaN with fewer than two).
+
+        The scale of D̂ grows with the horizon and the policy's determinism (KL sums over
+        steps), so a fixed α that suits one domain can make exp(−αD̂) ≈ 0 between every pair
+        in another; α = c / median D̂ (the median heuristic for kernel widths) puts the
+        typical pair at exp(−c) whatever the scale.
+        """
+        n = self.bank.n_policies
+        if n < 2:
+            return math.nan
+        pairs = self.observed_distances()[torch.triu_indices(n, n, offset=1).unbind()]
+        return float(pairs.median())
+
     def observed_gram(self) -> Tensor:
         """exp(−α D̂) over the bank's policies, projected onto the PSD cone.
 
@@ -276,6 +292,15 @@ class ModelBasedMean(Mean):
         return self.beta * (self.simulated(x) - self.shift) / self.scale
 
 
+#: Gamma(concentration, rate) prior on the output scale of a ``ScaleKernel`` that has none:
+#: BoTorch's classic default (``get_matern_kernel_with_gamma_prior``). Without it, maximum
+#: likelihood can drive the output scale to ~1e-70 — every return explained by the mean and
+#: i.i.d. noise — when a good model-based mean fits the returns (MBOA) or a fixed ρ is too
+#: wide for the return surface (BOA, ρ = 1 on cart-pole); the posterior σ(θ) is then ≈ 0
+#: everywhere and expected improvement stops exploring.
+OUTPUTSCALE_PRIOR = (2.0, 0.15)
+
+
 def return_gp(
     train_X: Tensor,
     train_Y: Tensor,
@@ -291,11 +316,22 @@ def return_gp(
             ``ScaleKernel(BehaviourKernel(...))``.
         mean_module: ``None`` for BOA's zero mean, or a :class:`ModelBasedMean` (MBOA),
             whose standardisation constants are set here from the outcome transform.
+
+    A ``ScaleKernel`` without an output-scale prior gets :data:`OUTPUTSCALE_PRIOR`.
     """
     if train_X.ndim != 2 or train_Y.shape != (train_X.shape[0], 1):
         raise ValueError(
             f"train_X must be n x d and train_Y n x 1, got {tuple(train_X.shape)} and "
             f"{tuple(train_Y.shape)}"
+        )
+    if isinstance(covar_module, ScaleKernel) and not any(
+        name == "outputscale_prior" for name, *_ in covar_module.named_priors()
+    ):
+        covar_module.register_prior(
+            "outputscale_prior",
+            GammaPrior(*OUTPUTSCALE_PRIOR),
+            lambda module: module.outputscale,
+            lambda module, value: module._set_outputscale(value),
         )
     transform = Standardize(m=1)
     model = SingleTaskGP(

@@ -47,7 +47,13 @@ class BOSettings:
     rho: float = 1.0
     """ρ of the squared-exponential kernel, eq. 5.3 (fixed, tuned per domain in the thesis)."""
     alpha: float = 1.0
-    """α of the behaviour kernel exp(−αD) (the thesis uses 1)."""
+    """α of the behaviour kernel exp(−αD) (the thesis uses 1); under alpha_mode median or
+    fitted, the constant c of α = c / median D̂ instead."""
+    alpha_mode: Literal["fixed", "median", "fitted"] = "fixed"
+    """How the behaviour kernel's α is set at each refit: fixed (α = alpha, the thesis),
+    median (α = alpha / median D̂ over the observed pairs, the median heuristic: D̂ grows
+    with the horizon, so a fixed α can make the kernel ≈ 0 between all policies), or fitted
+    (maximum marginal likelihood with the output scale and noise, started at median)."""
     se_kernel: Literal["se", "se-ard", "linear-ard"] = "se"
     """Kernel of BOA/MBOA: se (fixed ρ), se-ard (fitted lengthscales), linear-ard (bicycle)."""
     acquisition: Literal["ei", "logei"] = "logei"
@@ -69,6 +75,10 @@ class BOSettings:
             raise ValueError(
                 f"initial_policies must be a positive integer, got {self.initial_policies!r}"
             )
+        if self.alpha_mode not in ("fixed", "median", "fitted"):
+            raise ValueError(
+                f"alpha_mode must be 'fixed', 'median' or 'fitted', got {self.alpha_mode!r}"
+            )
         for name in ("rho", "alpha"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)!r}")
@@ -86,6 +96,20 @@ def _parameter_kernel(name: str, dim: int, rho: float) -> Kernel:
     if name == "linear-ard":
         return ScaleKernel(ARDLinearKernel(dim))
     raise ValueError(f"unknown kernel {name!r}")
+
+
+def behaviour_kernel_for(
+    problem: PolicySearchProblem, bank: TrajectoryBank, settings: BOSettings
+) -> BehaviourKernel:
+    """The behaviour kernel over ``bank`` with α set by ``settings.alpha_mode``."""
+    kernel = BehaviourKernel(
+        problem.policy, bank, settings.alpha, fit_alpha=settings.alpha_mode == "fitted"
+    )
+    if settings.alpha_mode != "fixed":
+        median = kernel.median_distance()
+        if median > 0:  # NaN (one policy) or 0 (identical behaviour): keep α = alpha
+            kernel.alpha = settings.alpha / median
+    return kernel
 
 
 def bayesian_optimisation(
@@ -121,7 +145,7 @@ def bayesian_optimisation(
         train_x = torch.as_tensor(thetas, dtype=torch.float64)
         train_y = torch.as_tensor(values, dtype=torch.float64)[:, None]
         if behaviour_kernel:
-            kernel: Kernel = ScaleKernel(BehaviourKernel(problem.policy, bank, settings.alpha))
+            kernel: Kernel = ScaleKernel(behaviour_kernel_for(problem, bank, settings))
         else:
             kernel = _parameter_kernel(settings.se_kernel, dim, settings.rho)
         mean = None
