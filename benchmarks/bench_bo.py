@@ -11,11 +11,11 @@ The timed span is that refit plus the acquisition optimisation; making the roll-
 behaviour kernel's trajectory bank (which the BO loop grows incrementally) is not timed.
 
 Data: n = 25, 100, 300 policies θ ~ U[−1, 1]^d (seed 0), each evaluated by ONE episode of at
-most HORIZON = 100 steps (the roll-out horizon; the MBOA model roll-outs use the same
-horizon), on d = 12 (planar arm), d = 16 (mountain car) and d = 100 (bicycle). The short
-horizon keeps data generation and the behaviour kernel (cost ∝ n·T per candidate) quick;
-the header prints the spread of the generated returns (on mountain car no random policy
-reaches the goal within 100 steps, so every return is −100).
+most HORIZON = 100 steps (400, the task's cap, on mountain car; the MBOA model roll-outs use
+the same horizon), on d = 12 (planar arm), d = 16 (mountain car) and d = 100 (bicycle). The
+short horizon keeps data generation and the behaviour kernel (cost ∝ n·T per candidate)
+quick; the header prints the spread of the generated returns. Within 100 steps no random
+mountain-car policy reaches the goal and every return would be −100, a degenerate GP.
 
 Timing: ``time.perf_counter``; each method first runs one untimed warm-up iteration; a
 cell is timed once, and when that took under REPEAT_BELOW seconds twice more, reporting the
@@ -24,10 +24,11 @@ would exceed CELL_BUDGET seconds is printed as "skipped (reason)", except the tw
 cells, which are always measured.
 
 Targets: BBK at n = 100, d = 16 under 3 s; MBOA at n = 100, d = 100 under 10 s;
-``optimize_acqf`` (L-BFGS-B) at least 5x faster than DIRECT (scipy, 2000 evaluations) on the
-same SE model (n = 100, d = 12) at an equal or better acquisition value (printed as the
-ratio of the two EI values, from the difference of the log values under LogEI). The last line is
-the BBK target cell's seconds.
+``optimize_acqf`` (L-BFGS-B) at least 5x faster than DIRECT (scipy) on the same SE model
+(n = 100, d = 12) at an equal or better acquisition value. DIRECT is given 2000, 4000, 8000
+and 16000 evaluations in turn; the speed-up is its time at the first budget whose value is
+within 1e-4 of L-BFGS-B's (log EI; an EI ratio ≥ 0.9999), over L-BFGS-B's time. The last line
+is the BBK target cell's seconds.
 
 Run: ``.venv/bin/python benchmarks/bench_bo.py``.
 """
@@ -63,6 +64,9 @@ from bayesrl.policies import Policy, Trajectories, policy_for, rollout
 from bayesrl.policies.bo import BOSettings
 
 HORIZON = 100
+#: Mountain car runs to its 400-step cap: within 100 steps no random policy reaches the goal,
+#: every return is −100, and the GP (and the BBK target cell) would be degenerate.
+HORIZONS = {"bayesrl/MountainCar-v0": 400}
 EPISODES_PER_POLICY = 1
 SIZES = (25, 100, 300)
 DOMAINS = {12: "bayesrl/PlanarArm-v0", 16: "bayesrl/MountainCar-v0", 100: "bayesrl/Bicycle-v0"}
@@ -71,6 +75,10 @@ TARGET_CELLS = {("bbk", 100, 16): 3.0, ("mboa", 100, 100): 10.0}
 CELL_BUDGET = 45.0
 REPEAT_BELOW = 2.0
 DATA_SEED = 0
+#: DIRECT's evaluation budgets, tried in turn until it reaches L-BFGS-B's acquisition value.
+DIRECT_BUDGETS = (2000, 4000, 8000, 16000)
+#: "Equal" acquisition values: within 1e-4 (log EI: an EI ratio ≥ 0.9999; EI: relative).
+EQUAL_TOLERANCE = 1e-4
 ITERATION_SEED = 1
 SETTINGS = BOSettings()
 ACQUISITION = LogExpectedImprovement if SETTINGS.acquisition == "logei" else ExpectedImprovement
@@ -83,6 +91,7 @@ class Data:
     """n evaluated policies of one domain, as the BO loop holds them after n evaluations."""
 
     core: BatchedCore
+    horizon: int
     policy: Policy
     trajectories: Trajectories
     bank: TrajectoryBank
@@ -106,10 +115,12 @@ def make_data(env_id: str, n: int, seed: int = DATA_SEED) -> Data:
     policy = policy_for(core)
     rng = np.random.default_rng(seed)
     thetas = rng.uniform(-1.0, 1.0, size=(n, policy.dim))
-    trajectories = rollout(core, policy, thetas, EPISODES_PER_POLICY, rng, HORIZON)
+    horizon = HORIZONS.get(env_id, HORIZON)
+    trajectories = rollout(core, policy, thetas, EPISODES_PER_POLICY, rng, horizon)
     values = trajectories.mean_returns()
     return Data(
         core=core,
+        horizon=horizon,
         policy=policy,
         trajectories=trajectories,
         bank=TrajectoryBank.from_trajectories(trajectories, core.features),
@@ -150,7 +161,7 @@ def bo_iteration(
                 data.policy,
                 batch,
                 SETTINGS.rollouts,
-                HORIZON,
+                data.horizon,
                 model_seed,
             )
 
@@ -160,6 +171,13 @@ def bo_iteration(
     acq = ACQUISITION(model, best_f=float(data.train_y.max()))
     _, value = maximize_acquisition(acq, dim, acq_settings, rng, differentiable=method != "mboa")
     return Timing(fitted - start, time.perf_counter() - fitted, value)
+
+
+def reached(value: float, target: float) -> bool:
+    """Whether ``value`` equals or beats ``target`` within :data:`EQUAL_TOLERANCE`."""
+    if SETTINGS.acquisition == "logei":
+        return value >= target - EQUAL_TOLERANCE
+    return value >= target * (1 - EQUAL_TOLERANCE)
 
 
 def timed(run: Callable[[], Timing]) -> Timing:
@@ -174,7 +192,7 @@ def timed(run: Callable[[], Timing]) -> Timing:
 def main() -> None:
     print(
         f"bench_bo: one BO iteration (refit + EI maximisation), {EPISODES_PER_POLICY} episode "
-        f"per policy, horizon {HORIZON} steps, θ ~ U[-1, 1]^d (seed {DATA_SEED}); "
+        f"per policy, horizon {HORIZON} steps ({HORIZONS}), θ ~ U[-1, 1]^d (seed {DATA_SEED}); "
         f"acquisition '{SETTINGS.acquisition}', optimiser 'auto' (lbfgs for se/bbk, cma-es "
         f"for mboa), rho={SETTINGS.rho}, alpha={SETTINGS.alpha}, "
         f"{SETTINGS.rollouts} model roll-outs; torch threads {torch.get_num_threads()}"
@@ -213,42 +231,46 @@ def main() -> None:
                     f"{timing.total:>10.2f}{timing.value:>12.4g}"
                 )
 
-    # optimize_acqf (L-BFGS-B) against DIRECT on the same fitted SE model.
+    # optimize_acqf (L-BFGS-B) against DIRECT on the same fitted SE model: DIRECT gets
+    # doubling budgets until it reaches L-BFGS-B's value (time to an equal value).
     compare = data[(12, 100)]
     model = fit_return_gp(
         return_gp(compare.train_x, compare.train_y, squared_exponential_kernel(12, SETTINGS.rho))
     )
     acq = ACQUISITION(model, best_f=float(compare.train_y.max()))
-    optimiser_times: dict[str, float] = {}
-    optimiser_values: dict[str, float] = {}
-    for optimizer in ("lbfgs", "direct"):
-        settings = replace(SETTINGS.acq, optimizer=optimizer)
-        maximize_acquisition(acq, 12, settings, np.random.default_rng(ITERATION_SEED))
-        times, values = [], []
-        for _ in range(3 if optimizer == "lbfgs" else 1):
-            start = time.perf_counter()
-            _, value = maximize_acquisition(
-                acq, 12, settings, np.random.default_rng(ITERATION_SEED)
-            )
-            times.append(time.perf_counter() - start)
-            values.append(value)
-        optimiser_times[optimizer] = statistics.median(times)
-        optimiser_values[optimizer] = values[0]
+    lbfgs = replace(SETTINGS.acq, optimizer="lbfgs")
+    maximize_acquisition(acq, 12, lbfgs, np.random.default_rng(ITERATION_SEED))
+    times, values = [], []
+    for _ in range(3):
+        start = time.perf_counter()
+        _, value = maximize_acquisition(acq, 12, lbfgs, np.random.default_rng(ITERATION_SEED))
+        times.append(time.perf_counter() - start)
+        values.append(value)
+    lbfgs_time, lbfgs_value = statistics.median(times), values[0]
+    print(f"SE n=100 d=12 EI maximisation, lbfgs: {lbfgs_time:.3f} s, value {lbfgs_value:.6g}")
+    equal_time = None
+    for budget in DIRECT_BUDGETS:
+        settings = replace(SETTINGS.acq, optimizer="direct", direct_evaluations=budget)
+        start = time.perf_counter()
+        _, value = maximize_acquisition(acq, 12, settings, np.random.default_rng(ITERATION_SEED))
+        seconds = time.perf_counter() - start
         print(
-            f"SE n=100 d=12 EI maximisation, {optimizer:<6}: {optimiser_times[optimizer]:.3f} s, "
-            f"{SETTINGS.acquisition} {optimiser_values[optimizer]:.6g}"
+            f"SE n=100 d=12 EI maximisation, direct {budget:>6} evaluations: {seconds:.3f} s, "
+            f"value {value:.6g}"
         )
-    speedup = optimiser_times["direct"] / optimiser_times["lbfgs"]
-    gap = optimiser_values["lbfgs"] - optimiser_values["direct"]
-    value_ratio = (
-        float(np.exp(gap))
-        if SETTINGS.acquisition == "logei"
-        else (optimiser_values["lbfgs"] / optimiser_values["direct"])
-    )
-    print(
-        f"lbfgs vs direct: speed-up = {speedup:.1f} (target >= 5), "
-        f"EI lbfgs / EI direct = {value_ratio:.3f} (target >= 1)"
-    )
+        if reached(value, lbfgs_value):
+            equal_time = seconds
+            break
+    if equal_time is None:
+        print(
+            f"lbfgs vs direct: DIRECT did not reach L-BFGS-B's value within "
+            f"{DIRECT_BUDGETS[-1]} evaluations; speed-up > {seconds / lbfgs_time:.1f} (target >= 5)"
+        )
+    else:
+        print(
+            f"lbfgs vs direct: speed-up at an equal value = {equal_time / lbfgs_time:.1f} "
+            f"(target >= 5)"
+        )
     for (method, n, d), target in TARGET_CELLS.items():
         seconds = results[(method, n, d)].total
         print(f"{method} n={n} d={d}: {seconds:.2f} s (target < {target:.0f} s)")

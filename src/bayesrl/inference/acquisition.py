@@ -44,7 +44,9 @@ class AcquisitionSettings:
     raw_samples: int = 256
     """Quasi-random points scored to choose the L-BFGS-B starts."""
     direct_evaluations: int = 2000
-    """DIRECT's budget of acquisition evaluations (maxfun)."""
+    """DIRECT's budget of acquisition evaluations (maxfun). It is the stopping rule: SciPy's
+    default volume tolerance would end DIRECT early (after 585 evaluations, short of the
+    maximum, on a 12-D return GP), so it is switched off."""
     cma_generations: int = 30
     """CMA-ES generations per acquisition maximisation."""
     cma_sigma0: float = 0.5
@@ -123,6 +125,8 @@ def _maximize(
             lambda x: -float(batch_value(x)[0]),
             [(-1.0, 1.0)] * dim,
             maxfun=settings.direct_evaluations,
+            maxiter=settings.direct_evaluations,
+            vol_tol=0.0,
         )
         return np.asarray(result.x, dtype=np.float64), -float(result.fun)
     if method == "cma-es":
