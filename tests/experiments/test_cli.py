@@ -31,7 +31,7 @@ def test_list_names_experiments_envs_and_figures(capsys) -> None:
         assert word in out
     assert "bayesrl/Bicycle-v0" in out
     assert "fig5.6" in out
-    assert "fig3.4   not yet: experiment 'mtrl'" in out
+    assert "fig4.5   not yet: experiment 'roles'" in out
 
 
 def test_show_prints_keys_types_defaults_and_meaning(capsys) -> None:
@@ -81,8 +81,8 @@ BAD = [
         "--backend must be one of local, ray, got 'dask'",
     ),
     (["reproduce", "fig9.9"], "unknown figure 'fig9.9'"),
-    (["reproduce", "fig6.1"], "figure 'fig6.1' cannot be reproduced yet: experiment 'preference'"),
-    (["show", "mtrl"], "unknown experiment 'mtrl'"),
+    (["reproduce", "fig4.5"], "figure 'fig4.5' cannot be reproduced yet: experiment 'roles'"),
+    (["show", "roles"], "unknown experiment 'roles'"),
 ]
 
 

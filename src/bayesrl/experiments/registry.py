@@ -20,15 +20,10 @@ ROLES_MISSING = (
 
 #: Thesis figures still waiting for their experiment: id -> what is missing.
 PLANNED_FIGURES: dict[str, str] = {
-    "fig3.4": "experiment 'mtrl' (MDP class mixture, ch. 3) is not implemented yet",
-    "fig3.5": "experiment 'mtrl' (MDP class mixture, ch. 3) is not implemented yet",
-    "fig3.6": "experiment 'mtrl' (MDP class mixture, ch. 3) is not implemented yet",
     "fig4.5": ROLES_MISSING,
     "fig4.6": ROLES_MISSING,
     "fig4.7": ROLES_MISSING,
     "fig4.8": ROLES_MISSING,
-    "fig6.1": "experiment 'preference' (active preference queries, ch. 6) is not implemented yet",
-    "fig6.2": "experiment 'preference' (active preference queries, ch. 6) is not implemented yet",
 }
 
 
