@@ -83,6 +83,11 @@ ITERATION_SEED = 1
 SETTINGS = BOSettings()
 ACQUISITION = LogExpectedImprovement if SETTINGS.acquisition == "logei" else ExpectedImprovement
 
+#: One intra-op thread, as the experiment runner gives every cell: the tensors of one BO
+#: iteration are small, and with two threads on a machine whose cores are busy the behaviour
+#: kernel's backward pass was measured 100x slower (thread oversubscription).
+torch.set_num_threads(1)
+
 warnings.filterwarnings("ignore", category=NumericsWarning)  # if BOSettings asks for legacy EI
 
 

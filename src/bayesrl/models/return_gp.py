@@ -198,12 +198,28 @@ class BehaviourKernel(Kernel):
             self._gram_cache = (key, projected.detach())
         return projected
 
+    def _new_divergences(self, x: Tensor, observed: Tensor) -> Tensor:
+        """``... x m x n_bank`` importance-sampled D̂ for the rows of ``x`` that are not observed.
+
+        Only those rows are estimated (the rows of evaluated policies, e.g. the training
+        inputs in GPyTorch's joint train-test covariance, use the data-based Gram matrix);
+        the others are left at zero and masked by the caller.
+        """
+        flat = x.reshape(-1, x.shape[-1])
+        rows = torch.nonzero(~observed.reshape(-1)).squeeze(-1)
+        estimates = new_policy_divergence(self.policy, flat[rows], self.bank)
+        out = torch.zeros(
+            (flat.shape[0], self.bank.n_policies), dtype=estimates.dtype, device=x.device
+        ).index_put((rows,), estimates)
+        return out.reshape(*x.shape[:-1], self.bank.n_policies)
+
     def _match(self, x: Tensor) -> Tensor:
         """Index of the bank policy equal to each row of ``x`` (``... x n``), −1 if none."""
         equal = (x[..., :, None, :] == self.bank.theta.to(x)).all(-1)
         return torch.where(equal.any(-1), equal.to(torch.int64).argmax(-1), -1)
 
     def forward(self, x1: Tensor, x2: Tensor, diag: bool = False, **params: Any) -> Tensor:
+        same_inputs = x1 is x2
         batch = torch.broadcast_shapes(x1.shape[:-2], x2.shape[:-2])
         x1 = x1.expand(*batch, *x1.shape[-2:])
         x2 = x2.expand(*batch, *x2.shape[-2:])
@@ -215,14 +231,16 @@ class BehaviourKernel(Kernel):
         k = gram[i1.clamp_min(0)[..., :, None], i2.clamp_min(0)[..., None, :]]
         if not both.all():
             alpha = self.alpha
-            if (~obs1).any():
-                d1 = new_policy_divergence(self.policy, x1, self.bank)  # ... x n1 x n_bank
+            d1 = self._new_divergences(x1, obs1) if (~obs1).any() else None
+            if d1 is not None:
                 d12 = torch.gather(d1, -1, i2.clamp_min(0)[..., None, :].expand(*batch, n1, n2))
                 k = torch.where(
                     ~obs1[..., :, None] & obs2[..., None, :], torch.exp(-alpha * d12), k
                 )
             if (~obs2).any():
-                d2 = new_policy_divergence(self.policy, x2, self.bank)  # ... x n2 x n_bank
+                # GPyTorch asks for the joint (train + test) covariance with x1 and x2 the
+                # same tensor: the divergences of its new rows are then already known.
+                d2 = d1 if same_inputs and d1 is not None else self._new_divergences(x2, obs2)
                 d21 = torch.gather(d2, -1, i1.clamp_min(0)[..., None, :].expand(*batch, n2, n1))
                 k = torch.where(
                     obs1[..., :, None] & ~obs2[..., None, :],
