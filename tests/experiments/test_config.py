@@ -57,3 +57,20 @@ def test_threshold_defaults_per_domain() -> None:
     assert math.isnan(PolicySearchConfig().threshold)
     assert PolicySearchConfig(env="cartpole").solved_return == 1000.0
     assert PolicySearchConfig(threshold=5.0).solved_return == 5.0
+
+
+def test_config_survives_a_json_round_trip_with_tuple_fields() -> None:
+    """Manifests store configs as JSON, which turns tuples (PPO's net_arch) into lists."""
+    import dataclasses
+    import json
+    import math
+
+    from bayesrl.experiments.base import config_from_dict, config_to_dict
+    from bayesrl.experiments.registry import get_experiment
+
+    experiment = get_experiment("policy-search")
+    config = experiment.default_config()
+    again = config_from_dict(experiment.config_cls, json.loads(json.dumps(config_to_dict(config))))
+    assert math.isnan(config.threshold) and math.isnan(again.threshold)  # JSON: NaN -> null
+    assert dataclasses.replace(again, threshold=0.0) == dataclasses.replace(config, threshold=0.0)
+    assert again.ppo.net_arch == (64, 64)

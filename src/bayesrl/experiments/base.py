@@ -18,6 +18,7 @@ import dataclasses
 import inspect
 import math
 import textwrap
+import types
 import typing
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -254,6 +255,16 @@ def config_to_dict(config: Any) -> dict[str, Any]:
     return dataclasses.asdict(config)
 
 
+def _type_origins(kind: Any) -> set[Any]:
+    """The origins of a type hint and of the members of a union: ``tuple[int, ...] | None``
+    gives {tuple, NoneType}."""
+    args = typing.get_args(kind)
+    origin = typing.get_origin(kind)
+    if origin in (typing.Union, types.UnionType):
+        return set().union(*(_type_origins(a) for a in args))
+    return {origin or kind}
+
+
 def config_from_dict(cls: type, data: Mapping[str, Any]) -> Any:
     """Rebuild a (nested) config dataclass from :func:`config_to_dict`'s output."""
     hints = typing.get_type_hints(cls)
@@ -262,11 +273,14 @@ def config_from_dict(cls: type, data: Mapping[str, Any]) -> Any:
         if f.name in data:
             kind = hints[f.name]
             value = data[f.name]
-            kwargs[f.name] = (
-                config_from_dict(typing.cast(type, kind), value)
-                if dataclasses.is_dataclass(kind)
-                else value
-            )
+            if dataclasses.is_dataclass(kind):
+                value = config_from_dict(typing.cast(type, kind), value)
+            elif isinstance(value, list) and tuple in _type_origins(kind):
+                value = tuple(value)  # JSON (manifest, summary) turns tuples into lists
+            elif value is None and float in _type_origins(kind):
+                if type(None) not in _type_origins(kind):
+                    value = math.nan  # and a NaN float into null
+            kwargs[f.name] = value
     return cls(**kwargs)
 
 
