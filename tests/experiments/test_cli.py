@@ -66,7 +66,7 @@ def test_run_writes_results_and_prints_a_table(tmp_path: Path, capsys) -> None:
 
 
 BAD = [
-    (["run", "nope"], "unknown experiment 'nope'; expected one of policy-search"),
+    (["run", "nope"], "unknown experiment 'nope'; expected one of"),
     (
         ["run", "policy-search", "--algorithms", "dqn"],
         "unknown algorithm 'dqn' for experiment 'policy-search'",

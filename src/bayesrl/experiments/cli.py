@@ -204,13 +204,19 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def controller_table(episodes: int, seed: int) -> str:
-    """Mean ± sd return of each domain's reference controller and of random policies."""
+    """Mean ± sd return of each control domain's reference controller and of random policies.
+
+    The control domains are the policy-search ones (chapters 5 and 6); the coloured maze of
+    chapter 3 has no parametric policy class to draw random policies from.
+    """
+    from bayesrl.experiments.policy_search import ENV_SPECS
     from bayesrl.policies import policy_for, rollout
     from bayesrl.policies.reference import reference_controller, run_controller
 
     lines = [f"{'environment':<24}{'d':>5}{'reference return':>22}{'random-policy return':>24}"]
-    seeds = np.random.SeedSequence(seed).spawn(len(ENVIRONMENTS))
-    for env_id, seq in zip(ENVIRONMENTS, seeds, strict=True):
+    env_ids = [env_id for env_id, _ in ENV_SPECS.values()]
+    seeds = np.random.SeedSequence(seed).spawn(len(env_ids))
+    for env_id, seq in zip(env_ids, seeds, strict=True):
         kwargs = {"max_steps": DEMO_MAX_STEPS[env_id]} if env_id in DEMO_MAX_STEPS else {}
         core = make_core(env_id, **kwargs)
         rng = np.random.default_rng(seq)

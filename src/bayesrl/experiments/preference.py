@@ -1,0 +1,304 @@
+"""Active policy learning from trajectory preference queries (thesis ch. 6, figs. 6.1–6.2).
+
+Each strategy asks the same automated expert ``n_queries`` trajectory preference queries on
+one domain. Every ``eval_every`` queries the MAP policy (the highest-energy posterior draw;
+for ``pairwise-gp`` the compared policy of highest posterior utility) is run for
+``eval_episodes`` fresh episodes of the true task; their mean return is the curve's value.
+The learner never sees a reward: returns are for evaluation only.
+
+Algorithm names may carry a domain, ``ebc@acrobot``, which overrides ``env`` for that
+cell; a thesis figure with two panels is one run (``bayesrl reproduce fig6.1``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, Literal, cast
+
+import numpy as np
+
+from bayesrl.experiments.base import (
+    CellResult,
+    ConfigError,
+    Experiment,
+    Figure,
+    in_range,
+    positive_int,
+)
+from bayesrl.inference.preference import SamplerSettings
+from bayesrl.models.preference import PRIOR_SIGMA
+from bayesrl.policies.preference import (
+    DOMAINS,
+    QuerySettings,
+    evaluate_policy,
+    make_domain,
+    pairwise_gp_learning,
+    preference_learning,
+    random_policy_return,
+    target_return,
+)
+
+EnvName = Literal["mountain-car", "acrobot", "cartpole", "bicycle"]
+Strategy = Literal["random", "qbd", "ebc"]
+BASE_ALGORITHMS = {
+    "random": "Random: start state from P̂0, two policies i.i.d. from the prior (sec. 6.4.1)",
+    "qbd": "query by disagreement: posterior pairs until g > t, Φ(t/σ_r) = 0.95 (sec. 6.3.1)",
+    "ebc": "expected belief change: best of n_candidates posterior-pair queries (sec. 6.3.2)",
+    "pairwise-gp": "BoTorch PairwiseGP (probit, Laplace) over θ with analytic EUBO (peer)",
+}
+ALGORITHMS = {
+    **BASE_ALGORITHMS,
+    **{
+        f"{alg}@{env}": f"{alg} on {env} (overrides env)"
+        for env in DOMAINS
+        for alg in BASE_ALGORITHMS
+    },
+}
+
+
+@dataclass(frozen=True)
+class PreferenceConfig:
+    """Settings of the ``preference`` experiment."""
+
+    env: EnvName = "mountain-car"
+    """Benchmark domain: mountain-car, acrobot, cartpole, bicycle (chapter-6 variants)."""
+    K: int = 0
+    """Query trajectory length K; 0 uses the thesis's per domain (10, 10, 20, 300)."""
+    n_queries: int = 50
+    """Expert queries per run."""
+    eval_every: int = 5
+    """Queries between two points of the learning curve (the prior is point 0)."""
+    sigma_r: float = 1.0
+    """σ_r, the expert's response noise (thesis: σ_r² = 1)."""
+    prior_mu: float = 0.0
+    """Prior mean μ of θ* (thesis: 0)."""
+    prior_sigma: float = PRIOR_SIGMA
+    """Prior standard deviation σ of θ* (thesis: σ² = 2)."""
+    n_candidates: int = 20
+    """EBC: candidate queries per selection; pairwise-gp: candidate pairs per EUBO step."""
+    qbd_tries: int = 20
+    """QBD: start states tried before falling back to the most disagreeing pair."""
+    sampler: Literal["smc", "nuts", "slice"] = "smc"
+    """PyMC sampler of each posterior update (smc measured fastest; see inference.preference)."""
+    posterior_draws: int = 150
+    """Posterior draws per chain per update (SMC: particles per chain)."""
+    tune: int = 100
+    """NUTS/Slice tuning iterations per chain per update (unused by SMC)."""
+    chains: int = 2
+    """Chains per update (R-hat needs 2)."""
+    bank_size: int = 16
+    """Bank trajectories per query behind the likelihood's importance-sampling estimate."""
+    expert_sims: int = 8
+    """Target trajectories the expert averages its dissimilarities over."""
+    ebc_posterior: int = 64
+    """EBC: posterior draws averaged over."""
+    ebc_prior: int = 128
+    """EBC: prior draws estimating the ratio of normalising constants."""
+    eval_episodes: int = 10
+    """Fresh episodes estimating the MAP policy's expected return at each curve point."""
+    horizon: int = 0
+    """Evaluation episode cap; 0 uses the domain's (400, 500, 1000, 30000)."""
+    baseline_policies: int = 32
+    """Prior policies whose mean return is reported as random_policy_return."""
+
+    def validate(self) -> None:
+        for name in (
+            "n_queries",
+            "eval_every",
+            "n_candidates",
+            "qbd_tries",
+            "posterior_draws",
+            "tune",
+            "chains",
+            "bank_size",
+            "expert_sims",
+            "ebc_posterior",
+            "ebc_prior",
+            "eval_episodes",
+            "baseline_policies",
+        ):
+            positive_int(name, getattr(self, name))
+        for name in ("K", "horizon"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ConfigError(f"{name} must be a non-negative integer, got {value!r}")
+        in_range("sigma_r", self.sigma_r, 1e-6, 1e6)
+        in_range("prior_sigma", self.prior_sigma, 1e-6, 1e6)
+        in_range("prior_mu", self.prior_mu, -1e6, 1e6)
+        if self.eval_every > self.n_queries:
+            raise ConfigError(
+                f"eval_every must not exceed n_queries ({self.n_queries}), got {self.eval_every}"
+            )
+
+    def query_settings(self) -> QuerySettings:
+        return QuerySettings(
+            sigma_r=self.sigma_r,
+            prior_mu=self.prior_mu,
+            prior_sigma=self.prior_sigma,
+            n_candidates=self.n_candidates,
+            qbd_tries=self.qbd_tries,
+            ebc_posterior=self.ebc_posterior,
+            ebc_prior=self.ebc_prior,
+            expert_sims=self.expert_sims,
+            sampler=SamplerSettings(
+                sampler=self.sampler,
+                draws=self.posterior_draws,
+                tune=self.tune,
+                chains=self.chains,
+                bank_size=self.bank_size,
+            ),
+        )
+
+
+def split_algorithm(algorithm: str, env: str) -> tuple[str, str]:
+    """``"ebc@acrobot"`` → (``"ebc"``, ``"acrobot"``); a plain name keeps ``env``."""
+    strategy, _, override = algorithm.partition("@")
+    return strategy, override or env
+
+
+def run_cell(
+    config: PreferenceConfig, algorithm: str, rng: np.random.Generator, progress: bool = False
+) -> CellResult:
+    """One run of a query strategy: its learning curve, timings and diagnostics."""
+    strategy, env = split_algorithm(algorithm, config.env)
+    domain = make_domain(env, K=config.K, horizon=config.horizon)
+    learn_rng, eval_rng, base_rng = rng.spawn(3)
+    settings = config.query_settings()
+    if strategy == "pairwise-gp":
+        learner = pairwise_gp_learning(domain, settings, config.n_queries, learn_rng, progress)
+    else:
+        learner = preference_learning(
+            domain, cast(Strategy, strategy), settings, config.n_queries, learn_rng, progress
+        )
+    rows: list[tuple[float, float]] = []
+    select, update, r_hat, ess, divergences = [], [], [], [], 0
+    for checkpoint in learner:
+        if checkpoint.n_queries > 0:
+            select.append(checkpoint.select_seconds)
+            update.append(checkpoint.update_seconds)
+        if checkpoint.diagnostics is not None:
+            r_hat.append(checkpoint.diagnostics.r_hat_max)
+            ess.append(checkpoint.diagnostics.ess_bulk_min)
+            divergences += checkpoint.diagnostics.divergences
+        if checkpoint.n_queries % config.eval_every == 0:
+            value = evaluate_policy(domain, checkpoint.theta_map, config.eval_episodes, eval_rng)
+            rows.append((float(checkpoint.n_queries), value))
+    return CellResult(
+        rows=rows,
+        metrics={
+            "final_value": rows[-1][1],
+            "expert_return": target_return(domain, config.eval_episodes, base_rng),
+            "random_policy_return": random_policy_return(
+                domain, config.baseline_policies, base_rng, config.prior_mu, config.prior_sigma
+            ),
+            "select_seconds_mean": float(np.mean(select)),
+            "update_seconds_mean": float(np.mean(update)),
+            "seconds_per_query": float(np.mean(select) + np.mean(update)),
+            "r_hat_max": max(r_hat) if r_hat else None,
+            "ess_bulk_min": min(ess) if ess else None,
+            "divergences": float(divergences),
+        },
+    )
+
+
+def headline(config: PreferenceConfig, cells: Mapping[str, Sequence[CellResult]]) -> dict[str, Any]:
+    """Per env: the expert's and prior policies' returns; per algorithm: final value, the
+    seconds per query (selection + update) and the worst R-hat / smallest ESS of any update."""
+    envs: dict[str, dict[str, list[float]]] = {}
+    out: dict[str, Any] = {}
+    for algorithm, results in cells.items():
+        _, env = split_algorithm(algorithm, config.env)
+        bucket = envs.setdefault(env, {"expert_return": [], "random_policy_return": []})
+        for r in results:
+            for key in bucket:
+                value = r.metrics.get(key)
+                if value is not None:
+                    bucket[key].append(float(value))
+
+        def mean(key: str, results: Sequence[CellResult] = results) -> float | None:
+            vals = [float(v) for r in results if (v := r.metrics.get(key)) is not None]
+            return float(np.mean(vals)) if vals else None
+
+        r_hats = [float(v) for r in results if (v := r.metrics.get("r_hat_max")) is not None]
+        esses = [float(v) for r in results if (v := r.metrics.get("ess_bulk_min")) is not None]
+        out[algorithm] = {
+            "env": env,
+            "final_value_mean": mean("final_value"),
+            "seconds_per_query_mean": mean("seconds_per_query"),
+            "select_seconds_mean": mean("select_seconds_mean"),
+            "update_seconds_mean": mean("update_seconds_mean"),
+            "r_hat_max": max(r_hats) if r_hats else None,
+            "ess_bulk_min": min(esses) if esses else None,
+        }
+    out["expert_return"] = {
+        env: float(np.mean(v["expert_return"])) if v["expert_return"] else math.nan
+        for env, v in envs.items()
+    }
+    out["random_policy_return"] = {
+        env: float(np.mean(v["random_policy_return"])) if v["random_policy_return"] else math.nan
+        for env, v in envs.items()
+    }
+    return out
+
+
+EXPERIMENT = Experiment(
+    name="preference",
+    title="active policy learning from trajectory preference queries (ch. 6)",
+    config_cls=PreferenceConfig,
+    algorithms=ALGORITHMS,
+    run_cell=run_cell,
+    x_label="number of expert queries",
+    value_label="expected return of the MAP policy",
+    value_definition=(
+        "mean return of eval_episodes fresh episodes of the true task (evaluation only: the "
+        "learner never sees rewards) of the MAP policy after x queries: the posterior draw "
+        "of highest energy log P(D|θ)P(θ) for random, qbd and ebc, the compared policy of "
+        "highest posterior-mean utility for pairwise-gp; x = 0 is the prior"
+    ),
+    headline=headline,
+)
+
+_STRATEGIES = ("random", "qbd", "ebc", "pairwise-gp")
+_QUICK = {
+    "n_queries": 15,
+    "eval_every": 5,
+    "eval_episodes": 5,
+    "posterior_draws": 80,
+    "tune": 80,
+    "n_candidates": 10,
+    "ebc_posterior": 32,
+    "ebc_prior": 64,
+}
+
+FIGURES = (
+    Figure(
+        id="fig6.1",
+        title="acrobot K=10, mountain car K=10: MAP return vs queries (Random, QBD, EBC)",
+        experiment="preference",
+        algorithms=tuple(f"{a}@{env}" for env in ("acrobot", "mountain-car") for a in _STRATEGIES),
+        settings={"n_queries": 100, "eval_every": 10, "K": 10},
+        runs=50,
+        quick_settings=_QUICK,
+        quick_runs=1,
+    ),
+    Figure(
+        id="fig6.2",
+        title="cart-pole K=20, bicycle K=300: MAP return vs queries (Random, QBD, EBC)",
+        experiment="preference",
+        algorithms=tuple(f"{a}@{env}" for env in ("cartpole", "bicycle") for a in _STRATEGIES),
+        settings={"n_queries": 100, "eval_every": 10},
+        runs=50,
+        quick_settings={
+            **_QUICK,
+            "n_queries": 6,
+            "eval_every": 3,
+            "bank_size": 8,
+            "horizon": 1000,
+            "posterior_draws": 60,
+            "tune": 60,
+        },
+        quick_runs=1,
+    ),
+)

@@ -1,0 +1,84 @@
+"""The ``preference`` experiment: keys, validation, figures and a small end-to-end run."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from bayesrl.experiments import registry
+from bayesrl.experiments.base import ConfigError, apply_settings, config_keys
+from bayesrl.experiments.preference import (
+    EXPERIMENT,
+    PreferenceConfig,
+    split_algorithm,
+)
+from bayesrl.experiments.runner import run_experiment
+
+
+def test_issue_keys_exist_with_thesis_defaults() -> None:
+    keys = {k.name: k for k in config_keys(PreferenceConfig)}
+    for name in (
+        "env",
+        "K",
+        "n_queries",
+        "sigma_r",
+        "prior_sigma",
+        "n_candidates",
+        "posterior_draws",
+        "eval_episodes",
+    ):
+        assert name in keys and keys[name].doc, name
+    assert keys["sigma_r"].default == 1.0
+    assert keys["prior_sigma"].default ** 2 == pytest.approx(2.0)
+    assert keys["prior_mu"].default == 0.0
+
+
+def test_bad_settings_raise_config_errors() -> None:
+    config = EXPERIMENT.default_config()
+    with pytest.raises(ConfigError, match="n_queries"):
+        apply_settings(config, {"n_queries": "0"})
+    with pytest.raises(ConfigError, match="K"):
+        apply_settings(config, {"K": "-1"})
+    with pytest.raises(ConfigError, match="env"):
+        apply_settings(config, {"env": "maze"})
+    with pytest.raises(ConfigError, match="eval_every"):
+        apply_settings(config, {"n_queries": "5", "eval_every": "10"})
+    with pytest.raises(ConfigError, match="unknown algorithm"):
+        EXPERIMENT.check_algorithms(["ebc@maze"])
+
+
+def test_figures_are_registered_with_both_panels() -> None:
+    fig61, fig62 = registry.get_figure("fig6.1"), registry.get_figure("fig6.2")
+    assert {split_algorithm(a, "x")[1] for a in fig61.algorithms} == {"acrobot", "mountain-car"}
+    assert {split_algorithm(a, "x")[1] for a in fig62.algorithms} == {"cartpole", "bicycle"}
+    assert {split_algorithm(a, "x")[0] for a in fig61.algorithms} >= {"random", "qbd", "ebc"}
+    assert split_algorithm("qbd", "acrobot") == ("qbd", "acrobot")
+
+
+def test_small_run_writes_curves_and_baseline_returns(tmp_path: Path) -> None:
+    config = apply_settings(
+        EXPERIMENT.default_config(),
+        {"n_queries": 2, "eval_every": 1, "eval_episodes": 2, "baseline_policies": 8},
+    )
+    report = run_experiment(
+        EXPERIMENT,
+        config,
+        ["pairwise-gp", "pairwise-gp@cartpole"],
+        runs=1,
+        seed=0,
+        out=tmp_path,
+        quiet=True,
+        log=lambda _: None,
+    )
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert report.ran == 2
+    curve = summary["algorithms"]["pairwise-gp"]["curve"]
+    assert [p["x"] for p in curve] == [0.0, 1.0, 2.0]
+    headline = summary["headline"]
+    assert set(headline["expert_return"]) == {"mountain-car", "cartpole"}
+    # The hand-designed targets beat prior policies by far (mountain car: about -120 vs -380).
+    for env in ("mountain-car", "cartpole"):
+        assert headline["expert_return"][env] > headline["random_policy_return"][env] + 50
+    assert headline["pairwise-gp"]["seconds_per_query_mean"] > 0

@@ -1,0 +1,128 @@
+"""The preference likelihood: kernel, bank estimator, PyMC graph and its gradient."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy import special
+
+from bayesrl.models.preference import (
+    PreferenceBank,
+    bank_action_statistics,
+    bank_log_density,
+    expected_dissimilarity,
+    log_likelihood,
+    preference_model,
+    state_action_distance,
+    trajectory_distance,
+)
+from bayesrl.policies import LinearGaussianPolicy, SoftmaxPolicy
+
+POLICY = SoftmaxPolicy(n_features=3, n_actions=3)
+Q, N, K = 4, 5, 6
+
+
+def random_bank(rng: np.random.Generator) -> PreferenceBank:
+    phi = rng.normal(size=(Q, N, K, 3))
+    actions = rng.integers(0, 3, size=(Q, N, K))
+    mask = np.ones((Q, N, K), dtype=bool)
+    mask[0, 1, 4:] = False  # one trajectory that ended early
+    return PreferenceBank(
+        phi=phi,
+        actions=actions,
+        mask=mask,
+        log_proposal=rng.normal(size=(Q, N)) - 5.0,
+        dist_i=rng.uniform(0, 10, size=(Q, N)),
+        dist_j=rng.uniform(0, 10, size=(Q, N)),
+        y=rng.integers(0, 2, size=Q),
+        action_stats=bank_action_statistics(POLICY, phi, actions, mask),
+    )
+
+
+def test_kernel_and_trajectory_distance_by_hand() -> None:
+    obs = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]])
+    obs2 = np.array([[0.0, 0.0], [1.0, 1.0], [2.0, 3.0]])
+    act, act2 = np.array([[1.0], [1.0]]), np.array([[1.0], [-1.0]])
+    # states: 0 + 1 + 3; actions: 0 + 2 (the last state has no action)
+    assert trajectory_distance(obs, act, obs2, act2) == pytest.approx(6.0)
+    assert state_action_distance(obs[1], act[1], obs2[1], act2[1]) == pytest.approx(3.0)
+
+    def squared(s, a, s2, a2):  # a replacement kernel
+        return ((s - s2) ** 2).sum(-1) + ((a - a2) ** 2).sum(-1)
+
+    assert trajectory_distance(obs, act, obs2, act2, squared) == pytest.approx(1 + 9 + 4)
+    with pytest.raises(ValueError, match="K\\+1 states"):
+        trajectory_distance(obs[:2], act, obs2, act2)
+
+
+def test_bank_log_density_equals_the_policy_log_prob() -> None:
+    rng = np.random.default_rng(0)
+    bank = random_bank(rng)
+    thetas = rng.normal(size=(7, POLICY.dim))
+    expected = (
+        POLICY.log_prob(thetas[:, None, None, None], bank.phi, bank.actions) * bank.mask
+    ).sum(-1)
+    np.testing.assert_allclose(bank_log_density(thetas, bank, POLICY), expected, rtol=1e-10)
+    np.testing.assert_allclose(bank_log_density(thetas[2], bank, POLICY), expected[2], rtol=1e-10)
+
+
+def test_dissimilarity_is_the_self_normalised_importance_estimate() -> None:
+    rng = np.random.default_rng(1)
+    bank = random_bank(rng)
+    theta = rng.normal(size=POLICY.dim)
+    log_w = bank_log_density(theta, bank, POLICY) - bank.log_proposal
+    w = np.exp(log_w) / np.exp(log_w).sum(axis=1, keepdims=True)
+    d_i, d_j = expected_dissimilarity(theta, bank, POLICY)
+    np.testing.assert_allclose(d_i, (w * bank.dist_i).sum(1))
+    np.testing.assert_allclose(d_j, (w * bank.dist_j).sum(1))
+    sign = 2 * bank.y - 1
+    np.testing.assert_allclose(
+        log_likelihood(theta, bank, POLICY, sigma_r=2.0),
+        np.log(special.ndtr(sign * (d_j - d_i) / 2.0)),
+    )
+
+
+@pytest.fixture(scope="module")
+def compiled() -> tuple:
+    bank = random_bank(np.random.default_rng(2))
+    model = preference_model(bank, POLICY, prior_mu=0.5, prior_sigma=1.5, sigma_r=0.7)
+    return bank, model, model.compile_logp(), model.compile_dlogp()
+
+
+def test_pymc_log_density_is_prior_plus_likelihood(compiled: tuple) -> None:
+    bank, model, logp, _ = compiled
+    theta = np.random.default_rng(3).normal(size=POLICY.dim)
+    prior = -0.5 * (((theta - 0.5) / 1.5) ** 2).sum() - POLICY.dim * np.log(
+        1.5 * np.sqrt(2 * np.pi)
+    )
+    lik = log_likelihood(theta, bank, POLICY, sigma_r=0.7).sum()
+    assert logp({"theta": theta}) == pytest.approx(prior + lik, rel=1e-6)
+    assert set(model.named_vars_to_dims["theta"]) == {"param"}
+    assert model.named_vars_to_dims["y_obs"] == ("query",)
+
+
+def test_log_likelihood_gradient_against_finite_differences(compiled: tuple) -> None:
+    _, _, logp, dlogp = compiled
+    theta = np.random.default_rng(4).normal(size=POLICY.dim)
+    grad = dlogp({"theta": theta})
+    eps = 1e-6
+    fd = np.array(
+        [
+            (logp({"theta": theta + eps * e}) - logp({"theta": theta - eps * e})) / (2 * eps)
+            for e in np.eye(POLICY.dim)
+        ]
+    )
+    np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-7)
+    assert np.abs(grad).max() > 1e-3  # a non-trivial gradient
+
+
+def test_model_rejects_bad_input() -> None:
+    bank = random_bank(np.random.default_rng(5))
+    with pytest.raises(ValueError, match="SoftmaxPolicy"):
+        preference_model(bank, LinearGaussianPolicy(n_features=3))  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="sigma_r"):
+        preference_model(bank, POLICY, sigma_r=-1.0)
+    with pytest.raises(ValueError, match="responses"):
+        PreferenceBank(**{**bank.__dict__, "y": np.array([0, 1, 2, 1])})
+    with pytest.raises(ValueError, match="dist_j"):
+        PreferenceBank(**{**bank.__dict__, "dist_j": np.zeros((Q, N + 1))})

@@ -1,0 +1,157 @@
+"""Query selection (Random, QBD, EBC), the automated expert, P̂0 and the BoTorch peer."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy import special, stats
+
+from bayesrl.inference.preference import PreferencePosterior, SamplerSettings, rollout_from
+from bayesrl.models.preference import TrajectoryPreferenceQuery, trajectory_distance
+from bayesrl.policies.preference import (
+    DOMAINS,
+    AutomatedExpert,
+    QuerySettings,
+    bicycle_starts,
+    expected_belief_change,
+    make_domain,
+    pairwise_gp_learning,
+    qbd_query,
+    qbd_threshold,
+    random_query,
+)
+from tests.inference.test_preference import line_domain
+
+
+def grid_problem(rng: np.random.Generator, g: int = 40, c: int = 6) -> dict[str, np.ndarray]:
+    """A discrete grid of θ with a prior, a data likelihood and C candidates' P(y=1 | θ)."""
+    prior = rng.dirichlet(np.ones(g))
+    log_lik = rng.normal(0, 2, g)
+    p1 = special.expit(rng.normal(0, 2, (g, c)))
+    return {"prior": prior, "log_lik": log_lik, "p1": p1}
+
+
+def brute_force_ebc(prior: np.ndarray, log_lik: np.ndarray, p1: np.ndarray) -> np.ndarray:
+    """Σ_y P(y|D) Σ_θ |P(θ|D) − P(θ|D ∪ y)| by enumeration of the grid."""
+    post = prior * np.exp(log_lik)
+    post /= post.sum()
+    h = np.zeros(p1.shape[1])
+    for c in range(p1.shape[1]):
+        for py in (p1[:, c], 1.0 - p1[:, c]):
+            new = post * py / (post * py).sum()
+            h[c] += (post * py).sum() * np.abs(post - new).sum()
+    return h
+
+
+def test_ebc_equals_brute_force_on_a_grid_with_exact_weights() -> None:
+    p = grid_problem(np.random.default_rng(0))
+    post = p["prior"] * np.exp(p["log_lik"])
+    post /= post.sum()
+    exact = brute_force_ebc(p["prior"], p["log_lik"], p["p1"])
+    est = expected_belief_change(
+        p["p1"], p["p1"], p["log_lik"], post_weights=post, prior_weights=p["prior"]
+    )
+    np.testing.assert_allclose(est, exact, rtol=1e-12)
+    assert exact.max() - exact.min() > 0.05  # candidates differ: the ranking is meaningful
+
+
+def test_ebc_monte_carlo_estimate_converges_to_brute_force() -> None:
+    rng = np.random.default_rng(1)
+    p = grid_problem(rng)
+    post = p["prior"] * np.exp(p["log_lik"])
+    post /= post.sum()
+    exact = brute_force_ebc(p["prior"], p["log_lik"], p["p1"])
+    s = rng.choice(len(post), 40_000, p=post)  # posterior sample S
+    s0 = rng.choice(len(post), 40_000, p=p["prior"])  # prior sample S0
+    est = expected_belief_change(p["p1"][s], p["p1"][s0], p["log_lik"][s0])
+    np.testing.assert_allclose(est, exact, rtol=0.03)
+    assert np.argmax(est) == np.argmax(exact)
+
+
+def test_qbd_threshold_is_the_95_percent_point() -> None:
+    for sigma_r in (0.5, 1.0, 3.0):
+        t = qbd_threshold(sigma_r)
+        assert stats.norm.cdf(t / sigma_r) == pytest.approx(0.95, abs=1e-12)
+    with pytest.raises(ValueError, match="level"):
+        qbd_threshold(1.0, 1.5)
+
+
+def test_qbd_takes_the_first_disagreeing_pair_and_falls_back_to_the_most() -> None:
+    domain = line_domain(K=4)
+    rng = np.random.default_rng(2)
+    posterior = PreferencePosterior(domain.bank_spec, rng=rng)
+    settings = QuerySettings(qbd_tries=7)
+    # Always-left against always-right: every pair of distinct draws disagrees (g ≥ 8 > t).
+    posterior.samples = np.array([[0.0, 50.0, 0, -50.0], [0.0, -50.0, 0, 50.0]])
+    _, info = qbd_query(domain, posterior, settings, rng)
+    assert info["tries"] == 1 and info["disagreement"] > qbd_threshold(1.0)
+    # Identical deterministic draws never disagree: all tries fail, the best (g = 0) is used.
+    posterior.samples = np.array([[0.0, -50.0, 0, 50.0]] * 2)
+    query, info = qbd_query(domain, posterior, settings, rng)
+    assert info["tries"] == 7 and info["disagreement"] == 0.0
+    np.testing.assert_allclose(query.obs_i, query.obs_j)
+
+
+def test_random_query_uses_prior_policies_from_one_start() -> None:
+    domain = line_domain(K=5)
+    rng = np.random.default_rng(3)
+    posterior = PreferencePosterior(domain.bank_spec, rng=rng)
+    posterior.samples = np.zeros((4, 4))  # a posterior Random must ignore
+    query, _ = random_query(domain, posterior, QuerySettings(), rng)
+    assert query.K == 5
+    np.testing.assert_allclose(query.obs_i[0], query.start)
+    np.testing.assert_allclose(query.obs_j[0], query.start)
+
+
+def test_expert_response_frequencies_match_the_probit_model() -> None:
+    domain = line_domain(K=4, deterministic_target=True)
+    rng = np.random.default_rng(4)
+    start = np.array([[0.6]])
+    traj = rollout_from(
+        domain.core,
+        domain.policy,
+        np.array([[0, 0, 0, 0.0], [0, 0, 0, 0.0]]),
+        np.repeat(start, 2, 0),
+        4,
+        rng,
+    )
+    obs, act = traj.observations, np.where(traj.actions[..., None] == 1, 1.0, -1.0)
+    query = TrajectoryPreferenceQuery(start[0], obs[0], act[0], obs[1], act[1])
+    # The target moves left from 0.6 for three steps, then right: one trajectory by hand.
+    target_obs = np.array([[0.6], [0.35], [0.1], [-0.15], [0.1]])
+    target_act = np.array([[-1.0], [-1.0], [-1.0], [1.0]])
+    d_i = trajectory_distance(query.obs_i, query.act_i, target_obs, target_act)
+    d_j = trajectory_distance(query.obs_j, query.act_j, target_obs, target_act)
+    for sigma_r in (2.0, 6.0):
+        expert = AutomatedExpert(domain, sigma_r=sigma_r, n_sims=1)
+        p = stats.norm.cdf((d_j - d_i) / sigma_r)
+        assert expert.preference_probability(query, rng) == pytest.approx(p, rel=1e-12)
+        n = 1500
+        freq = np.mean([expert.answer(query, rng) for _ in range(n)])
+        assert abs(freq - p) < 4 * np.sqrt(p * (1 - p) / n)
+    assert 0.05 < p < 0.95  # a response that is genuinely random
+
+
+def test_domains_and_bicycle_start_states() -> None:
+    for name, spec in DOMAINS.items():
+        domain = make_domain(name)
+        assert domain.K == spec.K
+        assert domain.action_table.shape[0] == domain.policy.n_actions
+    assert make_domain("cartpole").policy.dim == 12
+    assert make_domain("bicycle").policy.dim == 100
+    starts = bicycle_starts(200, np.random.default_rng(5))
+    assert np.abs(starts[:, 0]).max() <= 0.1 * np.pi / 15
+    with pytest.raises(ValueError, match="unknown domain"):
+        make_domain("maze")
+    with pytest.raises(ValueError, match="K"):
+        make_domain("acrobot", K=-3)
+
+
+def test_pairwise_gp_peer_recommends_a_compared_policy() -> None:
+    domain = line_domain(K=4, deterministic_target=True)
+    settings = QuerySettings(n_candidates=8, sampler=SamplerSettings(draws=10, tune=10))
+    checkpoints = list(pairwise_gp_learning(domain, settings, 3, np.random.default_rng(6)))
+    assert [c.n_queries for c in checkpoints] == list(range(4))
+    final = checkpoints[-1].theta_map
+    assert final.shape == (4,) and np.all(np.isfinite(final))
+    assert all(c.theta_mean is None for c in checkpoints)
