@@ -64,7 +64,11 @@ def test_wrapper_equals_batch_of_one_core(env_id: str) -> None:
 @pytest.mark.parametrize("env_id", ENV_IDS)
 def test_batch_rows_are_independent_systems(env_id: str) -> None:
     """Stepping a batch equals stepping each row alone (noise-free dynamics)."""
-    kwargs = {"displacement_noise": 0.0} if "Bicycle" in env_id else {}
+    noise_free = {
+        "bayesrl/Bicycle-v0": {"displacement_noise": 0.0},
+        "bayesrl/ColoredMaze-v0": {"sigma": 0.0},
+    }
+    kwargs = noise_free.get(env_id, {})
     core = make_core(env_id, **kwargs)
     rng = np.random.default_rng(5)
     state = core.reset(6, rng)

@@ -13,6 +13,12 @@ import gymnasium as gym
 from bayesrl.envs.acrobot import AcrobotCore, AcrobotEnv, acrobot_features
 from bayesrl.envs.bicycle import BicycleCore, BicycleEnv, bicycle_features
 from bayesrl.envs.cartpole import CartPoleCore, CartPoleEnv, cartpole_features
+from bayesrl.envs.colored_maze import (
+    ColoredMazeCore,
+    ColoredMazeEnv,
+    MTRLTaskDistribution,
+    TabularMaze,
+)
 from bayesrl.envs.core import BatchedCore, CoreEnv, StepResult
 from bayesrl.envs.mountain_car import MountainCarCore, MountainCarEnv, mountain_car_features
 from bayesrl.envs.planar_arm import PlanarArmCore, PlanarArmEnv, planar_arm_features
@@ -24,6 +30,7 @@ ENVIRONMENTS: dict[str, tuple[type[CoreEnv], type[BatchedCore]]] = {
     "bayesrl/CartPole-v0": (CartPoleEnv, CartPoleCore),
     "bayesrl/PlanarArm-v0": (PlanarArmEnv, PlanarArmCore),
     "bayesrl/Bicycle-v0": (BicycleEnv, BicycleCore),
+    "bayesrl/ColoredMaze-v0": (ColoredMazeEnv, ColoredMazeCore),
 }
 
 
@@ -55,12 +62,16 @@ __all__ = [
     "BicycleEnv",
     "CartPoleCore",
     "CartPoleEnv",
+    "ColoredMazeCore",
+    "ColoredMazeEnv",
     "CoreEnv",
+    "MTRLTaskDistribution",
     "MountainCarCore",
     "MountainCarEnv",
     "PlanarArmCore",
     "PlanarArmEnv",
     "StepResult",
+    "TabularMaze",
     "acrobot_features",
     "bicycle_features",
     "cartpole_features",

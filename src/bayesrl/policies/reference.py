@@ -99,6 +99,12 @@ def reference_controller(core: BatchedCore) -> Controller:
         return planar_arm_jacobian_transpose
     if isinstance(core, BicycleCore):
         return bicycle_lean_correcting
+    from bayesrl.envs.colored_maze import ColoredMazeCore
+
+    if isinstance(core, ColoredMazeCore):
+        from bayesrl.policies.mtrl import shortest_path_controller
+
+        return shortest_path_controller(core)
     raise ValueError(f"no reference controller for {type(core).__name__}")
 
 

@@ -1,0 +1,276 @@
+"""The MDP class mixture of thesis chapter 3: an infinite mixture over classes of MDPs (fig. 3.2).
+
+Each past task i contributes its parameter estimate M̂_i (the colour weights w, and in domain 2
+the goal cell) as observed data, d-separated from the task's raw observations (sec. 3.4).
+The generative model, declared in PyMC:
+
+.. math::
+
+    \\alpha \\sim \\mathrm{Gamma}(a, b), \\quad
+    v_k \\sim \\mathrm{Beta}(1, \\alpha), \\quad
+    \\pi_k = v_k \\prod_{j<k} (1 - v_j) \\quad (k < K), \\quad
+    \\pi_K = \\prod_{j<K} (1 - v_j)
+
+    \\mu_{kd} \\sim N(m_d, s_d^2), \\quad
+    \\sigma^2_{kd} \\sim \\mathrm{Inv\\text{-}Gamma}(a_d, b_d), \\quad
+    \\hat M_i \\mid c_i = k \\sim N(\\mu_k, \\mathrm{diag}(\\sigma^2_k))
+
+a Dirichlet process truncated at K sticks (Ishwaran & James 2001) with G0 the product of the
+class mean and variance priors. Two declarations of the assignments c_i:
+
+- ``assignments="marginal"``: c_i summed out in closed form (a ``pm.CustomDist`` whose
+  density is the K-component mixture, :func:`diagonal_mixture_logp`), all parameters
+  continuous, so NUTS samples everything;
+- ``assignments="explicit"``: c_i ~ Categorical(π) in the model, so ``pm.sample`` assigns
+  ``CategoricalGibbsMetropolis`` to c and NUTS to the rest (a compound step, the closer
+  analogue of the thesis's auxiliary-class Gibbs sampler, alg. 4–5).
+
+Relation to the thesis's Normal-Inverse-Wishart G0. The thesis (and our task generator,
+:class:`bayesrl.envs.colored_maze.MTRLTaskDistribution`) draws Σ_c ~ IW(ψI, ν) and
+μ_c | Σ_c ~ N(m, Σ_c / κ). :meth:`ClassPrior.from_niw` keeps that prior's marginals:
+each diagonal entry of an IW(ψI, ν) matrix in D dimensions is Inv-Gamma((ν − D + 1)/2, ψ/2),
+and the class mean gets the NIW's marginal mean spread E[Σ]/κ. What differs: (1) the
+covariance is diagonal (the IW's off-diagonal terms, which are small next to the diagonal for
+ψI and ν = D + 3, are dropped), because a 40 × 40 covariance per class cannot be learnt from a
+handful of tasks and an LKJ-Cholesky factor per class would add 780 parameters each to NUTS;
+(2) mean and covariance are a priori independent instead of coupled through κ. A full
+covariance would replace the Inv-Gamma variances with ``pm.LKJCholeskyCov`` per class.
+
+This module declares; :mod:`bayesrl.inference.mdp_mixture` fits (between tasks) and holds the
+exact within-task posteriors (sec. 3.5).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import pymc as pm
+import pytensor.tensor as pt
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+Assignments = Literal["marginal", "explicit"]
+
+
+@dataclass(frozen=True)
+class ClassPrior:
+    """G0 with the DP's concentration prior: everything the hierarchy believes a priori.
+
+    Per dimension d of M̂: μ_kd ~ N(mean_loc_d, mean_scale_d²),
+    σ²_kd ~ Inv-Gamma(var_shape_d, var_rate_d); α ~ Gamma(alpha_shape, alpha_rate).
+
+    Attributes:
+        mean_loc, mean_scale, var_shape, var_rate: ``D`` arrays.
+        alpha_shape, alpha_rate: the Gamma prior of the concentration α.
+        names: a name per dimension (the ``dim`` coordinate).
+    """
+
+    mean_loc: FloatArray
+    mean_scale: FloatArray
+    var_shape: FloatArray
+    var_rate: FloatArray
+    alpha_shape: float = 1.0
+    alpha_rate: float = 1.0
+    names: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        d = np.asarray(self.mean_loc).shape
+        if len(d) != 1 or d[0] == 0:
+            raise ValueError(f"mean_loc must be a non-empty 1-d array, got shape {d}")
+        for name in ("mean_scale", "var_shape", "var_rate"):
+            value = np.asarray(getattr(self, name), dtype=float)
+            if value.shape != d or not np.all(value > 0):
+                raise ValueError(f"{name} must be {d[0]} positive numbers, got {value!r}")
+        for name in ("alpha_shape", "alpha_rate"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)!r}")
+        if self.names and len(self.names) != d[0]:
+            raise ValueError(f"names must have {d[0]} entries, got {len(self.names)}")
+        if not self.names:
+            object.__setattr__(self, "names", tuple(f"d{j}" for j in range(d[0])))
+
+    @property
+    def dim(self) -> int:
+        return int(np.asarray(self.mean_loc).shape[0])
+
+    @classmethod
+    def from_niw(
+        cls,
+        dim: int,
+        mean_loc: float,
+        kappa: float,
+        iw_scale: float,
+        iw_dof: float,
+        alpha_shape: float = 1.0,
+        alpha_rate: float = 1.0,
+        names: Sequence[str] = (),
+    ) -> ClassPrior:
+        """The diagonal prior with the marginals of NIW(m·1, κ, ψI, ν = D + ``iw_dof``).
+
+        σ²_d ~ Inv-Gamma((ν − D + 1)/2, ψ/2) exactly (the IW's diagonal marginal), and the
+        class-mean spread is E[σ²]/κ = ψ / ((ν − D − 1) κ).
+
+        >>> p = ClassPrior.from_niw(4, mean_loc=-0.3, kappa=0.2, iw_scale=0.004, iw_dof=3.0)
+        >>> float(p.var_shape[0]), float(p.var_rate[0]), round(float(p.mean_scale[0]) ** 2, 6)
+        (2.0, 0.002, 0.01)
+        """
+        if not iw_dof > 1:
+            raise ValueError(f"iw_dof must be > 1 so that E[Σ] exists, got {iw_dof!r}")
+        shape = (iw_dof + 1.0) / 2.0
+        rate = iw_scale / 2.0
+        expected_var = iw_scale / (iw_dof - 1.0)
+        ones = np.ones(dim)
+        return cls(
+            mean_loc=mean_loc * ones,
+            mean_scale=np.sqrt(expected_var / kappa) * ones,
+            var_shape=shape * ones,
+            var_rate=rate * ones,
+            alpha_shape=alpha_shape,
+            alpha_rate=alpha_rate,
+            names=tuple(names),
+        )
+
+    def concat(self, other: ClassPrior) -> ClassPrior:
+        """Independent blocks: this prior's dimensions followed by ``other``'s."""
+        return ClassPrior(
+            mean_loc=np.concatenate([self.mean_loc, other.mean_loc]),
+            mean_scale=np.concatenate([self.mean_scale, other.mean_scale]),
+            var_shape=np.concatenate([self.var_shape, other.var_shape]),
+            var_rate=np.concatenate([self.var_rate, other.var_rate]),
+            alpha_shape=self.alpha_shape,
+            alpha_rate=self.alpha_rate,
+            names=(*self.names, *other.names),
+        )
+
+    def expected_var(self) -> FloatArray:
+        """E[σ²_d] under the Inv-Gamma (finite only for shape > 1)."""
+        shape = np.asarray(self.var_shape, dtype=float)
+        if np.any(shape <= 1):
+            raise ValueError(f"E[σ²] needs var_shape > 1, got {shape.min()}")
+        return np.asarray(self.var_rate, dtype=float) / (shape - 1.0)
+
+    def sample(self, m: int, rng: np.random.Generator) -> tuple[FloatArray, FloatArray]:
+        """``m`` classes from G0: means ``m x D`` and variances ``m x D`` (alg. 4, line 8)."""
+        means = rng.normal(self.mean_loc, self.mean_scale, size=(m, self.dim))
+        variances = np.asarray(self.var_rate) / rng.gamma(self.var_shape, size=(m, self.dim))
+        return means, variances
+
+
+def stick_breaking(v: pt.TensorVariable) -> pt.TensorVariable:
+    """π from K − 1 stick fractions v: π_k = v_k Π_{j<k}(1 − v_j), the last stick the rest."""
+    remaining = pt.concatenate([pt.ones(1), pt.cumprod(1.0 - v)])
+    return pt.concatenate([v, pt.ones(1)]) * remaining
+
+
+def _drop_broadcast_axes(x: pt.TensorVariable, keep: int) -> pt.TensorVariable:
+    """``x`` without leading axes of static length 1 beyond its last ``keep`` axes."""
+    while x.ndim > keep:
+        if not x.type.broadcastable[0]:
+            raise ValueError(
+                f"class parameters must be shared by every task, got a leading axis of "
+                f"shape {x.type.shape[0]} on a {x.ndim}-d parameter"
+            )
+        x = x[0]
+    return x
+
+
+def diagonal_mixture_logp(
+    y: pt.TensorVariable,
+    weights: pt.TensorVariable,
+    mean: pt.TensorVariable,
+    var: pt.TensorVariable,
+) -> pt.TensorVariable:
+    """log Σ_k π_k N(y_i; μ_k, diag(σ²_k)) per row y_i of ``y`` (``n x D`` → ``n``).
+
+    The marginalised-assignment likelihood, with the quadratic forms of all (task, class)
+    pairs as two matrix products: Σ_d (y_id − μ_kd)²/σ²_kd = y²·(1/σ²_k) − 2y·(μ_k/σ²_k) +
+    Σ_d μ²_kd/σ²_kd. The class parameters are shared by every row; ``pm.CustomDist`` passes
+    them with leading broadcast axes of length 1, which are dropped. ``pm.Mixture`` over
+    ``pm.MvNormal`` components with diagonal Cholesky factors gives the same density but
+    solves a D × D triangular system per pair: at N = 50, D = 40, K = 10 its NUTS run did not
+    finish 600 iterations in 10 minutes, against about 15 s here.
+    """
+    weights = pt.as_tensor_variable(weights)
+    mean = pt.as_tensor_variable(mean)
+    var = pt.as_tensor_variable(var)
+    weights, mean, var = (
+        _drop_broadcast_axes(x, keep) for x, keep in ((weights, 1), (mean, 2), (var, 2))
+    )
+    prec = 1.0 / var
+    quad = pt.dot(y**2, prec.T) - 2.0 * pt.dot(y, (mean * prec).T) + pt.sum(mean**2 * prec, axis=-1)
+    comp = -0.5 * (quad + pt.sum(pt.log(2.0 * np.pi * var), axis=-1))
+    return pt.logsumexp(pt.log(weights) + comp, axis=-1)
+
+
+def build_mdp_mixture(
+    estimates: NDArray[np.float64],
+    prior: ClassPrior,
+    truncation: int = 10,
+    assignments: Assignments = "marginal",
+) -> pm.Model:
+    """The truncated-DP mixture of fig. 3.2 over the task estimates M̂ (``n_tasks x D``).
+
+    ``estimates`` enters as ``pm.Data("estimates")``: :func:`pymc.set_data` with new
+    ``task`` coords refits on more tasks without rebuilding the graph (the compiled C code is
+    then reused from PyTensor's cache).
+
+    >>> prior = ClassPrior.from_niw(2, mean_loc=0.0, kappa=1.0, iw_scale=1.0, iw_dof=3.0)
+    >>> model = build_mdp_mixture(np.zeros((3, 2)), prior, truncation=4)
+    >>> sorted(model.named_vars_to_dims["class_mean"])
+    ['class', 'dim']
+    >>> [v.name for v in model.free_RVs]
+    ['alpha', 'stick', 'class_mean', 'class_var']
+    """
+    estimates = np.asarray(estimates, dtype=float)
+    if estimates.ndim != 2 or estimates.shape[1] != prior.dim:
+        raise ValueError(
+            f"estimates must be n_tasks x {prior.dim} (the prior's dimension), "
+            f"got shape {estimates.shape}"
+        )
+    if not np.all(np.isfinite(estimates)):
+        raise ValueError("estimates must be finite")
+    if isinstance(truncation, bool) or not isinstance(truncation, int) or truncation < 2:
+        raise ValueError(f"truncation must be an integer >= 2, got {truncation!r}")
+    if assignments not in ("marginal", "explicit"):
+        raise ValueError(f"assignments must be 'marginal' or 'explicit', got {assignments!r}")
+    coords = {
+        "task": np.arange(len(estimates)),
+        "class": np.arange(truncation),
+        "break": np.arange(truncation - 1),
+        "dim": list(prior.names),
+    }
+    with pm.Model(coords=coords) as model:
+        data = pm.Data("estimates", estimates, dims=("task", "dim"))
+        alpha = pm.Gamma("alpha", alpha=prior.alpha_shape, beta=prior.alpha_rate)
+        v = pm.Beta("stick", 1.0, alpha, dims="break")
+        weights = pm.Deterministic("weights", stick_breaking(v), dims="class")
+        mean = pm.Normal(
+            "class_mean", mu=prior.mean_loc, sigma=prior.mean_scale, dims=("class", "dim")
+        )
+        var = pm.InverseGamma(
+            "class_var", alpha=prior.var_shape, beta=prior.var_rate, dims=("class", "dim")
+        )
+        if assignments == "marginal":
+            pm.CustomDist(
+                "observed_estimates",
+                weights,
+                mean,
+                var,
+                logp=diagonal_mixture_logp,
+                signature="(k),(k,d),(k,d)->(d)",
+                observed=data,
+                dims=("task", "dim"),
+            )
+        else:
+            c = pm.Categorical("assignment", p=weights, dims="task")
+            pm.Normal(
+                "observed_estimates",
+                mu=mean[c],
+                sigma=pt.sqrt(var[c]),
+                observed=data,
+                dims=("task", "dim"),
+            )
+    return model

@@ -1,0 +1,431 @@
+"""The hierarchical Bayesian MTRL agent of thesis ch. 3 (alg. 3) and its baselines.
+
+Algorithm 3, top to bottom:
+
+1. Ψ̂ is fixed for the task (:class:`~bayesrl.inference.mdp_mixture.Hierarchy`).
+2. Until the task's episodes are spent: sample an MDP from Pr(M | O_i, Ψ̂) — a class from the
+   exact class posterior, then w from that class's conjugate posterior and (domain 2) a goal
+   cell from its goal posterior (:class:`~bayesrl.inference.mdp_mixture.TaskPosterior`);
+   solve it (:func:`plan`); act greedily for k steps; add the k observations.
+3. At the end of the task, M̂_i (w's posterior mean given the task's own observations under
+   G0's predictive, and the goal cell found) joins the estimates and the hierarchy is refitted
+   (:class:`MTRLLearner`).
+
+Baselines (:data:`AGENTS`): ``hb-mtrl`` (the DP mixture refitted with ``pm.sample``),
+``uninformed`` (G0's predictive only: single-task Bayesian RL) and ``pooled`` (every past task
+in one class: the naive agent of the chapter's introduction).
+
+Planning. Sampled MDPs have deterministic transitions, a known goal and costs −w·q(s′); the
+least-cost path is then a shortest-path problem, solved exactly by Dijkstra's algorithm
+(``scipy.sparse.csgraph``) from the goal on the reversed transition graph. Costs of a sampled
+w can be negative (a "reward" cell), which makes the undiscounted episodic problem unbounded;
+the planner floors every cost at ``min_cost`` (our convention). :func:`value_iteration` is the
+same Bellman backup, vectorised over the ``n_states x 4`` table, kept as the reference the
+shortest path is tested against and for discounted planning; on 30 × 30 it needs hundreds of
+sweeps where Dijkstra needs one pass (``benchmarks/bench_mtrl.py`` times both).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Literal
+
+import arviz as az
+import numpy as np
+from numpy.typing import NDArray
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
+
+from bayesrl.envs.colored_maze import ColoredMazeCore, MazeTask, MTRLTaskDistribution, TabularMaze
+from bayesrl.inference.mdp_mixture import (
+    Hierarchy,
+    MixtureFitter,
+    TaskPosterior,
+    assignment_probabilities,
+    hpd_draw,
+    occupied_classes,
+    posterior_mode,
+)
+from bayesrl.models.mdp_mixture import Assignments, ClassPrior
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+AgentName = Literal["hb-mtrl", "uninformed", "pooled"]
+AGENTS: tuple[str, ...] = ("hb-mtrl", "uninformed", "pooled")
+
+
+# ------------------------------------------------------------------------------------ planning
+
+
+def value_iteration(
+    next_state: IntArray,
+    reward: FloatArray,
+    goal: int,
+    gamma: float = 1.0,
+    tol: float = 1e-9,
+    max_iter: int = 100_000,
+    values: FloatArray | None = None,
+) -> FloatArray:
+    """V(s) = max_a [R(s′) + γ V(s′)], s′ = next_state[s, a], V(goal) = 0 (terminal).
+
+    Vectorised Bellman sweeps over the ``n_states x n_actions`` table until the largest change
+    is below ``tol``. With γ = 1 every reward must be negative (else no fixed point exists).
+
+    >>> nxt = np.array([[1, 0], [2, 0], [2, 1]])  # a 3-cell corridor, actions right/left
+    >>> value_iteration(nxt, np.array([-1.0, -1.0, -1.0]), goal=2).tolist()
+    [-2.0, -1.0, 0.0]
+    """
+    reward = np.asarray(reward, dtype=float)
+    if gamma >= 1.0 and np.any(reward >= 0):
+        raise ValueError("undiscounted value iteration needs negative rewards everywhere")
+    v = np.zeros(len(reward)) if values is None else np.array(values, dtype=float)
+    v[goal] = 0.0
+    r_next = reward[next_state]
+    for _ in range(max_iter):
+        new = np.max(r_next + gamma * v[next_state], axis=1)
+        new[goal] = 0.0
+        if np.max(np.abs(new - v)) < tol:
+            return new
+        v = new
+    raise RuntimeError(f"value iteration did not converge in {max_iter} sweeps")
+
+
+def reverse_graph(next_state: IntArray) -> tuple[IntArray, IntArray]:
+    """(rows, cols) of the edges s′ → s of the reversed transition graph (self-loops dropped)."""
+    n, n_actions = next_state.shape
+    src = np.repeat(np.arange(n), n_actions)
+    dst = next_state.reshape(-1)
+    keep = src != dst
+    return dst[keep], src[keep]
+
+
+def shortest_path_values(
+    next_state: IntArray,
+    cost: FloatArray,
+    goal: int,
+    edges: tuple[IntArray, IntArray] | None = None,
+) -> FloatArray:
+    """V(s) = −(least total cost of the cells entered on the way from s to ``goal``).
+
+    Dijkstra from the goal over the reversed graph, edge s → s′ weighted by cost(s′) > 0: the
+    fixed point of :func:`value_iteration` with γ = 1 and R = −cost.
+    """
+    cost = np.asarray(cost, dtype=float)
+    if not np.all(cost > 0):
+        bad = cost[~(cost > 0)][:3].tolist()
+        raise ValueError(f"shortest paths need positive finite costs, got {bad}")
+    rows, cols = reverse_graph(next_state) if edges is None else edges
+    n = len(cost)
+    # Edge s′ → s in the reversed graph carries the cost of entering s′ (its row).
+    graph = csr_matrix((np.asarray(cost)[rows], (rows, cols)), shape=(n, n))
+    return -np.asarray(dijkstra(graph, directed=True, indices=goal), dtype=float)
+
+
+def plan(
+    maze: TabularMaze,
+    weights: FloatArray,
+    goal: int,
+    min_cost: float = 1e-3,
+    edges: tuple[IntArray, IntArray] | None = None,
+) -> tuple[FloatArray, FloatArray]:
+    """Solve the sampled MDP (w, goal): returns (R̂ per cell, V per cell)."""
+    reward = np.minimum(maze.expected_reward(weights), -min_cost)
+    return reward, shortest_path_values(maze.next_state, -reward, goal, edges)
+
+
+def greedy_action(next_state: IntArray, reward: FloatArray, values: FloatArray, cell: int) -> int:
+    """argmax_a R̂(s′) + V(s′) from ``cell`` (ties: the first action)."""
+    nxt = next_state[cell]
+    return int(np.argmax(reward[nxt] + values[nxt]))
+
+
+def shortest_path_controller(core: ColoredMazeCore) -> Callable[[FloatArray], IntArray]:
+    """The least-cost controller of a maze core (it knows the true w): obs → greedy actions.
+
+    The coloured maze's reference controller (:mod:`bayesrl.policies.reference`).
+    """
+    maze = core.maze
+    reward = np.minimum(maze.expected_reward(core.weights), -1e-3)
+    values = shortest_path_values(maze.next_state, -reward, maze.goal)
+    nxt = maze.next_state
+    best = np.argmax(reward[nxt] + values[nxt], axis=1)
+
+    def controller(obs: FloatArray) -> IntArray:
+        rc = np.asarray(obs).astype(np.int64)
+        return np.asarray(best[rc[:, 0] * maze.size + rc[:, 1]], dtype=np.int64)
+
+    return controller
+
+
+def optimal_return(task: MazeTask) -> float:
+    """The expected return of the least-cost path of the true task from its start."""
+    values = shortest_path_values(
+        task.maze.next_state, -task.maze.expected_reward(task.weights), task.maze.goal
+    )
+    return float(values[task.maze.start])
+
+
+# ------------------------------------------------------------------------------------- agent
+
+
+def prior_for(
+    distribution: MTRLTaskDistribution, alpha_shape: float = 1.0, alpha_rate: float = 1.0
+) -> ClassPrior:
+    """G0 over M̂ matched to the generator's hyper-prior (the thesis uses the same NIW).
+
+    The colour weights get :meth:`ClassPrior.from_niw` of the generator's NIW; in domain 2
+    the goal's (row, col) follow: class means N(centre, size²/12) (the spread of a uniform
+    class centre), per-axis variances Inv-Gamma(3, 2·goal_spread²) as in the generator.
+    """
+    d = distribution
+    names = [
+        f"{pos}_c{j}"
+        for pos in ("current", "up", "down", "left", "right")
+        for j in range(d.n_colors)
+    ]
+    prior = ClassPrior.from_niw(
+        d.dim, d.mean_loc, d.kappa, d.iw_scale, d.iw_dof, alpha_shape, alpha_rate, names
+    )
+    if d.domain == 1:
+        return prior
+    goal = ClassPrior(
+        mean_loc=np.full(2, (d.size - 1) / 2.0),
+        mean_scale=np.full(2, d.size / np.sqrt(12.0)),
+        var_shape=np.full(2, 3.0),
+        var_rate=np.full(2, 2.0 * d.goal_spread**2),
+        alpha_shape=alpha_shape,
+        alpha_rate=alpha_rate,
+        names=("goal_row", "goal_col"),
+    )
+    return prior.concat(goal)
+
+
+@dataclass(frozen=True)
+class AgentSettings:
+    """Settings of the alg. 3 agent inside a task."""
+
+    k: int = 10
+    """Steps acted greedily on one sampled MDP before the next sample (alg. 3, line 7)."""
+    episodes: int = 10
+    """Episodes per task (the inner loop's stopping rule: a fixed budget)."""
+    max_steps: int = 5000
+    """Step cap of one episode (truncation; not in the thesis)."""
+    aux_classes: int = 3
+    """m, auxiliary classes drawn from G0 in the class posterior (alg. 5)."""
+    class_rule: Literal["sample", "map"] = "sample"
+    """How the class of the sampled MDP is chosen: drawn from Pr(c|O), or its mode (sec. 3.5)."""
+
+    def __post_init__(self) -> None:
+        for name in ("k", "episodes", "max_steps"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        if (
+            isinstance(self.aux_classes, bool)
+            or not isinstance(self.aux_classes, int)
+            or (self.aux_classes < 0)
+        ):
+            raise ValueError(
+                f"aux_classes must be a non-negative integer, got {self.aux_classes!r}"
+            )
+        if self.class_rule not in ("sample", "map"):
+            raise ValueError(f"class_rule must be 'sample' or 'map', got {self.class_rule!r}")
+
+
+@dataclass(frozen=True)
+class TaskOutcome:
+    """What the agent did in one task.
+
+    Attributes:
+        returns: total (noisy) reward of each episode.
+        expected_returns: Σ w·q(s′) of each episode's path (noise-free, for optimality).
+        steps: steps of each episode.
+        optimal: the expected return of the least-cost path.
+        estimate: M̂ (w's posterior mean from the task's data under G0's predictive; in
+            domain 2 followed by the goal's (row, col)).
+        class_probabilities: Pr(c | O) at the end of the task over the candidate classes.
+    """
+
+    returns: FloatArray
+    expected_returns: FloatArray
+    steps: IntArray
+    optimal: float
+    estimate: FloatArray
+    class_probabilities: FloatArray
+
+    def steps_to_optimal(self, tolerance: float = 0.02) -> int | None:
+        """Steps taken before the first episode within ``tolerance`` (relative) of the optimum."""
+        ok = self.expected_returns >= self.optimal - tolerance * abs(self.optimal)
+        if not ok.any():
+            return None
+        first = int(np.argmax(ok))
+        return int(self.steps[: first + 1].sum())
+
+
+def run_task(
+    task: MazeTask,
+    hierarchy: Hierarchy,
+    settings: AgentSettings,
+    rng: np.random.Generator,
+    domain: int,
+) -> TaskOutcome:
+    """Algorithm 3's inner loop (lines 3–9) in one task with Ψ̂ fixed."""
+    maze = task.maze
+    mean_reward = maze.expected_reward(task.weights)
+    posterior = TaskPosterior(
+        hierarchy,
+        task.sigma,
+        rng,
+        size=maze.size,
+        start=maze.start,
+        goal_dims=domain == 2,
+    )
+    # M̂_i is estimated from the task's own data under G0's predictive, not under Ψ̂: a
+    # posterior mean under Ψ̂ shrinks the directions the paths never excite towards the class
+    # the agent believed in, and the refit then sees tasks as more alike than they are (in
+    # domain 1 that merged classes; with G0 the estimates separate the classes).
+    single_task = TaskPosterior(
+        Hierarchy.uninformed(hierarchy.prior),
+        task.sigma,
+        rng,
+        size=maze.size,
+        start=maze.start,
+        goal_dims=domain == 2,
+    )
+    edges = reverse_graph(maze.next_state)
+    goal_found = domain == 1
+    returns, expected, steps = [], [], []
+    for _ in range(settings.episodes):
+        cell, total, total_expected, t = maze.start, 0.0, 0.0, 0
+        while t < settings.max_steps and cell != maze.goal:
+            # Sample an MDP from Pr(M | O, Ψ̂): class, then w and the goal (alg. 3, line 5).
+            c = posterior.choose_class(rng, settings.class_rule)
+            w = posterior.sample_weights(c, rng)
+            goal = (
+                maze.goal
+                if goal_found
+                else int(rng.choice(maze.n_states, p=posterior.goal_posterior(c)))
+            )
+            reward, values = plan(maze, w, goal, edges=edges)  # line 6
+            entered = []
+            for _ in range(min(settings.k, settings.max_steps - t)):  # line 7
+                cell = int(
+                    maze.next_state[cell, greedy_action(maze.next_state, reward, values, cell)]
+                )
+                entered.append(cell)
+                if cell == maze.goal or cell == goal:
+                    break
+            cells = np.array(entered, dtype=np.int64)
+            r = mean_reward[cells] + task.sigma * rng.standard_normal(len(cells))
+            posterior.observe(maze.features[cells], r, cells)  # line 8
+            single_task.observe(maze.features[cells], r)
+            total += float(r.sum())
+            total_expected += float(mean_reward[cells].sum())
+            t += len(cells)
+        goal_found = goal_found or cell == maze.goal
+        returns.append(total)
+        expected.append(total_expected)
+        steps.append(t)
+    estimate = single_task.estimate()
+    if domain == 2:
+        goal_cell = (
+            maze.goal
+            if goal_found
+            else int(
+                np.argmax(posterior.goal_posterior(int(np.argmax(posterior.class_probabilities()))))
+            )
+        )
+        estimate = np.concatenate([estimate, maze.coordinates(goal_cell).astype(float)])
+    return TaskOutcome(
+        returns=np.array(returns),
+        expected_returns=np.array(expected),
+        steps=np.array(steps, dtype=np.int64),
+        optimal=optimal_return(task),
+        estimate=estimate,
+        class_probabilities=posterior.class_probabilities(),
+    )
+
+
+@dataclass
+class MTRLLearner:
+    """Algorithm 3's outer loop: tasks in sequence, the hierarchy refitted after each.
+
+    Args:
+        agent: ``hb-mtrl``, ``uninformed`` or ``pooled``.
+        prior: G0 over M̂ (w, and in domain 2 the goal's (row, col)).
+        domain: 1 or 2.
+        settings: the agent's in-task settings.
+        truncation, draws, tune, sampler: the hb-mtrl fit (``pm.sample``).
+        refit_every: refit after every this many tasks (1: after each task, as alg. 3).
+    """
+
+    agent: str
+    prior: ClassPrior
+    domain: int
+    settings: AgentSettings
+    truncation: int = 10
+    draws: int = 300
+    tune: int = 300
+    sampler: Assignments = "explicit"
+    refit_every: int = 1
+    estimates: list[FloatArray] = field(default_factory=list)
+    idata: az.InferenceData | None = None
+    hierarchy: Hierarchy = field(init=False)
+    _fitter: MixtureFitter | None = field(default=None, init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        if self.agent not in AGENTS:
+            raise ValueError(f"agent must be one of {', '.join(AGENTS)}, got {self.agent!r}")
+        if self.domain not in (1, 2):
+            raise ValueError(f"domain must be 1 or 2, got {self.domain!r}")
+        self.hierarchy = Hierarchy.uninformed(self.prior)
+
+    def learn(self, task: MazeTask, rng: np.random.Generator) -> TaskOutcome:
+        """Run one training task with the current Ψ̂, store M̂_i, refit (alg. 3, lines 2–10)."""
+        outcome = run_task(task, self.hierarchy, self.settings, rng, self.domain)
+        if self.agent == "uninformed":
+            return outcome
+        self.estimates.append(outcome.estimate)
+        if len(self.estimates) % self.refit_every == 0:
+            self.refit(int(rng.integers(2**31)))
+        return outcome
+
+    def refit(self, seed: int) -> None:
+        """Ψ̂ from the stored estimates: the HPD draw (hb-mtrl) or the pooled class."""
+        y = np.array(self.estimates)
+        if self.agent == "pooled":
+            self.hierarchy = Hierarchy.pooled(y, self.prior)
+            return
+        if self._fitter is None:
+            self._fitter = MixtureFitter(
+                self.prior, self.truncation, self.sampler, draws=self.draws, tune=self.tune
+            )
+        self.idata = self._fitter.fit(y, seed)
+        self.hierarchy = Hierarchy.from_draw(
+            self.idata, y, hpd_draw(self.idata), self.prior, self.settings.aux_classes
+        )
+
+    def evaluate(
+        self, tasks: Sequence[MazeTask], rng: np.random.Generator, episodes: int | None = None
+    ) -> list[TaskOutcome]:
+        """Run test tasks with Ψ̂ fixed (no estimates stored, no refit)."""
+        settings = self.settings
+        if episodes is not None:
+            settings = AgentSettings(
+                k=settings.k,
+                episodes=episodes,
+                max_steps=settings.max_steps,
+                aux_classes=settings.aux_classes,
+                class_rule=settings.class_rule,
+            )
+        return [run_task(t, self.hierarchy, settings, rng, self.domain) for t in tasks]
+
+    def classes_found(self, rng: np.random.Generator) -> int | None:
+        """Posterior mode of the number of occupied classes (hb-mtrl), 1 (pooled), None."""
+        if self.agent == "pooled":
+            return 1 if self.estimates else None
+        if self.idata is None:
+            return None
+        probs = assignment_probabilities(self.idata, np.array(self.estimates))
+        return posterior_mode(occupied_classes(probs, rng))

@@ -1,0 +1,125 @@
+"""The DP mixture declaration: its conjugate special case against the analytic posterior."""
+
+from __future__ import annotations
+
+import arviz as az
+import numpy as np
+import pymc as pm
+import pytest
+from scipy import stats
+
+from bayesrl.models.mdp_mixture import (
+    ClassPrior,
+    build_mdp_mixture,
+    diagonal_mixture_logp,
+    stick_breaking,
+)
+
+
+def test_stick_breaking_weights() -> None:
+    w = stick_breaking(np.array([0.5, 0.5, 0.5])).eval()
+    np.testing.assert_allclose(w, [0.5, 0.25, 0.125, 0.125])
+
+
+def test_mixture_logp_against_scipy() -> None:
+    rng = np.random.default_rng(0)
+    y = rng.normal(size=(5, 3))
+    weights = np.array([0.2, 0.5, 0.3])
+    mean = rng.normal(size=(3, 3))
+    var = rng.uniform(0.5, 2.0, size=(3, 3))
+    expected = np.log(
+        sum(
+            weights[k] * stats.multivariate_normal(mean[k], np.diag(var[k])).pdf(y)
+            for k in range(3)
+        )
+    )
+    np.testing.assert_allclose(diagonal_mixture_logp(y, weights, mean, var).eval(), expected)
+
+
+def test_explicit_model_logp_against_scipy() -> None:
+    prior = ClassPrior.from_niw(2, mean_loc=0.0, kappa=1.0, iw_scale=1.0, iw_dof=3.0)
+    y = np.array([[0.1, -0.2], [1.0, 2.0], [0.3, 0.3]])
+    model = build_mdp_mixture(y, prior, truncation=3, assignments="explicit")
+    assert {v.name for v in model.free_RVs} == {
+        "alpha",
+        "stick",
+        "class_mean",
+        "class_var",
+        "assignment",
+    }
+    point = model.initial_point()
+    point["assignment"] = np.array([0, 2, 0])
+    logp = model.compile_logp(vars=model.observed_RVs)(point)
+    mean = np.zeros((3, 2))  # the initial point: G0's means, variances at their moments
+    var = np.exp(point["class_var_log__"])
+    expected = sum(
+        stats.norm(mean[c], np.sqrt(var[c])).logpdf(y[i]).sum() for i, c in enumerate([0, 2, 0])
+    )
+    assert logp == pytest.approx(expected)
+
+
+def test_every_variable_has_dims() -> None:
+    prior = ClassPrior.from_niw(2, mean_loc=0.0, kappa=1.0, iw_scale=1.0, iw_dof=3.0)
+    for assignments in ("marginal", "explicit"):
+        model = build_mdp_mixture(np.zeros((4, 2)), prior, 3, assignments)  # type: ignore[arg-type]
+        named = [v for v in model.named_vars if v not in ("alpha",)]
+        assert all(model.named_vars_to_dims.get(v) for v in named), model.named_vars_to_dims
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"estimates": np.zeros((3, 5))}, "estimates"),
+        ({"truncation": 1}, "truncation"),
+        ({"assignments": "collapsed"}, "assignments"),
+    ],
+)
+def test_bad_inputs(kwargs: dict, match: str) -> None:
+    prior = ClassPrior.from_niw(2, mean_loc=0.0, kappa=1.0, iw_scale=1.0, iw_dof=3.0)
+    args = {"estimates": np.zeros((3, 2)), "prior": prior, **kwargs}
+    with pytest.raises(ValueError, match=match):
+        build_mdp_mixture(**args)
+
+
+def test_bad_prior() -> None:
+    with pytest.raises(ValueError, match="mean_scale"):
+        ClassPrior(np.zeros(2), np.array([1.0, -1.0]), np.ones(2), np.ones(2))
+    with pytest.raises(ValueError, match="iw_dof"):
+        ClassPrior.from_niw(2, 0.0, 1.0, 1.0, iw_dof=0.5)
+
+
+def test_conjugate_case_recovers_the_analytic_posterior() -> None:
+    """One class (the first stick is 1), known variances: μ | M̂ is Normal in closed form.
+
+    Sampler-fixture style (PyMC's ``tests/sampler_fixtures.py``): posterior moments, a KS
+    test of the draws against the exact marginal, R-hat and ESS of two chains.
+    """
+    rng = np.random.default_rng(3)
+    dim, n = 2, 6
+    prior = ClassPrior.from_niw(dim, mean_loc=-0.5, kappa=0.5, iw_scale=0.5, iw_dof=3.0)
+    known_var = np.array([0.3, 0.1])
+    y = rng.normal([-1.0, 0.2], np.sqrt(known_var), size=(n, dim))
+    model = build_mdp_mixture(y, prior, truncation=2)
+    conjugate = pm.do(model, {"stick": np.array([1.0]), "class_var": np.tile(known_var, (2, 1))})
+    with conjugate:
+        idata = pm.sample(
+            draws=600,
+            tune=300,
+            chains=2,
+            cores=1,
+            random_seed=9,
+            progressbar=False,
+            compute_convergence_checks=False,
+        )
+    prior_prec = 1.0 / prior.mean_scale**2
+    post_var = 1.0 / (prior_prec + n / known_var)
+    post_mean = post_var * (prior_prec * prior.mean_loc + y.sum(0) / known_var)
+    draws = idata.posterior["class_mean"].sel({"class": 0}).values.reshape(-1, dim)
+    assert np.all(np.abs(draws.mean(0) - post_mean) < 4 * np.sqrt(post_var / 300))
+    np.testing.assert_allclose(draws.var(0), post_var, rtol=0.15)
+    for d in range(dim):
+        ks = stats.kstest(draws[::2, d], stats.norm(post_mean[d], np.sqrt(post_var[d])).cdf)
+        assert ks.pvalue > 0.01
+    occupied = idata.posterior[["class_mean"]].sel({"class": 0})
+    assert float(az.rhat(occupied)["class_mean"].max()) < 1.01
+    assert float(az.ess(occupied)["class_mean"].min()) > 300
