@@ -231,13 +231,15 @@ class BehaviourKernel(Kernel):
         k = gram[i1.clamp_min(0)[..., :, None], i2.clamp_min(0)[..., None, :]]
         if not both.all():
             alpha = self.alpha
-            d1 = self._new_divergences(x1, obs1) if (~obs1).any() else None
+            # Only pairs of a new and an observed policy need an estimate (the test-test block
+            # of a q = 1 posterior is new-new: 1 on its diagonal, and nothing else).
+            new_observed = ~obs1[..., :, None] & obs2[..., None, :]
+            observed_new = obs1[..., :, None] & ~obs2[..., None, :]
+            d1 = self._new_divergences(x1, obs1) if new_observed.any() else None
             if d1 is not None:
                 d12 = torch.gather(d1, -1, i2.clamp_min(0)[..., None, :].expand(*batch, n1, n2))
-                k = torch.where(
-                    ~obs1[..., :, None] & obs2[..., None, :], torch.exp(-alpha * d12), k
-                )
-            if (~obs2).any():
+                k = torch.where(new_observed, torch.exp(-alpha * d12), k)
+            if observed_new.any():
                 # GPyTorch asks for the joint (train + test) covariance with x1 and x2 the
                 # same tensor: the divergences of its new rows are then already known.
                 d2 = d1 if same_inputs and d1 is not None else self._new_divergences(x2, obs2)
