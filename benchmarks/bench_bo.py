@@ -1,7 +1,7 @@
 """Wall time of one Bayesian-optimisation iteration (refit + acquisition) for SE, BBK and MBOA.
 
 One iteration is assembled exactly as in :func:`bayesrl.policies.bo.bayesian_optimisation`
-with the default :class:`~bayesrl.policies.bo.BOSettings` (ρ = 1, α = 1, N = 10 model
+with the default :class:`~bayesrl.policies.bo.BOSettings` (ρ = 1, α by marginal likelihood, N = 10 model
 roll-outs, "poor" model features, BOSettings' acquisition (log expected improvement, or
 analytic EI if the default says "ei"; the "max acq" column is its value), optimiser "auto": L-BFGS-B
 through BoTorch's ``optimize_acqf`` for SE and BBK, CMA-ES for MBOA): build the kernel (and
@@ -55,13 +55,12 @@ from bayesrl.inference.divergence import TrajectoryBank
 from bayesrl.inference.linear_dynamics import LinearDynamicsModel, model_returns
 from bayesrl.inference.return_gp import fit_return_gp
 from bayesrl.models.return_gp import (
-    BehaviourKernel,
     ModelBasedMean,
     return_gp,
     squared_exponential_kernel,
 )
 from bayesrl.policies import Policy, Trajectories, policy_for, rollout
-from bayesrl.policies.bo import BOSettings
+from bayesrl.policies.bo import BOSettings, behaviour_kernel_for
 
 HORIZON = 100
 #: Mountain car runs to its 400-step cap: within 100 steps no random policy reaches the goal,
@@ -147,7 +146,7 @@ def bo_iteration(
     kernel: Kernel
     mean: Mean | None = None
     if method == "bbk":
-        kernel = ScaleKernel(BehaviourKernel(data.policy, data.bank, SETTINGS.alpha))
+        kernel = ScaleKernel(behaviour_kernel_for(data.policy, data.bank, SETTINGS))
     else:
         kernel = squared_exponential_kernel(dim, SETTINGS.rho)
     if method == "mboa":
@@ -199,7 +198,7 @@ def main() -> None:
         f"bench_bo: one BO iteration (refit + EI maximisation), {EPISODES_PER_POLICY} episode "
         f"per policy, horizon {HORIZON} steps ({HORIZONS}), θ ~ U[-1, 1]^d (seed {DATA_SEED}); "
         f"acquisition '{SETTINGS.acquisition}', optimiser 'auto' (lbfgs for se/bbk, cma-es "
-        f"for mboa), rho={SETTINGS.rho}, alpha={SETTINGS.alpha}, "
+        f"for mboa), rho={SETTINGS.rho}, alpha={SETTINGS.alpha} ({SETTINGS.alpha_mode}), "
         f"{SETTINGS.rollouts} model roll-outs; torch threads {torch.get_num_threads()}"
     )
     data = {(d, n): make_data(env_id, n) for d, env_id in DOMAINS.items() for n in SIZES}

@@ -167,3 +167,17 @@ def test_output_scale_prior_keeps_a_good_mean_from_collapsing_the_kernel() -> No
     assert isinstance(prior["outputscale_prior"], GammaPrior)
     assert float(prior["outputscale_prior"].concentration) == OUTPUTSCALE_PRIOR[0]
     assert float(model.covar_module.outputscale) > 1e-4
+
+
+def test_fitted_alpha_has_a_finite_gradient_where_the_gram_matrix_is_the_identity() -> None:
+    from bayesrl.models.return_gp import BehaviourKernel
+
+    """At large α, exp(−αD̂) → I: an eigendecomposition's gradient (it divides by eigenvalue
+    gaps) is NaN there, which once sent a cart-pole α fit to NaN; the diagonal shift is not."""
+    policy, bank, _, _ = _bank_and_kernel()
+    kernel = BehaviourKernel(policy, bank, alpha=1e4, fit_alpha=True)
+    gram = kernel.observed_gram()
+    torch.testing.assert_close(gram.detach(), torch.eye(4, dtype=torch.float64), atol=1e-5, rtol=0)
+    (gram @ torch.arange(4.0, dtype=torch.float64)).sum().backward()
+    assert torch.isfinite(kernel.raw_alpha.grad).all()
+    assert torch.linalg.eigvalsh(gram.detach()).min() >= kernel.psd_floor * (1 - 1e-9)

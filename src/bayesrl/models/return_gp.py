@@ -182,7 +182,8 @@ class BehaviourKernel(Kernel):
         return float(pairs.median())
 
     def observed_gram(self) -> Tensor:
-        """exp(−α D̂) over the bank's policies, projected onto the PSD cone.
+        """exp(−α D̂) over the bank's policies, projected onto the PSD cone (fixed α), or with
+        its diagonal raised until the smallest eigenvalue is ``psd_floor`` (α being fitted).
 
         Cached while the bank and a fixed α stay the same: the acquisition optimiser asks for
         it at every evaluation, and the eigendecomposition dominates otherwise.
@@ -192,10 +193,17 @@ class BehaviourKernel(Kernel):
             if self._gram_cache[0] == key:
                 return self._gram_cache[1]
         gram = torch.exp(-self.alpha * self.observed_distances())
+        if self.raw_alpha.requires_grad:
+            # While α is fitted: shift the diagonal by the (detached) deficit of the smallest
+            # eigenvalue instead. The gradient of an eigendecomposition divides by eigenvalue
+            # gaps; at large α the Gram matrix tends to I, the gaps to 0, the gradient to NaN
+            # (measured: a NaN α, then a failed eigh, in a cart-pole fit).
+            lowest = torch.linalg.eigvalsh(gram.detach()).min()
+            shift = (self.psd_floor - lowest).clamp_min(0.0)
+            return gram + shift * torch.eye(gram.shape[-1], dtype=gram.dtype)
         values, vectors = torch.linalg.eigh(gram)
         projected = (vectors * values.clamp_min(self.psd_floor)) @ vectors.transpose(-1, -2)
-        if not self.raw_alpha.requires_grad:
-            self._gram_cache = (key, projected.detach())
+        self._gram_cache = (key, projected.detach())
         return projected
 
     def _new_divergences(self, x: Tensor, observed: Tensor) -> Tensor:

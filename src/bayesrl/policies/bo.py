@@ -20,6 +20,7 @@ from typing import Literal
 import numpy as np
 import torch
 from botorch.acquisition import ExpectedImprovement, LogExpectedImprovement
+from gpytorch.constraints import Interval
 from gpytorch.kernels import Kernel, ScaleKernel
 
 from bayesrl.inference.acquisition import AcquisitionSettings, maximize_acquisition
@@ -34,6 +35,7 @@ from bayesrl.models.return_gp import (
     squared_exponential_kernel,
 )
 from bayesrl.policies.learners import Checkpoint, Incumbent, PolicySearchProblem
+from bayesrl.policies.parametric import Policy
 
 KernelName = Literal["se", "se-ard", "bbk", "linear-ard"]
 
@@ -49,11 +51,13 @@ class BOSettings:
     alpha: float = 1.0
     """α of the behaviour kernel exp(−αD) (the thesis uses 1); under alpha_mode median or
     fitted, the constant c of α = c / median D̂ instead."""
-    alpha_mode: Literal["fixed", "median", "fitted"] = "fixed"
-    """How the behaviour kernel's α is set at each refit: fixed (α = alpha, the thesis),
-    median (α = alpha / median D̂ over the observed pairs, the median heuristic: D̂ grows
-    with the horizon, so a fixed α can make the kernel ≈ 0 between all policies), or fitted
-    (maximum marginal likelihood with the output scale and noise, started at median)."""
+    alpha_mode: Literal["fixed", "median", "fitted"] = "fitted"
+    """How the behaviour kernel's α is set at each refit: fixed (α = alpha, the thesis's
+    choice), median (α = alpha / median D̂ over the observed pairs, the median heuristic), or
+    fitted (maximum marginal likelihood with the output scale and noise, started at median;
+    ours, the default). D̂ grows with the horizon and the policy's determinism: on cart-pole
+    it is 25–67 between random policies, so α = 1 makes the kernel ≈ 0 off the diagonal
+    (measured, --quick scale: fixed 0 of 4 runs balanced, fitted 4 of 4 in 10 episodes)."""
     se_kernel: Literal["se", "se-ard", "linear-ard"] = "se"
     """Kernel of BOA/MBOA: se (fixed ρ), se-ard (fitted lengthscales), linear-ard (bicycle)."""
     acquisition: Literal["ei", "logei"] = "logei"
@@ -99,16 +103,20 @@ def _parameter_kernel(name: str, dim: int, rho: float) -> Kernel:
 
 
 def behaviour_kernel_for(
-    problem: PolicySearchProblem, bank: TrajectoryBank, settings: BOSettings
+    policy: Policy, bank: TrajectoryBank, settings: BOSettings
 ) -> BehaviourKernel:
     """The behaviour kernel over ``bank`` with α set by ``settings.alpha_mode``."""
     kernel = BehaviourKernel(
-        problem.policy, bank, settings.alpha, fit_alpha=settings.alpha_mode == "fitted"
+        policy, bank, settings.alpha, fit_alpha=settings.alpha_mode == "fitted"
     )
     if settings.alpha_mode != "fixed":
         median = kernel.median_distance()
         if median > 0:  # NaN (one policy) or 0 (identical behaviour): keep α = alpha
-            kernel.alpha = settings.alpha / median
+            start = settings.alpha / median
+            if settings.alpha_mode == "fitted":
+                # Six decades around the median heuristic keep α finite while it is fitted.
+                kernel.register_constraint("raw_alpha", Interval(start * 1e-3, start * 1e3))
+            kernel.alpha = start
     return kernel
 
 
@@ -145,7 +153,7 @@ def bayesian_optimisation(
         train_x = torch.as_tensor(thetas, dtype=torch.float64)
         train_y = torch.as_tensor(values, dtype=torch.float64)[:, None]
         if behaviour_kernel:
-            kernel: Kernel = ScaleKernel(behaviour_kernel_for(problem, bank, settings))
+            kernel: Kernel = ScaleKernel(behaviour_kernel_for(problem.policy, bank, settings))
         else:
             kernel = _parameter_kernel(settings.se_kernel, dim, settings.rho)
         mean = None
