@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pymc as pm
 import pytest
 from scipy import special
 
@@ -114,6 +115,43 @@ def test_log_likelihood_gradient_against_finite_differences(compiled: tuple) -> 
     )
     np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-7)
     assert np.abs(grad).max() > 1e-3  # a non-trivial gradient
+
+
+def test_pymc_log_density_stays_finite_when_logits_overflow_exp(compiled: tuple) -> None:
+    # A fallen bicycle's features reach ~270, so a prior θ gives logits of ~800 > log(max
+    # float) ≈ 709: PyTensor's rewritten ``pt.logsumexp(...).reshape`` returned inf there,
+    # and inf · 0 on steps past an episode's end made the log-density NaN (SMC then failed).
+    # The fixture's compiled functions are reused with the bank swapped by ``pm.set_data``.
+    bank, model, logp, dlogp = compiled
+    rng = np.random.default_rng(6)
+    phi = 300.0 * bank.phi
+    big = PreferenceBank(
+        **{
+            **bank.__dict__,
+            "phi": phi,
+            "action_stats": bank_action_statistics(POLICY, phi, bank.actions, bank.mask),
+        }
+    )
+    thetas = rng.normal(size=(5, POLICY.dim)) * np.sqrt(2.0)
+    logits = np.einsum("qnkf,paf->pqnka", phi, thetas.reshape(5, 3, 3))
+    assert np.abs(logits).max() > 800.0  # the case the test is about
+    lik = log_likelihood(thetas, big, POLICY, sigma_r=0.7).sum(axis=1)
+    assert np.all(np.isfinite(lik))
+
+    def swap(b: PreferenceBank) -> None:
+        with model:
+            pm.set_data({"phi": b.phi, "action_stats": b.action_stats})
+
+    swap(big)
+    try:
+        for theta, expected in zip(thetas, lik, strict=True):
+            prior = -0.5 * (((theta - 0.5) / 1.5) ** 2).sum() - POLICY.dim * np.log(
+                1.5 * np.sqrt(2 * np.pi)
+            )
+            assert logp({"theta": theta}) == pytest.approx(prior + expected, rel=1e-6)
+            assert np.all(np.isfinite(dlogp({"theta": theta})))
+    finally:
+        swap(bank)
 
 
 def test_model_rejects_bad_input() -> None:

@@ -155,3 +155,27 @@ def test_pairwise_gp_peer_recommends_a_compared_policy() -> None:
     final = checkpoints[-1].theta_map
     assert final.shape == (4,) and np.all(np.isfinite(final))
     assert all(c.theta_mean is None for c in checkpoints)
+
+
+def test_bicycle_posterior_update_runs_with_a_finite_likelihood() -> None:
+    # Thesis sec. 6.4.2 (K = 300 there; 120 here keeps it fast and still has falls): prior
+    # policies drop the bike within ~50–130 steps, and the fallen states' features (θ̇² up to
+    # ~270) once made the PyTensor log-density NaN and SMC's tempering weights with it.
+    rng = np.random.default_rng(7)
+    domain = make_domain("bicycle", K=120)
+    settings = QuerySettings(sampler=SamplerSettings(draws=48, chains=2, bank_size=6))
+    posterior = PreferencePosterior(domain.bank_spec, settings=settings.sampler, rng=rng)
+    expert = AutomatedExpert(domain, n_sims=2)
+    queries = [random_query(domain, posterior, settings, rng)[0] for _ in range(2)]
+    fallen = [abs(o[-1, 0]) > np.pi / 15 for q in queries for o in (q.obs_i, q.obs_j)]
+    assert any(fallen)  # a fall inside the queries: the case the test is about
+    y = np.array([expert.answer(q, rng) for q in queries])
+    prior = posterior.samples.copy()
+    diag = posterior.update(queries, y)
+    assert posterior.samples.shape == (96, 100)
+    assert np.all(np.isfinite(posterior.energy)) and np.isfinite(diag.r_hat_max)
+    ll_post = posterior.log_likelihood(posterior.samples).sum(axis=1)
+    ll_prior = posterior.log_likelihood(prior).sum(axis=1)
+    assert np.all(np.isfinite(ll_prior)) and ll_prior.min() < -1e3  # the steep likelihood
+    # The update moved the sample to where the answers are likely.
+    assert np.median(ll_post) > np.median(ll_prior) + 100.0

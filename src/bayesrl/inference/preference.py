@@ -448,11 +448,13 @@ class PreferencePosterior:
                         compute_convergence_checks=False,
                     )
             except ValueError as err:  # NaN tempering weights: PyMC's message says nothing
-                span = -float(self.log_likelihood(self.samples, bank).sum(axis=1).min())
+                ll = self.log_likelihood(self.samples, bank).sum(axis=1)
                 raise RuntimeError(
-                    f"SMC failed after {len(queries)} queries ({err}): the log-likelihood of "
-                    f"the current sample reaches {-span:.3g}, too steep for SMC's tempering; "
-                    "a larger sigma_r or the nuts sampler may work"
+                    f"SMC failed after {len(queries)} queries ({err}): its tempering weights "
+                    "are NaN, so the compiled log-likelihood returned NaN or inf for some "
+                    f"particle; the numpy log-likelihood of the current sample spans "
+                    f"[{np.nanmin(ll):.3g}, {np.nanmax(ll):.3g}] with "
+                    f"{int((~np.isfinite(ll)).sum())} non-finite values"
                 ) from err
         else:
             model = self._compiled(bank)

@@ -136,6 +136,22 @@ def _log_ndtr(x: Any, xp: Any) -> Any:
     return special.log_ndtr(x)
 
 
+def _pytensor_logsumexp(x: Any) -> Any:
+    """logsumexp over the last axis of a PyTensor matrix, stable under graph rewrites.
+
+    ``pt.logsumexp(x, axis=-1).reshape(...)`` is *not* stable in PyTensor 2.x: with the
+    reshape after it, the compiled graph becomes ``log(sum(exp(x)))`` without the max shift
+    (measured: ``inf`` at logits ≈ 840, which made the bank log-density NaN on masked steps
+    and SMC's tempering weights NaN on the bicycle). Writing the shift out survives the
+    rewrites; the shift is ``disconnected_grad`` so the gradient is exactly the softmax.
+    """
+    import pytensor.tensor as pt
+    from pytensor.gradient import disconnected_grad
+
+    m = disconnected_grad(pt.max(x, axis=-1, keepdims=True))
+    return m[..., 0] + pt.log(pt.sum(pt.exp(x - m), axis=-1))
+
+
 @dataclass(frozen=True)
 class TrajectoryPreferenceQuery:
     """A TPQ (ξ_i, ξ_j) from a common start state (sec. 6.1), in the kernel's terms.
@@ -233,6 +249,12 @@ def bank_log_density(
     θ · G − Σ_t logsumexp_b θ_b·φ(s_t) so that PyTensor's graph is two matrix products:
     the gradient NUTS needs costs O(Q·N·K·F·A) with no K-fold broadcast intermediates.
     ``theta`` is ``d`` (numpy, torch, PyTensor) or ``P x d`` (numpy).
+
+    Logits beyond exp's range (≈ 709) are ordinary on the bicycle: a fallen bike's handlebar
+    spins at ~16 rad/s, its features θ̇², ω̇² reach ~270, and a prior θ ~ N(0, 2) then gives
+    logits of ~800. The PyTensor branch therefore max-shifts the normaliser itself (see
+    :func:`_pytensor_logsumexp`) and drops masked steps with a ``switch`` rather than a
+    product, so a step past an episode's end can never contribute ``inf · 0 = NaN``.
     """
     b = bank if isinstance(bank, dict) else bank.__dict__
     phi, mask, stats = b["phi"], b["mask"], b["action_stats"]
@@ -241,8 +263,9 @@ def bank_log_density(
     if xp.__name__.startswith("pytensor"):
         q, n, k = phi.shape[0], phi.shape[1], phi.shape[2]
         logits = xp.dot(phi.reshape((q * n * k, f)), theta.reshape((a, f)).T)
-        norm = xp.logsumexp(logits, axis=-1).reshape((q, n, k))
-        return xp.dot(stats, theta) - xp.sum(norm * xp.cast(mask, "float64"), axis=-1)
+        norm = _pytensor_logsumexp(logits).reshape((q, n, k))
+        steps = xp.switch(xp.neq(mask, 0), norm, 0.0)
+        return xp.dot(stats, theta) - xp.sum(steps, axis=-1)
     lead = tuple(theta.shape[:-1])
     w = theta.reshape((*lead, a, f))
     logits = xp.matmul(phi.reshape((*((1,) * len(lead)), -1, f)), xp.swapaxes(w, -1, -2))
@@ -273,6 +296,16 @@ def log_likelihood(
     sigma_r: float = SIGMA_R,
 ) -> Any:
     """Per-query log P(y_q | ξ_i, ξ_j, θ) = log Φ((2y − 1) f̂* / σ_r), ``... x Q`` (sec. 6.2.2).
+
+    Scale (our choice where the thesis is silent): we keep the thesis's kernel and σ_r = 1 on
+    every domain. On the bicycle (K = 300) f sums 301 steps and a fallen bike's frozen state
+    (handlebar at ±80°, θ̇ of several rad/s) enters every remaining step, so f reaches the
+    thousands and a prior θ's log-likelihood −10⁶ per query: the expert is in effect
+    deterministic there. Per-dimension state scales would only rescale per-step terms that
+    are already of order one; f would still grow with K into the hundreds, so we did not add
+    them (a scaled kernel can be passed as ``kernel``). log Φ is evaluated stably in the tail
+    (scipy's ``log_ndtr``, PyMC's ``normal_lcdf``), and the bank log-density stays finite for
+    large logits (:func:`bank_log_density`), which is what SMC's tempering needs.
 
     >>> from bayesrl.policies import SoftmaxPolicy
     >>> policy = SoftmaxPolicy(n_features=1, n_actions=2)
