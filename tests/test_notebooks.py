@@ -98,15 +98,17 @@ def dedicated_test(path: Path) -> Path:
     """``tests/test_notebook_<chapter>.py``: a notebook's own test module, if it has one.
 
     A notebook whose chapter has such a module (``ch3_...ipynb`` -> ``test_notebook_ch3.py``)
-    is executed and checked there, with :func:`run_notebook`, and skipped here.
+    is executed and checked there, with :func:`run_notebook`, and not collected here.
     """
     return Path(__file__).with_name(f"test_notebook_{path.stem.split('_')[0]}.py")
 
 
-@pytest.mark.parametrize("path", sorted(NOTEBOOKS.glob("*.ipynb")), ids=lambda p: p.name)
+@pytest.mark.parametrize(
+    "path",
+    [p for p in sorted(NOTEBOOKS.glob("*.ipynb")) if not dedicated_test(p).exists()],
+    ids=lambda p: p.name,
+)
 def test_notebook_executes(path: Path) -> None:
-    if dedicated_test(path).exists():
-        pytest.skip(f"executed and checked by {dedicated_test(path).name}")
     results = run_notebook(path)
     check = CHECKS.get(path.name)
     if check is not None:
