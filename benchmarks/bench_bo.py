@@ -1,8 +1,8 @@
 """Wall time of one Bayesian-optimisation iteration (refit + acquisition) for SE, BBK and MBOA.
 
 One iteration is assembled exactly as in :func:`bayesrl.policies.bo.bayesian_optimisation`
-with the default :class:`~bayesrl.policies.bo.BOSettings` (ρ = 1, α by marginal likelihood, N = 10 model
-roll-outs, "poor" model features, BOSettings' acquisition (log expected improvement, or
+with the default :class:`~bayesrl.policies.bo.BOSettings` (ρ = 1, α by marginal likelihood,
+N = 10 model roll-outs, "poor" model features, BOSettings' acquisition (log expected improvement, or
 analytic EI if the default says "ei"; the "max acq" column is its value), optimiser "auto": L-BFGS-B
 through BoTorch's ``optimize_acqf`` for SE and BBK, CMA-ES for MBOA): build the kernel (and
 for MBOA refit the linear domain models and build the model-based mean), fit the return GP
