@@ -339,44 +339,19 @@ def test_bad_input_raises_value_error_naming_the_argument(rng) -> None:
         bank.append(sample(THETAS[:1], 2, rng), lambda obs: features(obs)[..., :2])
 
 
-def test_gaussian_sufficient_statistics_equal_the_step_by_step_log_likelihood() -> None:
-    """The linear-Gaussian fast path is an identity: same values and gradients as log_prob."""
-    from bayesrl.envs import CartPoleCore
-    from bayesrl.inference.divergence import _log_likelihood_chunk
-    from bayesrl.policies import policy_for, rollout
-
-    core = CartPoleCore(max_steps=80)
-    policy = policy_for(core)
-    rng = np.random.default_rng(4)
-    traj = rollout(core, policy, rng.uniform(-1, 1, size=(3, policy.dim)), 4, rng)
-    bank = TrajectoryBank.from_trajectories(traj, core.features)
-    theta = torch.tensor(rng.uniform(-1, 1, size=(5, policy.dim)), requires_grad=True)
-    fast = trajectory_log_likelihood(policy, theta, bank)
-    slow = _log_likelihood_chunk(policy, bank, theta)
-    torch.testing.assert_close(fast, slow, rtol=1e-10, atol=1e-8)
-    (g_fast,) = torch.autograd.grad(fast.sum(), theta)
-    (g_slow,) = torch.autograd.grad(slow.sum(), theta)
-    torch.testing.assert_close(g_fast, g_slow, rtol=1e-10, atol=1e-8)
-    # The recorded behaviour log-likelihood of each episode is recovered at its own θ.
-    own = trajectory_log_likelihood(policy, torch.as_tensor(traj.theta), bank)
-    torch.testing.assert_close(
-        own[bank.owner, torch.arange(bank.n_trajectories)], bank.log_likelihood
-    )
-
-
 @pytest.mark.parametrize(
     ("env_id", "horizon"),
     [
-        ("bayesrl/MountainCar-v0", 60),  # two actions (the softplus normaliser)
-        ("bayesrl/Acrobot-v0", 40),  # three actions (the shifted log-sum-exp)
-        ("bayesrl/PlanarArm-v0", 30),  # three controllers
+        ("bayesrl/CartPole-v0", 80),  # linear-Gaussian: sufficient statistics
+        ("bayesrl/MountainCar-v0", 60),  # softmax, two actions (the softplus normaliser)
+        ("bayesrl/Acrobot-v0", 40),  # softmax, three actions (the shifted log-sum-exp)
+        ("bayesrl/PlanarArm-v0", 30),  # softmax, three controllers
     ],
 )
-def test_softmax_fast_path_equals_the_step_by_step_log_likelihood(
-    env_id: str, horizon: int
-) -> None:
-    """The softmax fast path (linear statistic + real-step normaliser) is an identity."""
-    from bayesrl.inference.divergence import _log_likelihood_chunk, _softmax_statistics
+def test_fast_paths_equal_the_step_by_step_log_likelihood(env_id: str, horizon: int) -> None:
+    """The linear-Gaussian and softmax fast paths are identities: same values and gradients
+    as ``policy.log_prob`` step by step, and each episode's recorded log-likelihood."""
+    from bayesrl.inference.divergence import _log_likelihood_chunk
 
     core = make_core(env_id, max_steps=horizon)
     policy = policy_for(core)
@@ -390,5 +365,12 @@ def test_softmax_fast_path_equals_the_step_by_step_log_likelihood(
     (g_fast,) = torch.autograd.grad(fast.sum(), theta)
     (g_slow,) = torch.autograd.grad(slow.sum(), theta)
     torch.testing.assert_close(g_fast, g_slow, rtol=1e-10, atol=1e-8)
-    _, steps, _ = _softmax_statistics(policy, bank)
-    assert steps.shape[0] == int(bank.mask.sum())  # padded steps are skipped
+    own = trajectory_log_likelihood(policy, torch.as_tensor(traj.theta), bank)
+    torch.testing.assert_close(
+        own[bank.owner, torch.arange(bank.n_trajectories)], bank.log_likelihood
+    )
+    if isinstance(policy, SoftmaxPolicy):
+        from bayesrl.inference.divergence import _softmax_statistics
+
+        _, steps, _ = _softmax_statistics(policy, bank)
+        assert steps.shape[0] == int(bank.mask.sum())  # padded steps are skipped
