@@ -181,3 +181,34 @@ def test_fitted_alpha_has_a_finite_gradient_where_the_gram_matrix_is_the_identit
     (gram @ torch.arange(4.0, dtype=torch.float64)).sum().backward()
     assert torch.isfinite(kernel.raw_alpha.grad).all()
     assert torch.linalg.eigvalsh(gram.detach()).min() >= kernel.psd_floor * (1 - 1e-9)
+
+
+def test_a_failed_alpha_fit_falls_back_to_the_starting_alpha(monkeypatch) -> None:
+    """BoTorch gives up (ModelFittingError) while α is free: α stays at its start, the output
+    scale and noise are still fitted, and a RuntimeWarning says so."""
+    from botorch.exceptions.errors import ModelFittingError
+    from gpytorch.kernels import ScaleKernel
+
+    import bayesrl.inference.return_gp as fitting
+    from bayesrl.models.return_gp import BehaviourKernel
+
+    policy, bank, _, x = _bank_and_kernel()
+    kernel = BehaviourKernel(policy, bank, alpha=0.3, fit_alpha=True)
+    real_fit = fitting.fit_gpytorch_mll
+    calls = []
+
+    def fit_unless_alpha_is_free(mll):
+        calls.append(kernel.raw_alpha.requires_grad)
+        if kernel.raw_alpha.requires_grad:
+            raise ModelFittingError("All attempts to fit the model have failed.")
+        return real_fit(mll)
+
+    monkeypatch.setattr(fitting, "fit_gpytorch_mll", fit_unless_alpha_is_free)
+    y = torch.tensor([[1.0], [-0.5], [2.0], [0.3]], dtype=torch.float64)
+    model = return_gp(x, y, ScaleKernel(kernel))
+    before = float(model.likelihood.noise)
+    with pytest.warns(RuntimeWarning, match="kept alpha at its starting value"):
+        fitting.fit_return_gp(model)
+    assert calls == [True, False]
+    assert float(kernel.alpha) == pytest.approx(0.3)
+    assert float(model.likelihood.noise) != before

@@ -4,20 +4,24 @@
 ``fit_gpytorch_mll`` over whatever hyper-parameters are free (output scale and noise
 always; lengthscales or α when they were left free). For MBOA it also sets β, the weight of
 the model-based mean, to its closed-form maximum-likelihood value before and after the
-fit (sec. 5.2.3): β = yᵀ(K + σ²I)⁻¹m / mᵀ(K + σ²I)⁻¹m.
+fit (sec. 5.2.3): β = yᵀ(K + σ²I)⁻¹m / mᵀ(K + σ²I)⁻¹m. If every attempt fails while a
+behaviour kernel's α is free, α is kept at its starting value and the rest is refitted,
+with a ``RuntimeWarning``.
 """
 
 from __future__ import annotations
 
+import copy
 import warnings
 
 import torch
+from botorch.exceptions.errors import ModelFittingError
 from botorch.fit import fit_gpytorch_mll
 from botorch.models import SingleTaskGP
 from gpytorch.mlls import ExactMarginalLogLikelihood
 
 from bayesrl.inference.linear_dynamics import model_based_beta
-from bayesrl.models.return_gp import ModelBasedMean
+from bayesrl.models.return_gp import BehaviourKernel, ModelBasedMean
 
 
 def _set_beta(model: SingleTaskGP, mean: ModelBasedMean) -> float:
@@ -31,16 +35,42 @@ def _set_beta(model: SingleTaskGP, mean: ModelBasedMean) -> float:
     return mean.beta
 
 
+def _fit(mll: ExactMarginalLogLikelihood) -> None:
+    with warnings.catch_warnings():
+        # Few, noisy returns often end L-BFGS early; the fit is still the best found.
+        warnings.filterwarnings("ignore", message=".*[Oo]ptimization.*")
+        fit_gpytorch_mll(mll)
+
+
 def fit_return_gp(model: SingleTaskGP) -> SingleTaskGP:
     """Fit ``model``'s free hyper-parameters (and β for a model-based mean) in place."""
     mean = model.mean_module
     if isinstance(mean, ModelBasedMean):
         _set_beta(model, mean)
     mll = ExactMarginalLogLikelihood(model.likelihood, model)
-    with warnings.catch_warnings():
-        # Few, noisy returns often end L-BFGS early; the fit is still the best found.
-        warnings.filterwarnings("ignore", message=".*[Oo]ptimization.*")
-        fit_gpytorch_mll(mll)
+    start = copy.deepcopy(model.state_dict())
+    try:
+        _fit(mll)
+    except ModelFittingError:
+        # A behaviour kernel's α fitted jointly can drive the Gram matrix to where every
+        # retry of BoTorch's fallback fails (seen once in four cart-pole runs); keep α at
+        # its starting value (the median heuristic) and fit the rest.
+        free = [
+            m
+            for m in model.modules()
+            if isinstance(m, BehaviourKernel) and m.raw_alpha.requires_grad
+        ]
+        if not free:
+            raise
+        model.load_state_dict(start)
+        for kernel in free:
+            kernel.raw_alpha.requires_grad_(False)
+        warnings.warn(
+            "fitting the behaviour kernel's alpha failed; kept alpha at its starting value",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+        _fit(mll)
     model.eval()
     if isinstance(mean, ModelBasedMean):
         _set_beta(model, mean)
