@@ -97,7 +97,7 @@ def test_alpha_modes_of_the_behaviour_kernel(mode: str) -> None:
         rollout(core, problem.policy, thetas, 2, rng), core.features
     )
     kernel = behaviour_kernel_for(problem.policy, bank, BOSettings(alpha=0.7, alpha_mode=mode))
-    alpha = float(kernel.alpha)
+    alpha = float(kernel.alpha.detach())
     if mode == "fixed":
         assert alpha == pytest.approx(0.7)
     else:

@@ -188,7 +188,7 @@ class BehaviourKernel(Kernel):
         Cached while the bank and a fixed α stay the same: the acquisition optimiser asks for
         it at every evaluation, and the eigendecomposition dominates otherwise.
         """
-        key = (self.bank.n_policies, float(self.alpha))
+        key = (self.bank.n_policies, float(self.alpha.detach()))
         if not self.raw_alpha.requires_grad and self._gram_cache is not None:
             if self._gram_cache[0] == key:
                 return self._gram_cache[1]
