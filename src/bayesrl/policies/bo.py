@@ -57,7 +57,8 @@ class BOSettings:
     fitted (maximum marginal likelihood with the output scale and noise, started at median;
     ours, the default). D̂ grows with the horizon and the policy's determinism: on cart-pole
     it is 25–67 between random policies, so α = 1 makes the kernel ≈ 0 off the diagonal
-    (measured, --quick scale: fixed 0 of 4 runs balanced, fitted 4 of 4 in 10 episodes)."""
+    (measured at fig5.6 --quick scale: fixed balanced in 0 of 4 runs, fitted in 3 of 4
+    within 20 episodes)."""
     se_kernel: Literal["se", "se-ard", "linear-ard"] = "se"
     """Kernel of BOA/MBOA: se (fixed ρ), se-ard (fitted lengthscales), linear-ard (bicycle)."""
     acquisition: Literal["ei", "logei"] = "logei"
