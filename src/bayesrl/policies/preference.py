@@ -384,6 +384,22 @@ def _queries(
 ) -> list[TrajectoryPreferenceQuery]:
     """One TPQ per row: K-step trajectories of θ_i and θ_j from the row's start state."""
     c = len(starts)
+    obs, act = _paired_rollouts(domain, starts, theta_i, theta_j, rng)
+    return [
+        TrajectoryPreferenceQuery(starts[r], obs[r], act[r], obs[c + r], act[c + r])
+        for r in range(c)
+    ]
+
+
+def _paired_rollouts(
+    domain: PreferenceDomain,
+    starts: FloatArray,
+    theta_i: FloatArray,
+    theta_j: FloatArray,
+    rng: np.random.Generator,
+) -> tuple[FloatArray, FloatArray]:
+    """K-step trajectories of θ_i then θ_j (one batch) from ``starts``, as kernel arrays:
+    rows ``[:len(starts)]`` are θ_i's, rows ``[len(starts):]`` θ_j's."""
     traj = rollout_from(
         domain.core,
         domain.policy,
@@ -392,11 +408,7 @@ def _queries(
         domain.K,
         rng,
     )
-    obs, act = kernel_arrays(traj, domain.action_table)
-    return [
-        TrajectoryPreferenceQuery(starts[r], obs[r], act[r], obs[c + r], act[c + r])
-        for r in range(c)
-    ]
+    return kernel_arrays(traj, domain.action_table)
 
 
 def random_query(
@@ -424,15 +436,7 @@ def disagreement(
     rows_i = np.repeat(theta_i, n_sims, axis=0)
     rows_j = np.repeat(theta_j, n_sims, axis=0)
     rows_s = np.repeat(starts, n_sims, axis=0)
-    traj = rollout_from(
-        domain.core,
-        domain.policy,
-        np.concatenate([rows_i, rows_j]),
-        np.concatenate([rows_s, rows_s]),
-        domain.K,
-        rng,
-    )
-    obs, act = kernel_arrays(traj, domain.action_table)
+    obs, act = _paired_rollouts(domain, rows_s, rows_i, rows_j, rng)
     m = c * n_sims
     f = trajectory_distance(obs[:m], act[:m], obs[m:], act[m:], domain.kernel)
     return f.reshape(c, n_sims).mean(axis=1)
