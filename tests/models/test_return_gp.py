@@ -83,7 +83,7 @@ def test_builder_checks_shapes() -> None:
         return_gp(torch.zeros(3, 2), torch.zeros(3), squared_exponential_kernel(2, 1.0))
 
 
-def _bank_and_kernel(alpha: float = 1.0):
+def _bank_and_kernel(alpha: float = 1.0, episodes: int = 3, gram_estimator: str = "importance"):
     from bayesrl.envs import MountainCarCore
     from bayesrl.inference.divergence import TrajectoryBank
     from bayesrl.models.return_gp import BehaviourKernel
@@ -93,16 +93,29 @@ def _bank_and_kernel(alpha: float = 1.0):
     policy = policy_for(core)
     rng = np.random.default_rng(0)
     thetas = rng.uniform(-1, 1, size=(4, policy.dim))
-    bank = TrajectoryBank.from_trajectories(rollout(core, policy, thetas, 3, rng), core.features)
-    return policy, bank, BehaviourKernel(policy, bank, alpha=alpha), torch.as_tensor(thetas)
+    bank = TrajectoryBank.from_trajectories(
+        rollout(core, policy, thetas, episodes, rng), core.features
+    )
+    kernel = BehaviourKernel(policy, bank, alpha=alpha, gram_estimator=gram_estimator)
+    return policy, bank, kernel, torch.as_tensor(thetas)
 
 
-def test_behaviour_kernel_on_observed_policies_is_the_projected_exp_minus_alpha_d() -> None:
-    from bayesrl.inference.divergence import observed_divergence
+def _observed_d(policy, bank, gram_estimator: str) -> torch.Tensor:
+    from bayesrl.inference.divergence import new_policy_divergence, observed_divergence
 
-    policy, bank, kernel, x = _bank_and_kernel(alpha=0.5)
+    if gram_estimator == "own":
+        return observed_divergence(policy, bank)
+    one_sided = new_policy_divergence(policy, bank.theta, bank)  # [i, j]: θ_i on ξ_j
+    return (0.5 * (one_sided + one_sided.T)).fill_diagonal_(0.0)
+
+
+@pytest.mark.parametrize("gram_estimator", ["importance", "own"])
+def test_behaviour_kernel_on_observed_policies_is_the_projected_exp_minus_alpha_d(
+    gram_estimator: str,
+) -> None:
+    policy, bank, kernel, x = _bank_and_kernel(alpha=0.5, gram_estimator=gram_estimator)
     gram = kernel(x, x).to_dense().detach()
-    raw = torch.exp(-0.5 * observed_divergence(policy, bank))
+    raw = torch.exp(-0.5 * _observed_d(policy, bank, gram_estimator))
     assert torch.linalg.eigvalsh(gram).min() >= kernel.psd_floor * (1 - 1e-9)
     if torch.linalg.eigvalsh(raw).min() > kernel.psd_floor:  # already PSD: unchanged
         torch.testing.assert_close(gram, raw)
@@ -137,11 +150,49 @@ def test_behaviour_kernel_keeps_candidates_on_observed_policies_in_the_graph() -
     assert torch.equal(grad, torch.zeros_like(grad))
 
 
-def test_median_distance_is_the_median_of_the_distinct_pairs() -> None:
-    from bayesrl.inference.divergence import observed_divergence
+def test_with_one_episode_the_importance_gram_is_half_the_own_trajectory_one() -> None:
+    """One trajectory per policy: on ξ_j, log w = −KL̂(j‖i), so the self-normalised forward
+    term is −KL̂(j‖i), the reverse +KL̂(j‖i), and D̂_j(θ_i) = r(|KL̂(j‖i)|) exactly (r(x ≤ 0)
+    = 0). The symmetrised importance estimate is ½[r(|KL̂(i‖j)|) + r(|KL̂(j‖i)|)]: half the
+    own-trajectory D̂ = r(KL̂(i‖j)) + r(KL̂(j‖i)) where both KL̂ are positive. That halving is
+    what made candidates look twice as close to the data under "own"."""
+    from bayesrl.inference.divergence import DEFAULT_EPS, _smooth_root, observed_kl
 
+    policy, bank, kernel, _ = _bank_and_kernel(episodes=1)
+    own = _bank_and_kernel(episodes=1, gram_estimator="own")[2].observed_distances()
+    kl = observed_kl(policy, bank)
+    root = _smooth_root(kl.abs(), DEFAULT_EPS)
+    expected = (0.5 * (root + root.T)).fill_diagonal_(0.0)
+    torch.testing.assert_close(kernel.observed_distances(), expected, atol=1e-12, rtol=1e-9)
+    positive = (kl > 0) & (kl.T > 0)
+    assert positive.any()  # a pair where the halving shows
+    torch.testing.assert_close(
+        kernel.observed_distances()[positive], 0.5 * own[positive], atol=1e-12, rtol=1e-9
+    )
+
+
+def test_unknown_gram_estimator_is_refused() -> None:
+    from bayesrl.models.return_gp import BehaviourKernel
+
+    policy, bank, _, _ = _bank_and_kernel()
+    with pytest.raises(ValueError, match="gram_estimator must be 'importance' or 'own'"):
+        BehaviourKernel(policy, bank, gram_estimator="mc")
+
+
+def test_match_finds_bank_rows_exactly_including_signed_zeros() -> None:
+    _, bank, kernel, x = _bank_and_kernel()
+    probe = torch.stack([x[2], x[0] + 1e-12, x[3], x[1]])[None]
+    assert kernel._match(probe).tolist() == [[2, -1, 3, 1]]
+    bank.theta[0, 0] = 0.0
+    kernel._index_cache = None
+    negative_zero = bank.theta[:1].clone()
+    negative_zero[0, 0] = -0.0
+    assert kernel._match(negative_zero).tolist() == [0]  # −0.0 == 0.0, as with ==
+
+
+def test_median_distance_is_the_median_of_the_distinct_pairs() -> None:
     policy, bank, kernel, _ = _bank_and_kernel()
-    d = observed_divergence(policy, bank)
+    d = _observed_d(policy, bank, "importance")
     pairs = [float(d[i, j]) for i in range(4) for j in range(i + 1, 4)]
     assert kernel.median_distance() == pytest.approx(float(torch.tensor(pairs).median()))
 

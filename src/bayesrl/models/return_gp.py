@@ -30,6 +30,7 @@ import numpy as np
 import torch
 from botorch.models import SingleTaskGP
 from botorch.models.transforms.outcome import Standardize
+from gpytorch import settings as gpytorch_settings
 from gpytorch.constraints import Positive
 from gpytorch.kernels import Kernel, RBFKernel, ScaleKernel
 from gpytorch.means import Mean, ZeroMean
@@ -98,18 +99,35 @@ class BehaviourKernel(Kernel):
     """The behaviour-based kernel (BBK), K(θ_i, θ_j) = exp(−α D(θ_i, θ_j)) (sec. 5.2.1).
 
     D = √KL(P(ξ|θ_i)‖P(ξ|θ_j)) + √KL(P(ξ|θ_j)‖P(ξ|θ_i)) compares policies by the
-    trajectories they produce, not by their parameters. Between two observed policies D is
-    the Monte-Carlo estimate from their own trajectories; between a new θ and an observed
-    θ_j it is the importance-sampled estimate on θ_j's trajectories (sec. 5.2.2), which is
+    trajectories they produce, not by their parameters. Between a new θ and an observed
+    θ_j it is the importance-sampled estimate on θ_j's trajectories (sec. 5.2.2),
     differentiable in θ through the policy's log-probabilities, so ``optimize_acqf``'s
     gradient-based search works. A point is "observed" when it equals, exactly, one of the
     bank's parameter vectors.
 
+    Between two observed policies (``gram_estimator``):
+
+    - ``"importance"`` (default, ours): the same estimator as for a new θ, symmetrised,
+      D̂(θ_i, θ_j) = ½[D̂_j(θ_i) + D̂_i(θ_j)] with D̂_j(θ) the importance-sampled estimate on
+      ξ_j. Then k(θ, θ_j) is one function of θ, continuous at the observed θ_i.
+    - ``"own"`` (the thesis's formula): each KL from its own policy's trajectories.
+      With few episodes per policy this makes the kernel inconsistent. With one episode the
+      self-normalised forward term on ξ_j is −(reverse term), so D̂_j(θ) = r(|log w|). That
+      is about half the own-trajectory estimate (median 2.1 against 4.8 on mountain car,
+      n = 100). Every candidate then looks closer to the data than the data are to one
+      another, and k*ᵀ(K + σ²I)⁻¹k* came out 2.6–4.4 > 1 at random candidates: a negative
+      predictive variance, clamped by GPyTorch, at every candidate, and log EI ≈ −900
+      everywhere. The acquisition was blind.
+
     Positive-definiteness: D is not a metric of a Hilbert space, so exp(−αD̂) need not be
     positive semi-definite (the thesis notes D is "not a proper kernel"). The Gram matrix
     of the observed policies is therefore projected onto the PSD cone — eigenvalues clipped
-    at ``psd_floor`` — before it enters the GP; cross-covariances with new points use the raw
-    estimates, and GPyTorch clamps a negative predictive variance to its minimum.
+    at ``psd_floor`` — before it enters the GP (while α is fitted its diagonal is raised
+    instead, see :meth:`observed_gram`). Cross-covariances with new points use the raw
+    estimates. A predictive variance can then still come out negative, and GPyTorch clamps
+    it to its minimum. Measured at 256 random candidates (bench_bo data, α, output scale
+    and noise fitted): 4% of them on the arm (n = 60), 62% on cart-pole (n = 60), 66% on
+    mountain car (n = 100); with ``"own"`` 94%, 97% and 100%.
 
     Pairs of two distinct untried policies (a joint q > 1 batch) have no trajectories to
     estimate D from and raise an error: use q = 1 acquisition.
@@ -120,6 +138,8 @@ class BehaviourKernel(Kernel):
         alpha: the width α (the thesis fixes α = 1 after mountain car); fixed unless
             ``fit_alpha``.
         psd_floor: smallest eigenvalue kept in the projected Gram matrix.
+        fit_alpha: whether α is a trainable hyper-parameter.
+        gram_estimator: ``"importance"`` or ``"own"``, see above.
     """
 
     has_lengthscale = False
@@ -131,11 +151,17 @@ class BehaviourKernel(Kernel):
         alpha: float = 1.0,
         psd_floor: float = 1e-6,
         fit_alpha: bool = False,
+        gram_estimator: str = "importance",
         **kwargs: Any,
     ) -> None:
         super().__init__(**kwargs)
         if not alpha > 0:
             raise ValueError(f"alpha must be positive, got {alpha!r}")
+        if gram_estimator not in ("importance", "own"):
+            raise ValueError(
+                f"gram_estimator must be 'importance' or 'own', got {gram_estimator!r}"
+            )
+        self.gram_estimator = gram_estimator
         self.policy = policy
         self.bank = bank
         self.psd_floor = float(psd_floor)
@@ -146,7 +172,8 @@ class BehaviourKernel(Kernel):
         self.alpha = alpha
         self.raw_alpha.requires_grad_(fit_alpha)
         self._observed_cache: tuple[int, Tensor] | None = None
-        self._gram_cache: tuple[tuple[int, float], Tensor] | None = None
+        self._gram_cache: tuple[tuple[int, float, bool], Tensor] | None = None
+        self._index_cache: tuple[int, dict[bytes, int]] | None = None
 
     @property
     def alpha(self) -> Tensor:
@@ -161,10 +188,18 @@ class BehaviourKernel(Kernel):
         )
 
     def observed_distances(self) -> Tensor:
-        """``n x n`` D̂ between the bank's policies (cached until the bank grows)."""
+        """``n x n`` D̂ between the bank's policies by ``gram_estimator`` (cached until the
+        bank grows)."""
         n = self.bank.n_policies
         if self._observed_cache is None or self._observed_cache[0] != n:
-            self._observed_cache = (n, observed_divergence(self.policy, self.bank))
+            if self.gram_estimator == "own":
+                d = observed_divergence(self.policy, self.bank)
+            else:
+                with torch.no_grad():  # row i: θ_i against every ξ_j
+                    one_sided = new_policy_divergence(self.policy, self.bank.theta, self.bank)
+                d = 0.5 * (one_sided + one_sided.T)
+                d = d.masked_fill(torch.eye(n, dtype=torch.bool), 0.0)
+            self._observed_cache = (n, d)
         return self._observed_cache[1]
 
     def median_distance(self) -> float:
@@ -185,25 +220,31 @@ class BehaviourKernel(Kernel):
         """exp(−α D̂) over the bank's policies, projected onto the PSD cone (fixed α), or with
         its diagonal raised until the smallest eigenvalue is ``psd_floor`` (α being fitted).
 
-        Cached while the bank and a fixed α stay the same: the acquisition optimiser asks for
-        it at every evaluation, and the eigendecomposition dominates otherwise.
+        Cached while the bank and α stay the same and α needs no gradient: fixed, or the
+        model in eval mode with GPyTorch's ``detach_test_caches`` on (its default, under which
+        the prediction caches are detached as well). The acquisition optimiser asks for the
+        matrix at every evaluation, and the eigendecomposition dominates otherwise.
         """
-        key = (self.bank.n_policies, float(self.alpha.detach()))
-        if not self.raw_alpha.requires_grad and self._gram_cache is not None:
-            if self._gram_cache[0] == key:
-                return self._gram_cache[1]
+        fitting = bool(self.raw_alpha.requires_grad)
+        key = (self.bank.n_policies, float(self.alpha.detach()), fitting)
+        constant = not fitting or (not self.training and gpytorch_settings.detach_test_caches.on())
+        if constant and self._gram_cache is not None and self._gram_cache[0] == key:
+            return self._gram_cache[1]
         gram = torch.exp(-self.alpha * self.observed_distances())
-        if self.raw_alpha.requires_grad:
+        if fitting:
             # While α is fitted: shift the diagonal by the (detached) deficit of the smallest
             # eigenvalue instead. The gradient of an eigendecomposition divides by eigenvalue
             # gaps; at large α the Gram matrix tends to I, the gaps to 0, the gradient to NaN
             # (measured: a NaN α, then a failed eigh, in a cart-pole fit).
             lowest = torch.linalg.eigvalsh(gram.detach()).min()
             shift = (self.psd_floor - lowest).clamp_min(0.0)
-            return gram + shift * torch.eye(gram.shape[-1], dtype=gram.dtype)
-        values, vectors = torch.linalg.eigh(gram)
-        projected = (vectors * values.clamp_min(self.psd_floor)) @ vectors.transpose(-1, -2)
-        self._gram_cache = (key, projected.detach())
+            projected = gram + shift * torch.eye(gram.shape[-1], dtype=gram.dtype)
+        else:
+            values, vectors = torch.linalg.eigh(gram)
+            projected = (vectors * values.clamp_min(self.psd_floor)) @ vectors.transpose(-1, -2)
+        if constant:
+            projected = projected.detach()
+            self._gram_cache = (key, projected)
         return projected
 
     def _new_divergences(self, x: Tensor, observed: Tensor) -> Tensor:
@@ -222,9 +263,20 @@ class BehaviourKernel(Kernel):
         return out.reshape(*x.shape[:-1], self.bank.n_policies)
 
     def _match(self, x: Tensor) -> Tensor:
-        """Index of the bank policy equal to each row of ``x`` (``... x n``), −1 if none."""
-        equal = (x[..., :, None, :] == self.bank.theta.to(x)).all(-1)
-        return torch.where(equal.any(-1), equal.to(torch.int64).argmax(-1), -1)
+        """Index of the bank policy equal to each row of ``x`` (``... x n``), −1 if none.
+
+        A hash of each row's bytes (+0.0 turns −0.0 into 0.0): comparing every row with every
+        bank row elementwise took a fifth of an acquisition optimisation at n = 100.
+        """
+        n = self.bank.n_policies
+        if self._index_cache is None or self._index_cache[0] != n:
+            rows = (self.bank.theta.detach().to(torch.float64) + 0.0).numpy()
+            index = {row.tobytes(): i for i, row in reversed(list(enumerate(rows)))}
+            self._index_cache = (n, index)
+        index = self._index_cache[1]
+        flat = (x.detach().to(torch.float64).reshape(-1, x.shape[-1]) + 0.0).cpu().numpy()
+        found = [index.get(row.tobytes(), -1) for row in flat]
+        return torch.tensor(found, dtype=torch.int64, device=x.device).reshape(x.shape[:-1])
 
     def forward(self, x1: Tensor, x2: Tensor, diag: bool = False, **params: Any) -> Tensor:
         same_inputs = x1 is x2

@@ -59,6 +59,11 @@ class BOSettings:
     it is 25–67 between random policies, so α = 1 makes the kernel ≈ 0 off the diagonal
     (measured at fig5.6 --quick scale: fixed balanced in 0 of 4 runs, fitted in 3 of 4
     within 20 episodes)."""
+    bbk_gram: Literal["importance", "own"] = "importance"
+    """Estimator of the behaviour kernel between two evaluated policies: importance (the
+    candidates' importance-sampled estimator, symmetrised; ours, the default) or own (each
+    KL from its own trajectories, the thesis's formula). With one episode per policy, own
+    made the predictive variance negative at every candidate; see BehaviourKernel."""
     se_kernel: Literal["se", "se-ard", "linear-ard"] = "se"
     """Kernel of BOA/MBOA: se (fixed ρ), se-ard (fitted lengthscales), linear-ard (bicycle)."""
     acquisition: Literal["ei", "logei"] = "logei"
@@ -80,6 +85,8 @@ class BOSettings:
             raise ValueError(
                 f"initial_policies must be a positive integer, got {self.initial_policies!r}"
             )
+        if self.bbk_gram not in ("importance", "own"):
+            raise ValueError(f"bbk_gram must be 'importance' or 'own', got {self.bbk_gram!r}")
         if self.alpha_mode not in ("fixed", "median", "fitted"):
             raise ValueError(
                 f"alpha_mode must be 'fixed', 'median' or 'fitted', got {self.alpha_mode!r}"
@@ -108,7 +115,11 @@ def behaviour_kernel_for(
 ) -> BehaviourKernel:
     """The behaviour kernel over ``bank`` with α set by ``settings.alpha_mode``."""
     kernel = BehaviourKernel(
-        policy, bank, settings.alpha, fit_alpha=settings.alpha_mode == "fitted"
+        policy,
+        bank,
+        settings.alpha,
+        fit_alpha=settings.alpha_mode == "fitted",
+        gram_estimator=settings.bbk_gram,
     )
     if settings.alpha_mode != "fixed":
         median = kernel.median_distance()
