@@ -119,6 +119,27 @@ def test_out_holding_another_config_is_refused(tmp_path: Path, capsys) -> None:
     assert "holds results of seed=0, not 3" in capsys.readouterr().err
 
 
+def test_summarise_rebuilds_the_summary_from_the_cells_present(tmp_path: Path, capsys) -> None:
+    """An interrupted run: summary.json is rebuilt from the cells that finished, with the
+    manifest's config (a non-default key survives the JSON round trip)."""
+    out = tmp_path / "r"
+    argv = ["run", "policy-search", "--algorithms", "random-search,cma-es", "--runs", "2"]
+    assert main([*argv, "--quiet", "--out", str(out), *FAST, "--set", "gamma=0.9"]) == 0
+    full = json.loads((out / "summary.json").read_text())
+    (out / "cells" / "cma-es__run001.json").unlink()
+    (out / "summary.json").unlink()
+    capsys.readouterr()
+    assert main(["summarise", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "3 cells in" in printed and "cma-es" in printed
+    rebuilt = json.loads((out / "summary.json").read_text())
+    assert rebuilt["config"]["gamma"] == 0.9
+    assert len(rebuilt["algorithms"]["cma-es"]["runs"]) == 1
+    assert rebuilt["algorithms"]["random-search"] == full["algorithms"]["random-search"]
+    assert main(["summarise", str(tmp_path / "none")]) == 2
+    assert "is not a results directory" in capsys.readouterr().err
+
+
 def test_report_on_a_directory_without_results_exits_2(tmp_path: Path, capsys) -> None:
     assert main(["report", str(tmp_path)]) == 2
     assert "holds no summary.json" in capsys.readouterr().err

@@ -1,4 +1,4 @@
-"""The ``bayesrl`` command line: list, show, run, reproduce, report, demo.
+"""The ``bayesrl`` command line: list, show, run, reproduce, summarise, report, demo.
 
 Exit codes: 0 on success; 2 on bad input (unknown experiment, algorithm, figure or key, a
 value of the wrong type or out of range, an ``--out`` holding another config's results),
@@ -18,8 +18,9 @@ import numpy as np
 
 from bayesrl.envs import ENVIRONMENTS, make_core
 from bayesrl.experiments import registry
-from bayesrl.experiments.base import ConfigError, apply_settings, config_keys
-from bayesrl.experiments.runner import BACKENDS, RunReport, run_experiment
+from bayesrl.experiments.base import ConfigError, apply_settings, config_from_dict, config_keys
+from bayesrl.experiments.runner import BACKENDS, RunReport, rebuild_outputs, run_experiment
+from bayesrl.experiments.store import ResultsStore
 
 #: Shorter episode caps for the demo's controller table where the thesis's are long.
 DEMO_MAX_STEPS = {"bayesrl/Bicycle-v0": 5000}
@@ -195,6 +196,22 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_summarise(args: argparse.Namespace) -> int:
+    """Rebuild curves.csv, summary.json and curves.png from the cells a results directory
+    holds, e.g. of a run that was interrupted or is still going, and print the table."""
+    store = ResultsStore(Path(args.dir))
+    manifest = store.manifest()
+    experiment = registry.get_experiment(manifest["experiment"])
+    config = config_from_dict(experiment.config_cls, manifest["config"])
+    cells = store.cells()
+    if not cells:
+        raise ConfigError(f"{args.dir} holds no finished cells yet")
+    summary = rebuild_outputs(experiment, config, store)
+    print(f"{summary['experiment']}: {len(cells)} cells in {args.dir}")
+    print(_results_table(summary))
+    return 0
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     from bayesrl.reports.html import write_report
 
@@ -279,6 +296,11 @@ def build_parser() -> argparse.ArgumentParser:
     p_rep.add_argument("--runs", type=int, help="override the number of runs")
     backend_options(p_rep)
 
+    p_sum = sub.add_parser(
+        "summarise", help="rebuild DIR's summary.json, curves.csv and plot from its cells"
+    )
+    p_sum.add_argument("dir")
+
     p_report = sub.add_parser("report", help="write DIR/report.html")
     p_report.add_argument("dir")
 
@@ -293,6 +315,7 @@ COMMANDS = {
     "show": cmd_show,
     "run": cmd_run,
     "reproduce": cmd_reproduce,
+    "summarise": cmd_summarise,
     "report": cmd_report,
     "demo": cmd_demo,
 }
