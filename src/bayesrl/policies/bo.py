@@ -63,7 +63,11 @@ class BOSettings:
     """Estimator of the behaviour kernel between two evaluated policies: importance (the
     candidates' importance-sampled estimator, symmetrised; ours, the default) or own (each
     KL from its own trajectories, the thesis's formula). With one episode per policy, own
-    made the predictive variance negative at every candidate; see BehaviourKernel."""
+    made the predictive variance negative at nearly every candidate; see BehaviourKernel.
+    Held-out prediction (benchmarks/bench_bbk_model.py; arm, cart-pole, n = 60): importance
+    has correlation 0.87 / 0.77 against own's 0.76 / 0.70, and 6% / 67% of candidates
+    clamped against 92% / 99%. But in the paired fig5.7 --quick runs (arm) own's BBK ended
+    better: its acquisition is then a greedy search on the posterior mean."""
     se_kernel: Literal["se", "se-ard", "linear-ard"] = "se"
     """Kernel of BOA/MBOA: se (fixed ρ), se-ard (fitted lengthscales), linear-ard (bicycle)."""
     acquisition: Literal["ei", "logei"] = "logei"

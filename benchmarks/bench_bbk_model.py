@@ -1,0 +1,104 @@
+"""How well the return GP predicts held-out policies: SE kernel against the behaviour kernel
+with either estimator between evaluated policies (``bo.bbk_gram``: importance or own).
+
+For each domain: n policies θ ~ U[−1, 1]^d with one episode each, generated as in
+``bench_bo.py`` (same seed, horizon and data), are the training data. The GP is fitted
+exactly as in one BO iteration (``BOSettings()`` defaults, α fitted). It then predicts
+``N_TEST`` new uniformly random policies, whose "true" return is the mean of
+``TEST_EPISODES`` fresh episodes. Printed per kernel:
+
+- ``corr``, ``rmse``: Pearson correlation and root-mean-square error of the posterior mean
+  against the held-out returns;
+- ``|z|<2``: the fraction of held-out returns within two posterior standard deviations
+  (about 0.95 for a calibrated model; near 0 when the variance collapsed);
+- ``clamped``: the fraction of test points whose predictive variance GPyTorch clamped to its
+  floor (negative before clamping: the estimated joint covariance is not PSD there);
+- ``top-10``: the mean true return of the 10 test policies with the highest posterior mean.
+
+The last line is the fraction clamped with the default estimator, pooled over the domains.
+It also prints how much that improves on ``own`` (a ratio, measured in the same run).
+
+Run: ``.venv/bin/python benchmarks/bench_bbk_model.py``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+
+import numpy as np
+import torch
+from bench_bo import SETTINGS, make_data
+from gpytorch.kernels import Kernel, ScaleKernel
+
+from bayesrl.inference.return_gp import fit_return_gp
+from bayesrl.models.return_gp import return_gp, squared_exponential_kernel
+from bayesrl.policies import rollout
+from bayesrl.policies.bo import behaviour_kernel_for
+
+torch.set_num_threads(1)
+
+DOMAINS = (("bayesrl/PlanarArm-v0", 60), ("bayesrl/CartPole-v0", 60))
+N_TEST = 100
+TEST_EPISODES = 5
+TEST_SEED = 5
+KERNELS = ("se", "own", "importance")
+
+
+def evaluate(env_id: str, n: int) -> dict[str, dict[str, float]]:
+    data = make_data(env_id, n)
+    rng = np.random.default_rng(TEST_SEED)
+    test = rng.uniform(-1.0, 1.0, size=(N_TEST, data.policy.dim))
+    truth = rollout(data.core, data.policy, test, TEST_EPISODES, rng, data.horizon).mean_returns()
+    x = torch.as_tensor(test, dtype=torch.float64)[:, None, :]
+    rows: dict[str, dict[str, float]] = {}
+    for name in KERNELS:
+        kernel: Kernel
+        if name == "se":
+            kernel = squared_exponential_kernel(data.policy.dim, SETTINGS.rho)
+        else:
+            settings = dataclasses.replace(SETTINGS, bbk_gram=name)
+            kernel = ScaleKernel(behaviour_kernel_for(data.policy, data.bank, settings))
+        model = fit_return_gp(return_gp(data.train_x, data.train_y, kernel, None))
+        with torch.no_grad(), warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message="Negative variance values detected")
+            latent = model.posterior(x)
+        mean = latent.mean.squeeze().numpy()
+        variance = latent.variance.squeeze().numpy()
+        sd = np.sqrt(variance)
+        floor = variance.min()
+        rows[name] = {
+            "corr": float(np.corrcoef(mean, truth)[0, 1]),
+            "rmse": float(np.sqrt(np.mean((mean - truth) ** 2))),
+            "within_2sd": float(np.mean(np.abs(truth - mean) < 2 * sd)),
+            "clamped": float(np.mean(variance <= floor * (1 + 1e-6))) if floor < 1e-6 else 0.0,
+            "top10": float(truth[np.argsort(-mean)[:10]].mean()),
+        }
+    print(
+        f"\n{env_id}, n = {n} training policies; held-out truth: mean {truth.mean():.1f}, "
+        f"sd {truth.std():.1f}, best {truth.max():.1f}"
+    )
+    print(f"{'kernel':<12}{'corr':>7}{'rmse':>9}{'|z|<2':>8}{'clamped':>9}{'top-10':>9}")
+    for name, r in rows.items():
+        print(
+            f"{name:<12}{r['corr']:>7.3f}{r['rmse']:>9.1f}{r['within_2sd']:>8.2f}"
+            f"{r['clamped']:>9.2f}{r['top10']:>9.1f}"
+        )
+    return rows
+
+
+def main() -> None:
+    print(
+        f"bench_bbk_model: return-GP prediction of {N_TEST} held-out random policies "
+        f"(truth: mean of {TEST_EPISODES} episodes), BOSettings defaults "
+        f"(bbk_gram={SETTINGS.bbk_gram!r}, alpha_mode={SETTINGS.alpha_mode!r})"
+    )
+    results = [evaluate(env_id, n) for env_id, n in DOMAINS]
+    default = float(np.mean([r[SETTINGS.bbk_gram]["clamped"] for r in results]))
+    own = float(np.mean([r["own"]["clamped"] for r in results]))
+    print(f"\nclamped-variance fraction, own / {SETTINGS.bbk_gram}: {own:.2f} / {default:.2f}")
+    print(f"bench_bbk_model: bbk clamped fraction = {default:.2f}")
+
+
+if __name__ == "__main__":
+    main()
