@@ -28,13 +28,13 @@ import warnings
 
 import numpy as np
 import torch
-from bench_bo import SETTINGS, make_data
 from gpytorch.kernels import Kernel, ScaleKernel
 
 from bayesrl.inference.return_gp import fit_return_gp
 from bayesrl.models.return_gp import return_gp, squared_exponential_kernel
 from bayesrl.policies import rollout
 from bayesrl.policies.bo import behaviour_kernel_for
+from bench_bo import SETTINGS, make_data
 
 torch.set_num_threads(1)
 
