@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -263,3 +265,54 @@ def test_a_failed_alpha_fit_falls_back_to_the_starting_alpha(monkeypatch) -> Non
     assert calls == [True, False]
     assert float(kernel.alpha) == pytest.approx(0.3)
     assert float(model.likelihood.noise) != before
+
+
+def test_candidates_cross_covariances_are_shrunk_to_a_valid_joint_covariance() -> None:
+    """One episode per policy (as in the BO loop), planar arm: without the shrinkage some
+    candidates' predictive variance is negative (clamped by GPyTorch); with it every
+    candidate keeps at least the fraction f of its prior variance, and the posterior mean
+    obeys the Cauchy–Schwarz bound |k*ᵀ(K + τI)⁻¹y| ≤ √(1 − f) √(yᵀ(K + τI)⁻¹y)."""
+    import warnings
+
+    from gpytorch.kernels import ScaleKernel
+
+    from bayesrl.envs import PlanarArmCore
+    from bayesrl.inference.divergence import TrajectoryBank
+    from bayesrl.inference.return_gp import fit_return_gp
+    from bayesrl.models.return_gp import BehaviourKernel
+    from bayesrl.policies import policy_for, rollout
+
+    core = PlanarArmCore()
+    policy = policy_for(core)
+    rng = np.random.default_rng(3)
+    thetas = rng.uniform(-1, 1, size=(16, policy.dim))
+    record = rollout(core, policy, thetas, 1, rng)
+    bank = TrajectoryBank.from_trajectories(record, core.features)
+    kernel = BehaviourKernel(policy, bank, alpha=0.5, fit_alpha=True)
+    y = torch.as_tensor(record.mean_returns())[:, None]
+    model = fit_return_gp(return_gp(torch.as_tensor(thetas), y, ScaleKernel(kernel)))
+    assert kernel._noise_source is not None
+    candidates = torch.as_tensor(rng.uniform(-1, 1, size=(128, 1, policy.dim)))
+    model.eval()
+    means = float(model.outcome_transform.means.squeeze())
+    stdv = float(model.outcome_transform.stdvs.squeeze())
+
+    def standardised(shrink: bool) -> tuple[torch.Tensor, torch.Tensor]:
+        source = kernel._noise_source
+        kernel._noise_source = source if shrink else None
+        with torch.no_grad(), warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            out = model.posterior(candidates)
+        kernel._noise_source = source
+        return (out.mean.squeeze() - means) / stdv, out.variance.squeeze() / stdv**2
+
+    _, raw_variance = standardised(shrink=False)
+    assert (raw_variance < 1e-8).any()  # GPyTorch's clamp: an indefinite joint covariance
+    mean, variance = standardised(shrink=True)
+    s = float(model.covar_module.outputscale)
+    tau = float(model.likelihood.noise) / s
+    assert variance.min() >= kernel.unexplained_floor * s * (1 - 1e-6)
+    gram = kernel.observed_gram().detach() + tau * torch.eye(16, dtype=torch.float64)
+    y_std = (y - means) / stdv
+    energy = float(y_std.T @ torch.linalg.solve(gram, y_std))
+    assert mean.abs().max() <= math.sqrt((1 - kernel.unexplained_floor) * energy) * (1 + 1e-6)

@@ -36,6 +36,7 @@ from gpytorch.kernels import Kernel, RBFKernel, ScaleKernel
 from gpytorch.means import Mean, ZeroMean
 from gpytorch.priors import GammaPrior
 from torch import Tensor
+from torch.nn import Module
 
 from bayesrl.inference.divergence import (
     TrajectoryBank,
@@ -124,10 +125,24 @@ class BehaviourKernel(Kernel):
     of the observed policies is therefore projected onto the PSD cone — eigenvalues clipped
     at ``psd_floor`` — before it enters the GP (while α is fitted its diagonal is raised
     instead, see :meth:`observed_gram`). Cross-covariances with new points use the raw
-    estimates. A predictive variance can then still come out negative, and GPyTorch clamps
-    it to its minimum. Measured at 256 random candidates (bench_bo data, α, output scale
-    and noise fitted): 4% of them on the arm (n = 60), 62% on cart-pole (n = 60), 66% on
-    mountain car (n = 100); with ``"own"`` 94%, 97% and 100%.
+    estimates, which need not be consistent with that matrix: the estimated joint covariance
+    of the data and a candidate can be indefinite. Measured at 256 random candidates
+    (bench_bo data, α, output scale and noise fitted), the predictive variance came out
+    negative (and was clamped by GPyTorch) at 4% of them on the arm (n = 60), 62% on
+    cart-pole (n = 60), 66% on mountain car (n = 100); with ``"own"`` at 94%, 97% and 100%.
+    Worse, the posterior mean k*ᵀ(K + τI)⁻¹y is then unbounded, and the acquisition
+    optimiser seeks out exactly those candidates (measured on the arm: predicted returns
+    of +3000 where every observed return was below −50, chosen by EI again and again).
+
+    Once the GP's noise is known (:func:`return_gp` attaches its likelihood when the
+    training inputs are the bank's policies), each candidate's cross-covariance vector k*
+    is therefore shrunk, k* ← k* · min(1, √((1 − f) / k*ᵀ(K + τI)⁻¹k*)), with τ the noise
+    over the output scale and f = ``unexplained_floor``. This is the smallest uniform
+    shrinkage that makes the joint covariance of the data and that candidate valid, with at
+    least a fraction f of its prior variance left unexplained. It bounds the posterior mean
+    by Cauchy–Schwarz, |k*ᵀ(K + τI)⁻¹y| ≤ √(yᵀ(K + τI)⁻¹y), and keeps the predictive variance
+    at least f times the output scale. It is applied in eval mode only; in training mode
+    no candidate is involved.
 
     Pairs of two distinct untried policies (a joint q > 1 batch) have no trajectories to
     estimate D from and raise an error: use q = 1 acquisition.
@@ -140,6 +155,7 @@ class BehaviourKernel(Kernel):
         psd_floor: smallest eigenvalue kept in the projected Gram matrix.
         fit_alpha: whether α is a trainable hyper-parameter.
         gram_estimator: ``"importance"`` or ``"own"``, see above.
+        unexplained_floor: f of the candidates' shrinkage, see above.
     """
 
     has_lengthscale = False
@@ -152,6 +168,7 @@ class BehaviourKernel(Kernel):
         psd_floor: float = 1e-6,
         fit_alpha: bool = False,
         gram_estimator: str = "importance",
+        unexplained_floor: float = 0.01,
         **kwargs: Any,
     ) -> None:
         super().__init__(**kwargs)
@@ -161,7 +178,12 @@ class BehaviourKernel(Kernel):
             raise ValueError(
                 f"gram_estimator must be 'importance' or 'own', got {gram_estimator!r}"
             )
+        if not 0.0 < unexplained_floor < 1.0:
+            raise ValueError(f"unexplained_floor must lie in (0, 1), got {unexplained_floor!r}")
         self.gram_estimator = gram_estimator
+        self.unexplained_floor = float(unexplained_floor)
+        self._noise_source: tuple[Module, Module | None] | None = None
+        self._noisy_cache: tuple[tuple[int, float, float], Tensor] | None = None
         self.policy = policy
         self.bank = bank
         self.psd_floor = float(psd_floor)
@@ -247,6 +269,34 @@ class BehaviourKernel(Kernel):
             self._gram_cache = (key, projected)
         return projected
 
+    def attach_noise(self, likelihood: Module, scale: Module | None = None) -> None:
+        """Use ``likelihood``'s noise (over ``scale``'s output scale) to shrink candidates'
+        cross-covariances, see the class docstring. Only valid when the GP's training
+        inputs are the bank's policies in bank order, as :func:`return_gp` checks."""
+        self._noise_source = (likelihood, scale)
+
+    def _cross_shrink(self, d: Tensor) -> Tensor | None:
+        """``... x m`` factors for the candidate rows of ``d`` (``... x m x n_bank``), or None
+        (training mode, or no noise attached)."""
+        if self.training or self._noise_source is None:
+            return None
+        likelihood, scale = self._noise_source
+        noise = likelihood.noise.detach().reshape(-1)[0]  # type: ignore[operator]
+        outputscale = scale.outputscale.detach() if scale is not None else 1.0  # type: ignore[union-attr]
+        tau = float(noise / outputscale)
+        alpha = self.alpha
+        key = (self.bank.n_policies, float(alpha.detach()), tau)
+        if self._noisy_cache is None or self._noisy_cache[0] != key:
+            gram = self.observed_gram().detach()
+            eye = torch.eye(gram.shape[-1], dtype=gram.dtype)
+            self._noisy_cache = (key, torch.linalg.cholesky(gram + tau * eye))
+        chol = self._noisy_cache[1]
+        cross = torch.exp(-alpha * d)  # ... x m x n
+        whitened = torch.linalg.solve_triangular(chol, cross.transpose(-1, -2), upper=False)
+        explained = (whitened**2).sum(-2)  # k*ᵀ (K + τI)⁻¹ k*, ... x m
+        cap = 1.0 - self.unexplained_floor
+        return torch.sqrt(cap / explained.clamp_min(cap))
+
     def _new_divergences(self, x: Tensor, observed: Tensor) -> Tensor:
         """``... x m x n_bank`` importance-sampled D̂ for the rows of ``x`` that are not observed.
 
@@ -296,19 +346,24 @@ class BehaviourKernel(Kernel):
             new_observed = ~obs1[..., :, None] & obs2[..., None, :]
             observed_new = obs1[..., :, None] & ~obs2[..., None, :]
             d1 = self._new_divergences(x1, obs1) if new_observed.any() else None
+            shrink1 = self._cross_shrink(d1) if d1 is not None else None
             if d1 is not None:
                 d12 = torch.gather(d1, -1, i2.clamp_min(0)[..., None, :].expand(*batch, n1, n2))
-                k = torch.where(new_observed, torch.exp(-alpha * d12), k)
+                cross = torch.exp(-alpha * d12)
+                if shrink1 is not None:
+                    cross = cross * shrink1[..., :, None]
+                k = torch.where(new_observed, cross, k)
             if observed_new.any():
                 # GPyTorch asks for the joint (train + test) covariance with x1 and x2 the
                 # same tensor: the divergences of its new rows are then already known.
-                d2 = d1 if same_inputs and d1 is not None else self._new_divergences(x2, obs2)
+                reuse = same_inputs and d1 is not None
+                d2 = d1 if reuse else self._new_divergences(x2, obs2)
+                shrink2 = shrink1 if reuse else self._cross_shrink(d2)
                 d21 = torch.gather(d2, -1, i1.clamp_min(0)[..., None, :].expand(*batch, n2, n1))
-                k = torch.where(
-                    obs1[..., :, None] & ~obs2[..., None, :],
-                    torch.exp(-alpha * d21.transpose(-1, -2)),
-                    k,
-                )
+                cross = torch.exp(-alpha * d21.transpose(-1, -2))
+                if shrink2 is not None:
+                    cross = cross * shrink2[..., None, :]
+                k = torch.where(observed_new, cross, k)
             new_new = ~obs1[..., :, None] & ~obs2[..., None, :]
             if new_new.any():
                 same = (x1[..., :, None, :] == x2[..., None, :, :]).all(-1)
@@ -421,6 +476,12 @@ def return_gp(
         mean_module=mean_module if mean_module is not None else ZeroMean(),
         outcome_transform=transform,
     )
+    base = covar_module.base_kernel if isinstance(covar_module, ScaleKernel) else covar_module
+    if isinstance(base, BehaviourKernel) and torch.equal(
+        train_X.to(base.bank.theta), base.bank.theta
+    ):
+        scale = covar_module if isinstance(covar_module, ScaleKernel) else None
+        base.attach_noise(model.likelihood, scale)
     if isinstance(mean_module, ModelBasedMean):
         mean_module.shift = float(transform.means.squeeze())
         mean_module.scale = float(transform.stdvs.squeeze())
