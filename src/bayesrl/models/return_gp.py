@@ -182,7 +182,8 @@ class BehaviourKernel(Kernel):
             raise ValueError(f"unexplained_floor must lie in (0, 1), got {unexplained_floor!r}")
         self.gram_estimator = gram_estimator
         self.unexplained_floor = float(unexplained_floor)
-        self._noise_source: tuple[Module, Module | None] | None = None
+        # (likelihood, ScaleKernel or None); a plain attribute, not registered as submodules.
+        self._noise_source: tuple[Any, Any] | None = None
         self._noisy_cache: tuple[tuple[int, float, float], Tensor] | None = None
         self.policy = policy
         self.bank = bank
@@ -269,7 +270,7 @@ class BehaviourKernel(Kernel):
             self._gram_cache = (key, projected)
         return projected
 
-    def attach_noise(self, likelihood: Module, scale: Module | None = None) -> None:
+    def attach_noise(self, likelihood: Module, scale: ScaleKernel | None = None) -> None:
         """Use ``likelihood``'s noise (over ``scale``'s output scale) to shrink candidates'
         cross-covariances, see the class docstring. Only valid when the GP's training
         inputs are the bank's policies in bank order, as :func:`return_gp` checks."""
@@ -281,9 +282,8 @@ class BehaviourKernel(Kernel):
         if self.training or self._noise_source is None:
             return None
         likelihood, scale = self._noise_source
-        noise = likelihood.noise.detach().reshape(-1)[0]  # type: ignore[operator]
-        outputscale = scale.outputscale.detach() if scale is not None else 1.0  # type: ignore[union-attr]
-        tau = float(noise / outputscale)
+        noise = float(likelihood.noise.detach().reshape(-1)[0])
+        tau = noise / float(scale.outputscale.detach()) if scale is not None else noise
         alpha = self.alpha
         key = (self.bank.n_policies, float(alpha.detach()), tau)
         if self._noisy_cache is None or self._noisy_cache[0] != key:
@@ -356,9 +356,11 @@ class BehaviourKernel(Kernel):
             if observed_new.any():
                 # GPyTorch asks for the joint (train + test) covariance with x1 and x2 the
                 # same tensor: the divergences of its new rows are then already known.
-                reuse = same_inputs and d1 is not None
-                d2 = d1 if reuse else self._new_divergences(x2, obs2)
-                shrink2 = shrink1 if reuse else self._cross_shrink(d2)
+                if same_inputs and d1 is not None:
+                    d2, shrink2 = d1, shrink1
+                else:
+                    d2 = self._new_divergences(x2, obs2)
+                    shrink2 = self._cross_shrink(d2)
                 d21 = torch.gather(d2, -1, i1.clamp_min(0)[..., None, :].expand(*batch, n2, n1))
                 cross = torch.exp(-alpha * d21.transpose(-1, -2))
                 if shrink2 is not None:
