@@ -11,12 +11,15 @@ exactly as in one BO iteration (``BOSettings()`` defaults, α fitted). It then p
   against the held-out returns;
 - ``|z|<2``: the fraction of held-out returns within two posterior standard deviations
   (about 0.95 for a calibrated model; near 0 when the variance collapsed);
-- ``clamped``: the fraction of test points whose predictive variance GPyTorch clamped to its
-  floor (negative before clamping: the estimated joint covariance is not PSD there);
+- ``shrunk``: the fraction of test points whose cross-covariances the behaviour kernel
+  shrank, because with the raw estimates their joint covariance with the data is not valid
+  (see ``BehaviourKernel``; before the shrinkage, GPyTorch clamped a negative variance
+  there);
+- ``clamped``: the fraction whose predictive variance GPyTorch still clamped to its floor;
 - ``top-10``: the mean true return of the 10 test policies with the highest posterior mean.
 
-The last line is the fraction clamped with the default estimator, pooled over the domains.
-It also prints how much that improves on ``own`` (a ratio, measured in the same run).
+The last line is the RMSE of the default estimator over own's, averaged over the domains
+(both measured in the same run; below 1 is better).
 
 Run: ``.venv/bin/python benchmarks/bench_bbk_model.py``.
 """
@@ -31,7 +34,7 @@ import torch
 from gpytorch.kernels import Kernel, ScaleKernel
 
 from bayesrl.inference.return_gp import fit_return_gp
-from bayesrl.models.return_gp import return_gp, squared_exponential_kernel
+from bayesrl.models.return_gp import BehaviourKernel, return_gp, squared_exponential_kernel
 from bayesrl.policies import rollout
 from bayesrl.policies.bo import behaviour_kernel_for
 from bench_bo import SETTINGS, make_data
@@ -60,6 +63,14 @@ def evaluate(env_id: str, n: int) -> dict[str, dict[str, float]]:
             settings = dataclasses.replace(SETTINGS, bbk_gram=name)
             kernel = ScaleKernel(behaviour_kernel_for(data.policy, data.bank, settings))
         model = fit_return_gp(return_gp(data.train_x, data.train_y, kernel, None))
+        shrunk = 0.0
+        if isinstance(kernel, ScaleKernel) and isinstance(kernel.base_kernel, BehaviourKernel):
+            behaviour = kernel.base_kernel
+            model.eval()
+            with torch.no_grad():
+                d = behaviour._new_divergences(x[:, 0], torch.zeros(N_TEST, dtype=torch.bool))
+                factor = behaviour._cross_shrink(d)
+            shrunk = float((factor < 1).double().mean()) if factor is not None else 0.0
         with torch.no_grad(), warnings.catch_warnings():
             warnings.filterwarnings("ignore", message="Negative variance values detected")
             latent = model.posterior(x)
@@ -71,6 +82,7 @@ def evaluate(env_id: str, n: int) -> dict[str, dict[str, float]]:
             "corr": float(np.corrcoef(mean, truth)[0, 1]),
             "rmse": float(np.sqrt(np.mean((mean - truth) ** 2))),
             "within_2sd": float(np.mean(np.abs(truth - mean) < 2 * sd)),
+            "shrunk": shrunk,
             "clamped": float(np.mean(variance <= floor * (1 + 1e-6))) if floor < 1e-6 else 0.0,
             "top10": float(truth[np.argsort(-mean)[:10]].mean()),
         }
@@ -78,11 +90,13 @@ def evaluate(env_id: str, n: int) -> dict[str, dict[str, float]]:
         f"\n{env_id}, n = {n} training policies; held-out truth: mean {truth.mean():.1f}, "
         f"sd {truth.std():.1f}, best {truth.max():.1f}"
     )
-    print(f"{'kernel':<12}{'corr':>7}{'rmse':>9}{'|z|<2':>8}{'clamped':>9}{'top-10':>9}")
+    print(
+        f"{'kernel':<12}{'corr':>7}{'rmse':>9}{'|z|<2':>8}{'shrunk':>8}{'clamped':>9}{'top-10':>9}"
+    )
     for name, r in rows.items():
         print(
             f"{name:<12}{r['corr']:>7.3f}{r['rmse']:>9.1f}{r['within_2sd']:>8.2f}"
-            f"{r['clamped']:>9.2f}{r['top10']:>9.1f}"
+            f"{r['shrunk']:>8.2f}{r['clamped']:>9.2f}{r['top10']:>9.1f}"
         )
     return rows
 
@@ -94,10 +108,8 @@ def main() -> None:
         f"(bbk_gram={SETTINGS.bbk_gram!r}, alpha_mode={SETTINGS.alpha_mode!r})"
     )
     results = [evaluate(env_id, n) for env_id, n in DOMAINS]
-    default = float(np.mean([r[SETTINGS.bbk_gram]["clamped"] for r in results]))
-    own = float(np.mean([r["own"]["clamped"] for r in results]))
-    print(f"\nclamped-variance fraction, own / {SETTINGS.bbk_gram}: {own:.2f} / {default:.2f}")
-    print(f"bench_bbk_model: bbk clamped fraction = {default:.2f}")
+    ratio = float(np.mean([r[SETTINGS.bbk_gram]["rmse"] / r["own"]["rmse"] for r in results]))
+    print(f"\nbench_bbk_model: {SETTINGS.bbk_gram}/own rmse ratio = {ratio:.3f}")
 
 
 if __name__ == "__main__":

@@ -127,9 +127,10 @@ class BehaviourKernel(Kernel):
     instead, see :meth:`observed_gram`). Cross-covariances with new points use the raw
     estimates, which need not be consistent with that matrix: the estimated joint covariance
     of the data and a candidate can be indefinite. Measured at 256 random candidates
-    (bench_bo data, α, output scale and noise fitted), the predictive variance came out
-    negative (and was clamped by GPyTorch) at 4% of them on the arm (n = 60), 62% on
-    cart-pole (n = 60), 66% on mountain car (n = 100); with ``"own"`` at 94%, 97% and 100%.
+    (bench_bo data, α, output scale and noise fitted, before the shrinkage below), the
+    predictive variance came out negative (and was clamped by GPyTorch) at 4% of them on the
+    arm (n = 60), 62% on cart-pole (n = 60), 66% on mountain car (n = 100); with ``"own"``
+    at 94%, 97% and 100%.
     Worse, the posterior mean k*ᵀ(K + τI)⁻¹y is then unbounded, and the acquisition
     optimiser seeks out exactly those candidates (measured on the arm: predicted returns
     of +3000 where every observed return was below −50, chosen by EI again and again).

@@ -65,9 +65,9 @@ class BOSettings:
     KL from its own trajectories, the thesis's formula). With one episode per policy, own
     made the predictive variance negative at nearly every candidate; see BehaviourKernel.
     Held-out prediction (benchmarks/bench_bbk_model.py; arm, cart-pole, n = 60): importance
-    has correlation 0.87 / 0.77 against own's 0.76 / 0.70, and 6% / 67% of candidates
-    clamped against 92% / 99%. But in the paired fig5.7 --quick runs (arm) own's BBK ended
-    better: its acquisition is then a greedy search on the posterior mean."""
+    has correlation 0.87 / 0.82 against own's 0.78 / 0.77, and its cross-covariances needed
+    shrinking at 6% / 69% of candidates against 92% / 99%. In fig5.7 --quick (arm), paired
+    runs, own's BBK still ended better (final −113, −81, −99 against −125, −104, −203)."""
     se_kernel: Literal["se", "se-ard", "linear-ard"] = "se"
     """Kernel of BOA/MBOA: se (fixed ρ), se-ard (fitted lengthscales), linear-ard (bicycle)."""
     acquisition: Literal["ei", "logei"] = "logei"
