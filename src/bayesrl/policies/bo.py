@@ -67,7 +67,8 @@ class BOSettings:
     Held-out prediction (benchmarks/bench_bbk_model.py; arm, cart-pole, n = 60): importance
     has correlation 0.87 / 0.82 against own's 0.78 / 0.77, and its cross-covariances needed
     shrinking at 6% / 69% of candidates against 92% / 99%. In fig5.7 --quick (arm), paired
-    runs, own's BBK still ended better (final −113, −81, −99 against −125, −104, −203)."""
+    runs, own's BBK still ended better: final −113, −81, −99, −117 against −125, −104, −203,
+    −109."""
     se_kernel: Literal["se", "se-ard", "linear-ard"] = "se"
     """Kernel of BOA/MBOA: se (fixed ρ), se-ard (fitted lengthscales), linear-ard (bicycle)."""
     acquisition: Literal["ei", "logei"] = "logei"
