@@ -46,11 +46,20 @@ def test_settings_are_parsed_by_type_and_nested() -> None:
         ({"env": "pong"}, "env='pong' is not allowed; expected one of mountain-car"),
         ({"eval_every": "500"}, "eval_every must not exceed episodes"),
         ({"cma_es.sigma0": "x"}, "cma_es.sigma0='x' is not a number"),
+        ({"bo.acq.lbfgs_maxiter": "lots"}, "bo.acq.lbfgs_maxiter='lots' is not an integer"),
     ],
 )
 def test_bad_settings_name_the_key(settings: dict, message: str) -> None:
     with pytest.raises(ConfigError, match=message):
         apply_settings(PolicySearchConfig(), settings)
+
+
+def test_optional_keys_take_none_or_their_type() -> None:
+    config = apply_settings(PolicySearchConfig(), {"bo.acq.lbfgs_maxiter": "200"})
+    assert config.bo.acq.lbfgs_maxiter == 200
+    assert config_from_dict(PolicySearchConfig, config_to_dict(config)) == config
+    config = apply_settings(config, {"bo.acq.lbfgs_maxiter": "None"})
+    assert config.bo.acq.lbfgs_maxiter is None
 
 
 def test_threshold_defaults_per_domain() -> None:

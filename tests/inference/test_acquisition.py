@@ -70,3 +70,31 @@ def test_bad_acquisition_settings() -> None:
         AcquisitionSettings(optimizer="adam")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="restarts must be a positive integer"):
         AcquisitionSettings(restarts=0)
+
+
+class NegativeRosenbrock(AcquisitionFunction):
+    """−[(0.6 − x₀)² + 100 (x₁ − x₀²)²], maximised at (0.6, 0.36) along a curved valley that
+    L-BFGS-B needs many iterations to follow."""
+
+    def __init__(self) -> None:
+        super().__init__(model=None)  # type: ignore[arg-type]
+
+    def forward(self, X: torch.Tensor) -> torch.Tensor:
+        x0, x1 = X[..., 0, 0], X[..., 0, 1]
+        return -((0.6 - x0) ** 2 + 100.0 * (x1 - x0**2) ** 2)
+
+
+def test_lbfgs_maxiter_caps_the_iterations() -> None:
+    full = maximize_acquisition(
+        NegativeRosenbrock(), 2, AcquisitionSettings(restarts=2), np.random.default_rng(0)
+    )
+    capped = maximize_acquisition(
+        NegativeRosenbrock(),
+        2,
+        AcquisitionSettings(restarts=2, lbfgs_maxiter=2),
+        np.random.default_rng(0),
+    )
+    np.testing.assert_allclose(full[0], [0.6, 0.36], atol=1e-3)
+    assert capped[1] < full[1] - 1e-6
+    with pytest.raises(ValueError, match="lbfgs_maxiter must be a positive integer or None"):
+        AcquisitionSettings(lbfgs_maxiter=0)

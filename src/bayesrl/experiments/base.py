@@ -174,6 +174,12 @@ def config_keys(cls: type, prefix: str = "") -> list[ConfigKey]:
 
 def _parse(key: ConfigKey, text: str) -> Any:
     kind = key.type
+    args = typing.get_args(kind)
+    if type(None) in args and len(args) == 2:  # ``X | None``: "none" or an X
+        if text.lower() == "none":
+            return None
+        (inner,) = (a for a in args if a is not type(None))
+        return _parse(dataclasses.replace(key, type=inner), text)
     if typing.get_origin(kind) is Literal:
         allowed = typing.get_args(kind)
         if text not in allowed:

@@ -43,6 +43,11 @@ class AcquisitionSettings:
     """L-BFGS-B starts kept from the raw samples (optimize_acqf's num_restarts)."""
     raw_samples: int = 256
     """Quasi-random points scored to choose the L-BFGS-B starts."""
+    lbfgs_maxiter: int | None = None
+    """L-BFGS-B iterations per batch of starts; None keeps BoTorch's default (2000). On the
+    behaviour kernel's rugged log EI, L-BFGS-B can climb for the full 2000 iterations.
+    Measured (mountain car, n = 100, d = 16, one iteration): 18.8 s to log EI −3.85 at the
+    default, 2.5 s to −7.66 at 200, 1.7 s to −12.7 at 50."""
     direct_evaluations: int = 2000
     """DIRECT's budget of acquisition evaluations (maxfun). It is the stopping rule: SciPy's
     default volume tolerance would end DIRECT early (after 585 evaluations, short of the
@@ -61,6 +66,14 @@ class AcquisitionSettings:
             value = getattr(self, name)
             if not isinstance(value, int) or value <= 0:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        if self.lbfgs_maxiter is not None and (
+            isinstance(self.lbfgs_maxiter, bool)
+            or not isinstance(self.lbfgs_maxiter, int)
+            or self.lbfgs_maxiter <= 0
+        ):
+            raise ValueError(
+                f"lbfgs_maxiter must be a positive integer or None, got {self.lbfgs_maxiter!r}"
+            )
         if not self.cma_sigma0 > 0:
             raise ValueError(f"cma_sigma0 must be positive, got {self.cma_sigma0!r}")
 
@@ -111,12 +124,16 @@ def _maximize(
     if method == "lbfgs":
         with torch.random.fork_rng():
             torch.manual_seed(int(rng.integers(2**31 - 1)))
+            options: dict[str, bool | float | int | str] = (
+                {} if settings.lbfgs_maxiter is None else {"maxiter": settings.lbfgs_maxiter}
+            )
             candidate, value = optimize_acqf(
                 acq,
                 bounds=bounds,
                 q=1,
                 num_restarts=settings.restarts,
                 raw_samples=settings.raw_samples,
+                options=options,
             )
         assert value is not None  # return_acq_values defaults to True
         return candidate.detach().numpy().reshape(dim), float(value)
