@@ -28,7 +28,8 @@ Targets: BBK at n = 100, d = 16 under 3 s; MBOA at n = 100, d = 100 under 10 s;
 (n = 100, d = 12) at an equal or better acquisition value. DIRECT is given 2000, 4000, 8000
 and 16000 evaluations in turn; the speed-up is its time at the first budget whose value is
 within 1e-4 of L-BFGS-B's (log EI; an EI ratio ≥ 0.9999), over L-BFGS-B's time. The last line
-is the BBK target cell's seconds.
+is the BBK target cell's seconds, at the default settings; the lines before it give that
+cell with L-BFGS-B capped at CAPPED_MAXITER iterations (time saved, acquisition value lost).
 
 Run: ``.venv/bin/python benchmarks/bench_bo.py``.
 """
@@ -79,6 +80,8 @@ DIRECT_BUDGETS = (2000, 4000, 8000, 16000)
 #: "Equal" acquisition values: within 1e-4 (log EI: an EI ratio ≥ 0.9999; EI: relative).
 EQUAL_TOLERANCE = 1e-4
 ITERATION_SEED = 1
+#: L-BFGS-B iteration caps also measured on the BBK target cell (AcquisitionSettings.lbfgs_maxiter).
+CAPPED_MAXITER = (200, 50)
 SETTINGS = BOSettings()
 ACQUISITION = LogExpectedImprovement if SETTINGS.acquisition == "logei" else ExpectedImprovement
 
@@ -275,11 +278,22 @@ def main() -> None:
             f"lbfgs vs direct: speed-up at an equal value = {equal_time / lbfgs_time:.1f} "
             f"(target >= 5)"
         )
+    # The BBK target cell with L-BFGS-B capped (BoTorch's default is 2000 iterations): the
+    # time it saves and the acquisition value it gives up.
+    bbk = results[("bbk", 100, 16)]
+    for maxiter in CAPPED_MAXITER:
+        capped = replace(SETTINGS.acq, lbfgs_maxiter=maxiter)
+        timing = timed(lambda capped=capped: bo_iteration(data[(16, 100)], "bbk", capped))
+        print(
+            f"bbk n=100 d=16, lbfgs_maxiter={maxiter}: {timing.total:.2f} s, max acq "
+            f"{timing.value:.4g} ({bbk.total / timing.total:.1f}x faster than the default's "
+            f"{bbk.total:.2f} s at {bbk.value:.4g})"
+        )
     for (method, n, d), target in TARGET_CELLS.items():
         seconds = results[(method, n, d)].total
         print(f"{method} n={n} d={d}: {seconds:.2f} s (target < {target:.0f} s)")
-    bbk = results[("bbk", 100, 16)].total
-    print(f"bench_bo: bbk n=100 d=16 seconds = {bbk:.2f}")
+    bbk_seconds = bbk.total
+    print(f"bench_bo: bbk n=100 d=16 seconds = {bbk_seconds:.2f}")
 
 
 if __name__ == "__main__":
