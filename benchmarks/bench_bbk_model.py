@@ -33,9 +33,9 @@ import numpy as np
 import torch
 from gpytorch.kernels import Kernel, ScaleKernel
 
+from bayesrl.envs.rollout import rollout
 from bayesrl.inference.return_gp import fit_return_gp
 from bayesrl.models.return_gp import BehaviourKernel, return_gp, squared_exponential_kernel
-from bayesrl.policies import rollout
 from bayesrl.policies.bo import behaviour_kernel_for
 from bench_bo import SETTINGS, make_data
 

@@ -51,16 +51,17 @@ from gpytorch.means import Mean
 
 from bayesrl.envs import make_core
 from bayesrl.envs.core import BatchedCore
+from bayesrl.envs.rollout import Trajectories, rollout
 from bayesrl.inference.acquisition import AcquisitionSettings, maximize_acquisition
-from bayesrl.inference.divergence import TrajectoryBank
-from bayesrl.inference.linear_dynamics import LinearDynamicsModel, model_returns
+from bayesrl.inference.linear_dynamics import fit_linear_dynamics, model_returns
 from bayesrl.inference.return_gp import fit_return_gp
+from bayesrl.models.divergence import TrajectoryBank
+from bayesrl.models.policy import Policy, policy_for
 from bayesrl.models.return_gp import (
     ModelBasedMean,
     return_gp,
     squared_exponential_kernel,
 )
-from bayesrl.policies import Policy, Trajectories, policy_for, rollout
 from bayesrl.policies.bo import BOSettings, behaviour_kernel_for
 
 HORIZON = 100
@@ -153,7 +154,7 @@ def bo_iteration(
     else:
         kernel = squared_exponential_kernel(dim, SETTINGS.rho)
     if method == "mboa":
-        dynamics = LinearDynamicsModel.fit(
+        dynamics = fit_linear_dynamics(
             [data.trajectories],
             data.core,
             SETTINGS.model_features,

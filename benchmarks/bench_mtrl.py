@@ -29,21 +29,63 @@ import os
 import statistics
 import time
 import warnings
+from collections.abc import Sequence
 
+import arviz as az
 import numpy as np
 import pymc as pm
 
-from bayesrl.envs.colored_maze import MTRLTaskDistribution
+from bayesrl.envs.colored_maze import MTRLTaskDistribution, reverse_graph, value_iteration
 from bayesrl.inference.mdp_mixture import (
     Hierarchy,
     MixtureFitter,
-    TaskPosterior,
-    compare_samplers,
+    adjusted_rand_index,
+    assignment_probabilities,
+    hpd_draw,
+    occupied_classes,
+    posterior_mode,
 )
-from bayesrl.models.mdp_mixture import build_mdp_mixture
-from bayesrl.policies.mtrl import greedy_action, plan, prior_for, reverse_graph, value_iteration
+from bayesrl.inference.task_posterior import TaskPosterior
+from bayesrl.models.mdp_mixture import Assignments, ClassPrior, build_mdp_mixture
+from bayesrl.policies.mtrl import greedy_action, plan, prior_for
 
 N_DECISIONS = 300
+
+
+def compare_samplers(
+    estimates: np.ndarray,
+    truth: Sequence[int],
+    prior: ClassPrior,
+    truncation: int = 10,
+    draws: int = 300,
+    tune: int = 300,
+    seed: int = 0,
+) -> dict[str, dict[str, float]]:
+    """Marginalised NUTS against the explicit compound step on the same data and start.
+
+    Per sampler: the adjusted Rand index of Ψ̂'s assignments against the true classes, the
+    posterior mode of the number of occupied classes, wall time of the second fit (after
+    compilation), and the bulk ESS per second of the label-invariant quantities α and lp
+    (their minimum).
+    """
+    out: dict[str, dict[str, float]] = {}
+    samplers: tuple[Assignments, ...] = ("marginal", "explicit")
+    for assignments in samplers:
+        fitter = MixtureFitter(prior, truncation, assignments, draws=draws, tune=tune)
+        fitter.fit(estimates, seed)  # compiles
+        idata = fitter.fit(estimates, seed + 1)
+        probs = assignment_probabilities(idata, estimates)
+        best = hpd_draw(idata)
+        ess = az.ess(idata.posterior[["alpha"]])["alpha"].item()
+        ess_lp = az.ess(idata.sample_stats[["lp"]])["lp"].item()
+        rng = np.random.default_rng(seed)
+        out[assignments] = {
+            "ari": adjusted_rand_index(truth, probs[best].argmax(-1)),
+            "classes_found": float(posterior_mode(occupied_classes(probs, rng))),
+            "seconds": fitter.last_wall_time,
+            "ess_per_second": min(ess, ess_lp) / fitter.last_wall_time,
+        }
+    return out
 
 
 def decision_times() -> tuple[float, float, float]:

@@ -30,20 +30,11 @@ from dataclasses import replace
 
 import numpy as np
 
-from bayesrl.inference.preference import (
-    PreferencePosterior,
-    SamplerSettings,
-    compare_with_reference,
-    reference_posterior,
-)
-from bayesrl.policies.preference import (
-    AutomatedExpert,
-    QuerySettings,
-    ebc_query,
-    make_domain,
-    qbd_query,
-    random_query,
-)
+from bayesrl.inference.preference import PreferencePosterior, SamplerSettings
+from bayesrl.inference.preference_reference import compare_with_reference, reference_posterior
+from bayesrl.policies.preference.domains import make_domain
+from bayesrl.policies.preference.expert import AutomatedExpert
+from bayesrl.policies.preference.queries import QuerySettings, ebc_query, qbd_query, random_query
 
 SIZES = (10, 50, 100)
 STRATEGIES = {"random": random_query, "qbd": qbd_query, "ebc": ebc_query}

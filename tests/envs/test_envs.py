@@ -8,7 +8,6 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from bayesrl.envs import ENVIRONMENTS, make_core
-from bayesrl.policies.reference import reference_controller
 from tests.conftest import ENV_IDS
 
 
@@ -92,13 +91,13 @@ def test_terminal_predicate_agrees_with_step(env_id: str) -> None:
     reaches the goals), so both kinds of terminal state occur.
     """
     core = make_core(env_id)
-    controller = reference_controller(core)
+    controller = core.reference_controller()
     rng = np.random.default_rng(2)
     state = core.reset(64, rng)
     core.action_space.seed(2)
     seen = 0
     for _ in range(400):
-        action = controller(core.observe(state))
+        action = controller(core.observe(state), rng)
         random_rows = np.arange(len(state)) % 2 == 0
         action[random_rows] = np.stack([np.asarray(core.action_space.sample()) for _ in range(32)])
         result = core.step(state, action, rng)

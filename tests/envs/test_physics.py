@@ -9,23 +9,17 @@ from scipy.integrate import solve_ivp
 from bayesrl.envs import AcrobotCore, BicycleCore, CartPoleCore, MountainCarCore, PlanarArmCore
 from bayesrl.envs.acrobot import _derivatives, foot_position
 from bayesrl.envs.bicycle import bicycle_features
+from bayesrl.envs.cartpole import state_feedback
 from bayesrl.envs.planar_arm import tip_position
-from bayesrl.policies.reference import (
-    acrobot_energy_pumping,
-    bicycle_lean_correcting,
-    cartpole_pd,
-    mountain_car_energy_pumping,
-    planar_arm_jacobian_transpose,
-    run_controller,
-)
+from bayesrl.envs.rollout import run_controller
 
 
 def test_mountain_car_pumping_reaches_goal_and_push_left_never_does(rng) -> None:
     core = MountainCarCore()
-    pump = run_controller(core, mountain_car_energy_pumping, 64, rng)
+    pump = run_controller(core, core.reference_controller(), 64, rng)
     assert pump.terminated.all()
     assert pump.lengths.max() < 400
-    left = run_controller(core, lambda obs: np.zeros(len(obs), dtype=np.int64), 64, rng)
+    left = run_controller(core, lambda obs, _: np.zeros(len(obs), dtype=np.int64), 64, rng)
     assert not left.terminated.any()
     assert (left.lengths == 400).all()
     np.testing.assert_array_equal(left.returns(), -400.0)
@@ -33,11 +27,11 @@ def test_mountain_car_pumping_reaches_goal_and_push_left_never_does(rng) -> None
 
 def test_acrobot_energy_pumping_swings_up(rng) -> None:
     core = AcrobotCore()
-    traj = run_controller(core, acrobot_energy_pumping, 32, rng)
+    traj = run_controller(core, core.reference_controller(), 32, rng)
     assert traj.terminated.mean() >= 0.9
     final = traj.observations[np.arange(32), traj.lengths]
     assert (foot_position(final)[traj.terminated, 1] > 1.0).all()
-    idle = run_controller(core, lambda obs: np.ones(len(obs), dtype=np.int64), 32, rng)
+    idle = run_controller(core, lambda obs, _: np.ones(len(obs), dtype=np.int64), 32, rng)
     assert not idle.terminated.any()
 
 
@@ -73,11 +67,11 @@ def test_acrobot_rk4_step_conserves_energy_over_one_swing() -> None:
 
 def test_cartpole_pd_balances_for_1000_steps_and_earns_the_bonus(rng) -> None:
     core = CartPoleCore()
-    traj = run_controller(core, lambda obs: cartpole_pd(obs, core.force_bound), 16, rng)
+    traj = run_controller(core, lambda obs, _: state_feedback(obs, core.force_bound), 16, rng)
     assert (traj.lengths == 1000).all() and not traj.terminated.any()
     assert (traj.rewards[:, -1] > 1000.0).all()
     assert (traj.returns() > 1990.0).all()
-    idle = run_controller(core, lambda obs: np.zeros((len(obs), 1)), 16, rng)
+    idle = run_controller(core, lambda obs, _: np.zeros((len(obs), 1)), 16, rng)
     assert idle.terminated.all() and idle.lengths.max() < 200
 
 
@@ -113,7 +107,7 @@ def test_planar_arm_forward_kinematics_by_hand() -> None:
 
 def test_planar_arm_reaches_target_with_jacobian_transpose(rng) -> None:
     core = PlanarArmCore()
-    traj = run_controller(core, planar_arm_jacobian_transpose, 32, rng)
+    traj = run_controller(core, core.reference_controller(), 32, rng)
     assert traj.terminated.all()
     assert (traj.rewards[np.arange(32), traj.lengths - 1] > 9.0).all()
 
@@ -128,10 +122,10 @@ def test_planar_arm_velocity_settles_at_dt_over_one_minus_damping() -> None:
 
 def test_bicycle_noop_falls_and_lean_correction_keeps_it_up(rng) -> None:
     core = BicycleCore(max_steps=5000)
-    noop = run_controller(core, lambda obs: np.full(len(obs), 4), 16, rng)
+    noop = run_controller(core, lambda obs, _: np.full(len(obs), 4), 16, rng)
     assert noop.terminated.all()
     assert noop.lengths.max() < 500
-    balanced = run_controller(core, bicycle_lean_correcting, 16, rng)
+    balanced = run_controller(core, core.reference_controller(), 16, rng)
     assert not balanced.terminated.any()
     assert balanced.lengths.min() >= 10 * noop.lengths.max()
 

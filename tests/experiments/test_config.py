@@ -6,13 +6,8 @@ import math
 
 import pytest
 
-from bayesrl.experiments.base import (
-    ConfigError,
-    apply_settings,
-    config_from_dict,
-    config_keys,
-    config_to_dict,
-)
+from bayesrl.errors import ConfigError
+from bayesrl.experiments.base import apply_settings, config_from_dict, config_keys, config_to_dict
 from bayesrl.experiments.policy_search import PolicySearchConfig
 
 

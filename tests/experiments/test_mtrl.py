@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bayesrl.experiments.base import ConfigError, apply_settings
+from bayesrl.errors import ConfigError
+from bayesrl.experiments.base import apply_settings
 from bayesrl.experiments.mtrl import EXPERIMENT, FIGURES, MTRLConfig, run_cell
 from bayesrl.experiments.registry import get_figure
 

@@ -7,8 +7,9 @@ from pathlib import Path
 
 import pytest
 
+from bayesrl.errors import ConfigError
 from bayesrl.experiments import registry
-from bayesrl.experiments.base import ConfigError, apply_settings, config_keys
+from bayesrl.experiments.base import apply_settings, config_keys
 from bayesrl.experiments.preference import (
     EXPERIMENT,
     PreferenceConfig,

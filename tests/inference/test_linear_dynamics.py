@@ -13,18 +13,23 @@ from scipy.optimize import minimize_scalar
 from scipy.stats import multivariate_normal
 
 from bayesrl.envs import CartPoleCore, MountainCarCore
-from bayesrl.envs.core import BatchedCore, FloatArray, StepResult
+from bayesrl.envs.core import BatchedCore, StepResult
+from bayesrl.envs.rollout import rollout
 from bayesrl.inference.linear_dynamics import (
+    fit_linear_dynamics,
+    model_based_beta,
+    model_returns,
+    model_rollouts,
+)
+from bayesrl.models.linear_dynamics import (
     LinearDynamicsModel,
     LinearTransitionFeatures,
     ModelFeatures,
     QuadraticRewardFeatures,
     default_features,
-    model_based_beta,
-    model_returns,
-    model_rollouts,
 )
-from bayesrl.policies import LinearGaussianPolicy, SoftmaxPolicy, rollout
+from bayesrl.models.policy import LinearGaussianPolicy, SoftmaxPolicy
+from bayesrl.utils import FloatArray
 
 # x' = A x + B a + c with a linear-plus-diagonal-quadratic reward: exactly representable by
 # the "poor" features [1, s, a, a ⊗ s] and the reward features [1, s', s'², a, a²].
@@ -85,7 +90,7 @@ HAND_WEIGHTS = np.array(
 def linear_data() -> tuple[LinearDynamicsModel, Any]:
     thetas = np.random.default_rng(1).uniform(-1.0, 1.0, size=(8, 2))
     data = rollout(LinearCore(), GAUSSIAN, thetas, 5, np.random.default_rng(2))
-    return LinearDynamicsModel.fit(data, LinearCore()), data
+    return fit_linear_dynamics(data, LinearCore()), data
 
 
 @pytest.fixture(scope="module")
@@ -126,7 +131,7 @@ def test_exact_model_reproduces_the_real_returns(linear_data: Any, gamma: float)
 
 def test_ridge_matches_the_normal_equations(linear_data: Any) -> None:
     _, data = linear_data
-    model = LinearDynamicsModel.fit(data, LinearCore(), ridge=3.0)
+    model = fit_linear_dynamics(data, LinearCore(), ridge=3.0)
     features = LinearTransitionFeatures(LinearCore().action_space)
     phi = features(data.observations[:, :-1][data.mask], np.clip(data.actions[data.mask], -1, 1))
     target = data.observations[:, 1:][data.mask]
@@ -138,8 +143,8 @@ def test_ridge_matches_the_normal_equations(linear_data: Any) -> None:
 def test_mountain_car_hand_features_are_exact(car_data: Any) -> None:
     core = MountainCarCore()
     assert car_data.n_episodes == 4
-    hand = LinearDynamicsModel.fit(car_data, core, "hand")
-    poor = LinearDynamicsModel.fit(car_data, core, "poor")
+    hand = fit_linear_dynamics(car_data, core, "hand")
+    poor = fit_linear_dynamics(car_data, core, "poor")
     assert_allclose(hand.transition_weights, HAND_WEIGHTS, atol=1e-10, rtol=0)
     assert_allclose(hand.reward_weights, [-1.0, 0, 0, 0, 0, 0], atol=1e-10)
 
@@ -169,15 +174,15 @@ def test_saturated_steps_are_left_out_of_the_transition_fit() -> None:
     data = rollout(core, SOFTMAX, np.zeros((1, 16)), 4, np.random.default_rng(7), horizon=100)
     nxt = data.observations[:, 1:][data.mask]
     assert (nxt[:, 0] == -1.2).sum() >= 4  # every episode hits the wall
-    kept = LinearDynamicsModel.fit(data, core, "hand")
+    kept = fit_linear_dynamics(data, core, "hand")
     assert_allclose(kept.transition_weights, HAND_WEIGHTS, atol=1e-10, rtol=0)
-    fitted_all = LinearDynamicsModel.fit(data, core, "hand", drop_saturated=False)
+    fitted_all = fit_linear_dynamics(data, core, "hand", drop_saturated=False)
     assert np.abs(fitted_all.transition_weights - HAND_WEIGHTS).max() > 1e-4
 
 
 def test_model_roll_outs_stop_at_the_terminal_set(car_data: Any) -> None:
     core = MountainCarCore()
-    model = LinearDynamicsModel.fit(car_data, core, "hand")
+    model = fit_linear_dynamics(car_data, core, "hand")
     thetas = np.stack([PUMP, np.zeros(16)])
     sim = model_rollouts(model, core, SOFTMAX, thetas, 40, 400, np.random.default_rng(8))
     assert sim.returns.shape == sim.lengths.shape == sim.terminated.shape == (2, 40)
@@ -231,7 +236,7 @@ def test_shapes_and_common_random_numbers(linear_data: Any) -> None:
 
 def test_common_random_numbers_with_a_softmax_policy(car_data: Any) -> None:
     core = MountainCarCore()
-    model = LinearDynamicsModel.fit(car_data, core, "poor")
+    model = fit_linear_dynamics(car_data, core, "poor")
     thetas = np.stack([PUMP, np.zeros(16), -PUMP])
     batch = model_returns(model, core, SOFTMAX, thetas, 6, 200, 3)
     alone = [model_returns(model, core, SOFTMAX, t, 6, 200, 3)[0] for t in thetas]
@@ -298,13 +303,13 @@ def test_bad_input_raises_naming_the_argument(linear_data: Any) -> None:
         wide = LinearGaussianPolicy(n_features=4, low=-1.0, high=1.0)
         model_returns(model, CartPoleCore(), wide, np.zeros(4), 4, 10, 0)
     with pytest.raises(ValueError, match="trajectories"):
-        LinearDynamicsModel.fit([], core)
+        fit_linear_dynamics([], core)
     with pytest.raises(ValueError, match="ridge"):
-        LinearDynamicsModel.fit(data, core, ridge=-1.0)
+        fit_linear_dynamics(data, core, ridge=-1.0)
     with pytest.raises(ValueError, match="box_margin"):
-        LinearDynamicsModel.fit(data, core, box_margin=-1.0)
+        fit_linear_dynamics(data, core, box_margin=-1.0)
     with pytest.raises(ValueError, match="kind"):
-        LinearDynamicsModel.fit(data, core, "fancy")
+        fit_linear_dynamics(data, core, "fancy")
     with pytest.raises(ValueError, match='kind="hand" is not defined for CartPoleCore'):
         default_features(CartPoleCore(), "hand")
     with pytest.raises(ValueError, match="start_observations"):

@@ -10,7 +10,6 @@ from scipy import stats
 from bayesrl.inference.mdp_mixture import (
     Hierarchy,
     MixtureFitter,
-    TaskPosterior,
     adjusted_rand_index,
     assignment_probabilities,
     class_weights,
@@ -20,6 +19,7 @@ from bayesrl.inference.mdp_mixture import (
     occupied_classes,
     posterior_mode,
 )
+from bayesrl.inference.task_posterior import TaskPosterior
 from bayesrl.models.mdp_mixture import ClassPrior
 
 

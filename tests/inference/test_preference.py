@@ -12,25 +12,15 @@ from numpy.typing import NDArray
 
 from bayesrl.envs import make_core
 from bayesrl.envs.core import BatchedCore, StepResult
-from bayesrl.inference.preference import (
-    BankSpec,
-    PreferencePosterior,
-    SamplerSettings,
-    build_bank,
-    compare_with_reference,
-    reference_posterior,
-    rollout_from,
-)
+from bayesrl.envs.rollout import rollout_from
+from bayesrl.inference.preference import PreferencePosterior, SamplerSettings
+from bayesrl.inference.preference_bank import BankSpec, build_bank
+from bayesrl.inference.preference_reference import compare_with_reference, reference_posterior
+from bayesrl.models.policy import SoftmaxPolicy, parametric_controller
 from bayesrl.models.preference import bank_log_density
-from bayesrl.policies import SoftmaxPolicy
-from bayesrl.policies.learners import parametric_controller
-from bayesrl.policies.preference import (
-    AutomatedExpert,
-    PreferenceDomain,
-    QuerySettings,
-    policy_distance,
-    random_query,
-)
+from bayesrl.policies.preference.domains import PreferenceDomain, policy_distance
+from bayesrl.policies.preference.expert import AutomatedExpert
+from bayesrl.policies.preference.queries import QuerySettings, random_query
 
 STEP = 0.25
 

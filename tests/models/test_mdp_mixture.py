@@ -117,9 +117,12 @@ def test_conjugate_case_recovers_the_analytic_posterior() -> None:
     draws = idata.posterior["class_mean"].sel({"class": 0}).values.reshape(-1, dim)
     assert np.all(np.abs(draws.mean(0) - post_mean) < 4 * np.sqrt(post_var / 300))
     np.testing.assert_allclose(draws.var(0), post_var, rtol=0.15)
+    # Level 0.001: the draws are near-independent (ESS ≈ 1100–1460 of 1200 over seeds 9–14),
+    # so a correct sampler fails at 0.01 one seed in fifty (p = 0.0026 at seed 9 with
+    # PyMC 5.28); a sampler off by a fifth of a posterior sd still fails at 0.001.
     for d in range(dim):
         ks = stats.kstest(draws[::2, d], stats.norm(post_mean[d], np.sqrt(post_var[d])).cdf)
-        assert ks.pvalue > 0.01
+        assert ks.pvalue > 0.001
     occupied = idata.posterior[["class_mean"]].sel({"class": 0})
     assert float(az.rhat(occupied)["class_mean"].max()) < 1.01
     assert float(az.ess(occupied)["class_mean"].min()) > 300

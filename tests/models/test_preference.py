@@ -7,6 +7,7 @@ import pymc as pm
 import pytest
 from scipy import special
 
+from bayesrl.models.policy import LinearGaussianPolicy, SoftmaxPolicy
 from bayesrl.models.preference import (
     PreferenceBank,
     bank_action_statistics,
@@ -17,7 +18,6 @@ from bayesrl.models.preference import (
     state_action_distance,
     trajectory_distance,
 )
-from bayesrl.policies import LinearGaussianPolicy, SoftmaxPolicy
 
 POLICY = SoftmaxPolicy(n_features=3, n_actions=3)
 Q, N, K = 4, 5, 6

@@ -87,9 +87,10 @@ def test_builder_checks_shapes() -> None:
 
 def _bank_and_kernel(alpha: float = 1.0, episodes: int = 3, gram_estimator: str = "importance"):
     from bayesrl.envs import MountainCarCore
-    from bayesrl.inference.divergence import TrajectoryBank
+    from bayesrl.envs.rollout import rollout
+    from bayesrl.models.divergence import TrajectoryBank
+    from bayesrl.models.policy import policy_for
     from bayesrl.models.return_gp import BehaviourKernel
-    from bayesrl.policies import policy_for, rollout
 
     core = MountainCarCore(max_steps=30)
     policy = policy_for(core)
@@ -103,7 +104,7 @@ def _bank_and_kernel(alpha: float = 1.0, episodes: int = 3, gram_estimator: str 
 
 
 def _observed_d(policy, bank, gram_estimator: str) -> torch.Tensor:
-    from bayesrl.inference.divergence import new_policy_divergence, observed_divergence
+    from bayesrl.models.divergence import new_policy_divergence, observed_divergence
 
     if gram_estimator == "own":
         return observed_divergence(policy, bank)
@@ -125,7 +126,7 @@ def test_behaviour_kernel_on_observed_policies_is_the_projected_exp_minus_alpha_
 
 
 def test_behaviour_kernel_for_new_policies_uses_the_importance_sampled_divergence() -> None:
-    from bayesrl.inference.divergence import new_policy_divergence
+    from bayesrl.models.divergence import new_policy_divergence
 
     policy, bank, kernel, x = _bank_and_kernel()
     new = torch.zeros(1, policy.dim, dtype=torch.float64, requires_grad=True)
@@ -158,7 +159,7 @@ def test_with_one_episode_the_importance_gram_is_half_the_own_trajectory_one() -
     = 0). The symmetrised importance estimate is ½[r(|KL̂(i‖j)|) + r(|KL̂(j‖i)|)]: half the
     own-trajectory D̂ = r(KL̂(i‖j)) + r(KL̂(j‖i)) where both KL̂ are positive. That halving is
     what made candidates look twice as close to the data under "own"."""
-    from bayesrl.inference.divergence import DEFAULT_EPS, _smooth_root, observed_kl
+    from bayesrl.models.divergence import DEFAULT_EPS, _smooth_root, observed_kl
 
     policy, bank, kernel, _ = _bank_and_kernel(episodes=1)
     own = _bank_and_kernel(episodes=1, gram_estimator="own")[2].observed_distances()
@@ -277,10 +278,11 @@ def test_candidates_cross_covariances_are_shrunk_to_a_valid_joint_covariance() -
     from gpytorch.kernels import ScaleKernel
 
     from bayesrl.envs import PlanarArmCore
-    from bayesrl.inference.divergence import TrajectoryBank
+    from bayesrl.envs.rollout import rollout
     from bayesrl.inference.return_gp import fit_return_gp
+    from bayesrl.models.divergence import TrajectoryBank
+    from bayesrl.models.policy import policy_for
     from bayesrl.models.return_gp import BehaviourKernel
-    from bayesrl.policies import policy_for, rollout
 
     core = PlanarArmCore()
     policy = policy_for(core)

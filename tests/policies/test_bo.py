@@ -10,7 +10,7 @@ from gymnasium import spaces
 
 from bayesrl.envs import CartPoleCore
 from bayesrl.envs.core import BatchedCore, StepResult
-from bayesrl.policies import LinearGaussianPolicy, policy_for
+from bayesrl.models.policy import LinearGaussianPolicy, policy_for
 from bayesrl.policies.bo import BOSettings, boa, boa_bbk, mboa
 from bayesrl.policies.learners import PolicySearchProblem
 
@@ -85,8 +85,8 @@ def test_bbk_and_mboa_run_on_cartpole_and_report_beta() -> None:
 @pytest.mark.parametrize("mode", ["fixed", "median", "fitted"])
 def test_alpha_modes_of_the_behaviour_kernel(mode: str) -> None:
     """fixed: α = alpha; median and fitted (its starting point): α·median D̂ = alpha."""
-    from bayesrl.inference.divergence import TrajectoryBank
-    from bayesrl.policies import rollout
+    from bayesrl.envs.rollout import rollout
+    from bayesrl.models.divergence import TrajectoryBank
     from bayesrl.policies.bo import behaviour_kernel_for
 
     core = CartPoleCore(max_steps=50)

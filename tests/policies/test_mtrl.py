@@ -5,19 +5,18 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bayesrl.envs.colored_maze import MazeTask, MTRLTaskDistribution, TabularMaze, transition_table
-from bayesrl.inference.mdp_mixture import Hierarchy
-from bayesrl.policies.mtrl import (
-    AgentSettings,
-    MTRLLearner,
-    greedy_action,
+from bayesrl.envs.colored_maze import (
+    MazeTask,
+    MTRLTaskDistribution,
+    TabularMaze,
     optimal_return,
-    prior_for,
-    run_task,
     shortest_path_controller,
     shortest_path_values,
+    transition_table,
     value_iteration,
 )
+from bayesrl.inference.mdp_mixture import Hierarchy
+from bayesrl.policies.mtrl import AgentSettings, MTRLLearner, greedy_action, prior_for, run_task
 
 # A 4x4 maze: every cell costs 1 except a wall of cost 20 on column 1, rows 0-2.
 #   S 20  1  1
@@ -79,7 +78,7 @@ def test_reference_controller_earns_the_optimal_return() -> None:
     state, total = core.reset(1, rng), 0.0
     mean = task.maze.expected_reward(task.weights)
     for _ in range(100):
-        result = core.step(state, controller(core.observe(state)), rng)
+        result = core.step(state, controller(core.observe(state), rng), rng)
         state = result.state
         total += mean[task.maze.cell(*state[0])]
         if result.terminated[0]:

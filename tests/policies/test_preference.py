@@ -6,16 +6,16 @@ import numpy as np
 import pytest
 from scipy import special, stats
 
-from bayesrl.inference.preference import PreferencePosterior, SamplerSettings, rollout_from
+from bayesrl.envs.bicycle import BicycleCore
+from bayesrl.envs.rollout import rollout_from
+from bayesrl.inference.preference import PreferencePosterior, SamplerSettings
 from bayesrl.models.preference import TrajectoryPreferenceQuery, trajectory_distance
-from bayesrl.policies.preference import (
-    DOMAINS,
-    AutomatedExpert,
+from bayesrl.policies.preference.domains import DOMAINS, make_domain
+from bayesrl.policies.preference.expert import AutomatedExpert
+from bayesrl.policies.preference.learning import pairwise_gp_learning
+from bayesrl.policies.preference.queries import (
     QuerySettings,
-    bicycle_starts,
     expected_belief_change,
-    make_domain,
-    pairwise_gp_learning,
     qbd_query,
     qbd_threshold,
     random_query,
@@ -133,13 +133,14 @@ def test_expert_response_frequencies_match_the_probit_model() -> None:
 
 
 def test_domains_and_bicycle_start_states() -> None:
-    for name, spec in DOMAINS.items():
+    assert set(DOMAINS) == {"mountain-car", "acrobot", "cartpole", "bicycle"}
+    for name, (_, task) in DOMAINS.items():
         domain = make_domain(name)
-        assert domain.K == spec.K
+        assert domain.K == task.K
         assert domain.action_table.shape[0] == domain.policy.n_actions
     assert make_domain("cartpole").policy.dim == 12
     assert make_domain("bicycle").policy.dim == 100
-    starts = bicycle_starts(200, np.random.default_rng(5))
+    starts = BicycleCore().query_starts(200, np.random.default_rng(5))
     assert np.abs(starts[:, 0]).max() <= 0.1 * np.pi / 15
     with pytest.raises(ValueError, match="unknown domain"):
         make_domain("maze")

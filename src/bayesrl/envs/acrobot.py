@@ -8,15 +8,8 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
-from bayesrl.envs.core import (
-    BatchedCore,
-    CoreEnv,
-    FloatArray,
-    StepResult,
-    check_choice,
-    check_positive,
-    check_positive_int,
-)
+from bayesrl.envs.core import BatchedCore, Controller, CoreEnv, PreferenceTask, StepResult
+from bayesrl.utils import FloatArray, check_choice, check_positive, check_positive_int
 
 DT = 0.2
 LINK_LENGTH_1 = 1.0
@@ -85,6 +78,15 @@ def _wrap(x: FloatArray, low: float, high: float) -> FloatArray:
     return x
 
 
+def energy_pumping(obs: FloatArray, rng: np.random.Generator | None = None) -> NDArray[np.int64]:
+    """The reference controller: hip torque against the upper link's angular velocity.
+
+    The reaction torque on the upper link then acts with its swing and pumps energy until
+    the foot clears the line (docs/decisions.md has its return).
+    """
+    return (1 - np.sign(obs[:, 2])).astype(np.int64)
+
+
 class AcrobotCore(BatchedCore):
     """Batched acrobot: one RK4 step of length 0.2 per action, as Gymnasium's ``Acrobot-v1``.
 
@@ -92,6 +94,17 @@ class AcrobotCore(BatchedCore):
     """
 
     observation_names: ClassVar[tuple[str, ...]] = ("theta1", "theta2", "dtheta1", "dtheta2")
+
+    name: ClassVar[str] = "acrobot"
+    kernel_actions: ClassVar[FloatArray] = np.array([[-1.0], [0.0], [1.0]])
+    preference_task: ClassVar[PreferenceTask] = PreferenceTask(
+        {"reward_mode": "handstand", "max_steps": 500},
+        K=10,
+        horizon=500,
+        description=(
+            "hip torque against the upper link's velocity (energy pumping towards the handstand)"
+        ),
+    )
 
     def __init__(
         self,
@@ -143,6 +156,25 @@ class AcrobotCore(BatchedCore):
 
     def info(self, state: FloatArray) -> dict[str, FloatArray]:
         return {"foot": foot_position(state)}
+
+    def observation_box(self) -> tuple[FloatArray, FloatArray]:
+        """The state bounds: θ1, θ2 ∈ ±π, θ̇1 ∈ ±4π, θ̇2 ∈ ±9π."""
+        high = np.array([np.pi, np.pi, MAX_VEL_1, MAX_VEL_2])
+        return -high, high
+
+    def typical_box(self) -> tuple[FloatArray, FloatArray]:
+        """The angles' full turn and half the velocity bounds (swings reach further rarely)."""
+        high = np.array([np.pi, np.pi, MAX_VEL_1 / 2, MAX_VEL_2 / 2])
+        return -high, high
+
+    def reference_controller(self) -> Controller:
+        """:func:`energy_pumping`."""
+        return energy_pumping
+
+    def query_starts(self, n: int, rng: np.random.Generator) -> FloatArray:
+        """P̂0 for the acrobot: both angles uniform on [−π, π), both rates uniform on [−2, 2]."""
+        angles = rng.uniform(-np.pi, np.pi, (n, 2))
+        return np.concatenate([angles, rng.uniform(-2.0, 2.0, (n, 2))], axis=1)
 
 
 class AcrobotEnv(CoreEnv):

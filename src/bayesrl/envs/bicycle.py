@@ -8,11 +8,9 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
-from bayesrl.envs.core import (
-    BatchedCore,
-    CoreEnv,
+from bayesrl.envs.core import BatchedCore, Controller, CoreEnv, PreferenceTask, StepResult
+from bayesrl.utils import (
     FloatArray,
-    StepResult,
     check_choice,
     check_nonnegative,
     check_positive,
@@ -77,6 +75,21 @@ def _wrap_angle(x: FloatArray) -> FloatArray:
     return (x + np.pi) % (2.0 * np.pi) - np.pi
 
 
+def lean_correcting(obs: FloatArray, rng: np.random.Generator | None = None) -> NDArray[np.int64]:
+    """The reference controller: steer into the fall.
+
+    Turn the handlebars towards the set point θ* = 2.5·ω + 0.5·ω̇ (radians): push torque
+    towards θ* when the handlebar rate does not already carry it there, else do nothing.
+    """
+    omega, omega_dot, theta, theta_dot = obs[:, 0], obs[:, 1], obs[:, 2], obs[:, 3]
+    target = 2.5 * omega + 0.5 * omega_dot
+    error = target - (theta + 0.1 * theta_dot)
+    action = np.full(len(obs), 4, dtype=np.int64)
+    action[error > 0.002] = 1
+    action[error < -0.002] = 0
+    return action
+
+
 class BicycleCore(BatchedCore):
     """Batched bicycle balancing and riding dynamics. See :class:`BicycleEnv`.
 
@@ -90,6 +103,20 @@ class BicycleCore(BatchedCore):
         "theta",
         "theta_dot",
         "psi",
+    )
+
+    name: ClassVar[str] = "bicycle"
+    #: (torque ∈ {−1, 0, 1}, displacement ∈ {−0.02, 0, 0.02}) of each of the five actions.
+    kernel_actions: ClassVar[FloatArray] = np.array(
+        [[-1.0, 0.0], [1.0, 0.0], [0.0, -0.02], [0.0, 0.02], [0.0, 0.0]]
+    )
+    preference_task: ClassVar[PreferenceTask] = PreferenceTask(
+        {"reward_mode": "lean", "max_steps": 30_000},
+        K=300,
+        horizon=30_000,
+        description=(
+            "turn the handlebars towards a set point proportional to the lean (steer into the fall)"
+        ),
     )
 
     def __init__(
@@ -220,6 +247,34 @@ class BicycleCore(BatchedCore):
             "back_tyre": state[:, [X_B, Y_B]],
             "heading": state[:, PSI],
         }
+
+    def observation_box(self) -> tuple[FloatArray, FloatArray]:
+        """ω ∈ ±π/15 (the fall angle), ω̇ ∈ ±1 rad/s, θ ∈ ±80°, θ̇ ∈ ±4 rad/s, ψ ∈ ±π."""
+        high = np.array([FALL_ANGLE, 1.0, MAX_HANDLEBAR, 4.0, np.pi])
+        return -high, high
+
+    def typical_box(self) -> tuple[FloatArray, FloatArray]:
+        """The fall angle, the handlebar limit, ±2 and ±6 rad/s on the rates (a margin over
+        what random play reaches, docs/decisions.md) and the goal angle's full turn."""
+        high = np.array([FALL_ANGLE, 2.0, MAX_HANDLEBAR, 6.0, np.pi])
+        return -high, high
+
+    def reference_controller(self) -> Controller:
+        """:func:`lean_correcting`."""
+        return lean_correcting
+
+    def query_starts(self, n: int, rng: np.random.Generator) -> FloatArray:
+        """P̂0 for the bicycle: near-balanced states only (sec. 6.4.2).
+
+        (ω, ω̇, θ, θ̇) uniform within ±(π/15 · 0.1, 0.1, 80° · 0.05, 0.1), i.e. a tenth of the
+        fall angle; upright elsewhere, back tyre at the origin heading along +y. Most other
+        states spiral into a fall whatever the policy does, which makes queries uninformative.
+        """
+        state = np.zeros((n, 9))
+        state[:, Y_F] = L
+        scale = np.array([0.1 * FALL_ANGLE, 0.1, 0.05 * MAX_HANDLEBAR, 0.1])
+        state[:, :4] = rng.uniform(-1.0, 1.0, (n, 4)) * scale
+        return state
 
 
 class BicycleEnv(CoreEnv):

@@ -8,11 +8,9 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
-from bayesrl.envs.core import (
-    BatchedCore,
-    CoreEnv,
+from bayesrl.envs.core import BatchedCore, Controller, CoreEnv, PreferenceTask, StepResult
+from bayesrl.utils import (
     FloatArray,
-    StepResult,
     check_choice,
     check_nonnegative,
     check_positive,
@@ -45,6 +43,16 @@ def cartpole_features(obs: FloatArray) -> FloatArray:
     return np.asarray(obs, dtype=np.float64) / FEATURE_SCALE
 
 
+def state_feedback(obs: FloatArray, force_bound: float = 5.0) -> FloatArray:
+    """The reference controller: F = 1·x + 2·ẋ + 30·ω + 5·ω̇ newtons, as the action F / F_max.
+
+    The positive position gains are the non-minimum-phase sign: to bring the cart back the
+    controller first lets the pole lean towards the centre.
+    """
+    gains = np.array([1.0, 2.0, 30.0, 5.0])
+    return np.clip(obs[:, :4] @ gains / force_bound, -1.0, 1.0)[:, None]
+
+
 class CartPoleCore(BatchedCore):
     """Batched cart-pole: Gymnasium's ``CartPole-v1`` equations (explicit Euler, τ = 0.02).
 
@@ -53,6 +61,15 @@ class CartPoleCore(BatchedCore):
     """
 
     observation_names: ClassVar[tuple[str, ...]] = ("x", "x_dot", "omega", "omega_dot")
+
+    name: ClassVar[str] = "cartpole"
+    kernel_actions: ClassVar[FloatArray] = np.array([[-1.0], [0.0], [1.0]])
+    preference_task: ClassVar[PreferenceTask] = PreferenceTask(
+        {"action_mode": "discrete", "reward_mode": "penalty", "max_steps": 1000},
+        K=20,
+        horizon=1000,
+        description="bang-bang on the sign of linear state feedback 1·x + 2·ẋ + 30·ω + 5·ω̇",
+    )
 
     def __init__(
         self,
@@ -125,6 +142,35 @@ class CartPoleCore(BatchedCore):
 
     def features(self, obs: FloatArray) -> FloatArray:
         return cartpole_features(obs)
+
+    def observation_box(self) -> tuple[FloatArray, FloatArray]:
+        """x ∈ ±2.4, ẋ ∈ ±3, ω ∈ ±0.21 (the 12° failure angle), ω̇ ∈ ±3.5."""
+        high = np.array([X_THRESHOLD, 3.0, 0.21, 3.5])
+        return -high, high
+
+    def typical_box(self) -> tuple[FloatArray, FloatArray]:
+        """Where a balancing policy keeps the system: half the track (±1.2 m), ±1 m/s,
+        ±0.1 rad (about half the 12° failure angle) and ±0.5 rad/s."""
+        high = np.array([X_THRESHOLD / 2, 1.0, 0.1, 0.5])
+        return -high, high
+
+    def reference_controller(self) -> Controller:
+        """:func:`state_feedback`: as a force, or bang-bang on its sign (discrete actions)."""
+        bound = self.force_bound
+
+        def force(obs: FloatArray, rng: np.random.Generator | None = None) -> FloatArray:
+            return state_feedback(obs, bound)
+
+        def bang_bang(obs: FloatArray, rng: np.random.Generator | None = None) -> NDArray[Any]:
+            return (np.sign(state_feedback(obs)[:, 0]) + 1).astype(np.int64)
+
+        return force if self.action_mode == "continuous" else bang_bang
+
+    def query_starts(self, n: int, rng: np.random.Generator) -> FloatArray:
+        """P̂0 for cart-pole: x ∈ ±1.2, ẋ ∈ ±0.5, ω ∈ ±6°, ω̇ ∈ ±0.5 (half the failure bounds)."""
+        scale = np.array([X_THRESHOLD / 2, 0.5, THETA_THRESHOLD / 2, 0.5])
+        state = rng.uniform(-1.0, 1.0, (n, 4)) * scale
+        return np.concatenate([state, np.zeros((n, 1))], axis=1)
 
 
 class CartPoleEnv(CoreEnv):

@@ -55,16 +55,11 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 from scipy import stats
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
 
-from bayesrl.envs.core import (
-    BatchedCore,
-    CoreEnv,
-    FloatArray,
-    StepResult,
-    check_nonnegative,
-    check_positive,
-    check_positive_int,
-)
+from bayesrl.envs.core import BatchedCore, Controller, CoreEnv, StepResult
+from bayesrl.utils import FloatArray, check_nonnegative, check_positive, check_positive_int
 
 IntArray = NDArray[np.int64]
 
@@ -185,6 +180,8 @@ class ColoredMazeCore(BatchedCore):
 
     observation_names: ClassVar[tuple[str, ...]] = ("row", "col")
 
+    name: ClassVar[str] = "maze"
+
     def __init__(
         self,
         size: int = 20,
@@ -262,6 +259,103 @@ class ColoredMazeCore(BatchedCore):
 
     def terminal(self, obs: FloatArray) -> NDArray[np.bool_]:
         return np.asarray(self._cells(obs) == self.maze.goal)
+
+    def reference_controller(self) -> Controller:
+        """:func:`shortest_path_controller`: the least-cost path under the true weights."""
+        return shortest_path_controller(self)
+
+
+# ------------------------------------------------------------------ exact planning
+
+
+def value_iteration(
+    next_state: IntArray,
+    reward: FloatArray,
+    goal: int,
+    gamma: float = 1.0,
+    tol: float = 1e-9,
+    max_iter: int = 100_000,
+    values: FloatArray | None = None,
+) -> FloatArray:
+    """V(s) = max_a [R(s′) + γ V(s′)], s′ = next_state[s, a], V(goal) = 0 (terminal).
+
+    Vectorised Bellman sweeps over the ``n_states x n_actions`` table until the largest change
+    is below ``tol``. With γ = 1 every reward must be negative (else no fixed point exists).
+
+    >>> nxt = np.array([[1, 0], [2, 0], [2, 1]])  # a 3-cell corridor, actions right/left
+    >>> value_iteration(nxt, np.array([-1.0, -1.0, -1.0]), goal=2).tolist()
+    [-2.0, -1.0, 0.0]
+    """
+    reward = np.asarray(reward, dtype=float)
+    if gamma >= 1.0 and np.any(reward >= 0):
+        raise ValueError("undiscounted value iteration needs negative rewards everywhere")
+    v = np.zeros(len(reward)) if values is None else np.array(values, dtype=float)
+    v[goal] = 0.0
+    r_next = reward[next_state]
+    for _ in range(max_iter):
+        new = np.max(r_next + gamma * v[next_state], axis=1)
+        new[goal] = 0.0
+        if np.max(np.abs(new - v)) < tol:
+            return new
+        v = new
+    raise RuntimeError(f"value iteration did not converge in {max_iter} sweeps")
+
+
+def reverse_graph(next_state: IntArray) -> tuple[IntArray, IntArray]:
+    """(rows, cols) of the edges s′ → s of the reversed transition graph (self-loops dropped)."""
+    n, n_actions = next_state.shape
+    src = np.repeat(np.arange(n), n_actions)
+    dst = next_state.reshape(-1)
+    keep = src != dst
+    return dst[keep], src[keep]
+
+
+def shortest_path_values(
+    next_state: IntArray,
+    cost: FloatArray,
+    goal: int,
+    edges: tuple[IntArray, IntArray] | None = None,
+) -> FloatArray:
+    """V(s) = −(least total cost of the cells entered on the way from s to ``goal``).
+
+    Dijkstra from the goal over the reversed graph, edge s → s′ weighted by cost(s′) > 0: the
+    fixed point of :func:`value_iteration` with γ = 1 and R = −cost.
+    """
+    cost = np.asarray(cost, dtype=float)
+    if not np.all(cost > 0):
+        bad = cost[~(cost > 0)][:3].tolist()
+        raise ValueError(f"shortest paths need positive finite costs, got {bad}")
+    rows, cols = reverse_graph(next_state) if edges is None else edges
+    n = len(cost)
+    # Edge s′ → s in the reversed graph carries the cost of entering s′ (its row).
+    graph = csr_matrix((np.asarray(cost)[rows], (rows, cols)), shape=(n, n))
+    return -np.asarray(dijkstra(graph, directed=True, indices=goal), dtype=float)
+
+
+def shortest_path_controller(core: ColoredMazeCore) -> Controller:
+    """The least-cost controller of a maze core (it knows the true w): obs → greedy actions.
+
+    The coloured maze's reference controller.
+    """
+    maze = core.maze
+    reward = np.minimum(maze.expected_reward(core.weights), -1e-3)
+    values = shortest_path_values(maze.next_state, -reward, maze.goal)
+    nxt = maze.next_state
+    best = np.argmax(reward[nxt] + values[nxt], axis=1)
+
+    def controller(obs: FloatArray, rng: np.random.Generator | None = None) -> IntArray:
+        rc = np.asarray(obs).astype(np.int64)
+        return np.asarray(best[rc[:, 0] * maze.size + rc[:, 1]], dtype=np.int64)
+
+    return controller
+
+
+def optimal_return(task: MazeTask) -> float:
+    """The expected return of the least-cost path of the true task from its start."""
+    values = shortest_path_values(
+        task.maze.next_state, -task.maze.expected_reward(task.weights), task.maze.goal
+    )
+    return float(values[task.maze.start])
 
 
 class ColoredMazeEnv(CoreEnv):

@@ -16,7 +16,8 @@ observation and policy features (φ(s) of the thesis) next to the dynamics.
 from __future__ import annotations
 
 import abc
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
 import gymnasium as gym
@@ -24,7 +25,11 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
-FloatArray = NDArray[np.float64]
+from bayesrl.utils import FloatArray
+
+#: ``controller(obs, rng) -> actions``: ``n x obs_dim`` observations to ``n`` env actions.
+#: Deterministic controllers ignore ``rng``.
+Controller = Callable[[FloatArray, np.random.Generator], NDArray[Any]]
 
 
 @dataclass(frozen=True)
@@ -44,36 +49,21 @@ class StepResult:
     terminated: NDArray[np.bool_]
 
 
-def check_positive_int(name: str, value: Any) -> int:
-    """Return ``value`` as an int, or raise ``ValueError`` naming ``name``."""
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value <= 0:
-        raise ValueError(f"{name} must be a positive integer, got {value!r}")
-    return int(value)
+@dataclass(frozen=True)
+class PreferenceTask:
+    """A domain's chapter-6 variant (sec. 6.4.1): constructor arguments, K, horizon, target.
 
+    Attributes:
+        kwargs: constructor arguments of the core for the preference experiments.
+        K: length of the trajectories shown in a query.
+        horizon: steps of an evaluation episode.
+        description: the expert's target behaviour, in words (its reference controller).
+    """
 
-def check_positive(name: str, value: Any) -> float:
-    """Return ``value`` as a float, or raise ``ValueError`` unless it is finite and > 0."""
-    if isinstance(value, bool) or not isinstance(value, int | float | np.number):
-        raise ValueError(f"{name} must be a positive number, got {value!r}")
-    if not np.isfinite(value) or value <= 0:
-        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
-    return float(value)
-
-
-def check_nonnegative(name: str, value: Any) -> float:
-    """Return ``value`` as a float, or raise ``ValueError`` unless it is finite and >= 0."""
-    if isinstance(value, bool) or not isinstance(value, int | float | np.number):
-        raise ValueError(f"{name} must be a non-negative number, got {value!r}")
-    if not np.isfinite(value) or value < 0:
-        raise ValueError(f"{name} must be a non-negative finite number, got {value!r}")
-    return float(value)
-
-
-def check_choice(name: str, value: Any, allowed: tuple[str, ...]) -> str:
-    """Return ``value`` if it is one of ``allowed``, else raise ``ValueError`` listing them."""
-    if value not in allowed:
-        raise ValueError(f"{name} must be one of {', '.join(map(repr, allowed))}, got {value!r}")
-    return str(value)
+    kwargs: dict[str, Any] = field(default_factory=dict)
+    K: int = 10
+    horizon: int = 1000
+    description: str = ""
 
 
 class BatchedCore(abc.ABC):
@@ -96,6 +86,13 @@ class BatchedCore(abc.ABC):
     n_features: int
     #: Names of the observation components, for plots and feature documentation.
     observation_names: ClassVar[tuple[str, ...]]
+    #: The short name experiments use for the domain (``"mountain-car"``, ``"arm"``, …).
+    name: ClassVar[str]
+    #: ``n_actions x act_dim``: the real vector of each discrete action in the state-action
+    #: kernel of ch. 6 (sec. 6.4.1); ``None`` where the domain is not a preference benchmark.
+    kernel_actions: ClassVar[FloatArray | None] = None
+    #: The chapter-6 variant of the domain, ``None`` where it is not a preference benchmark.
+    preference_task: ClassVar[PreferenceTask | None] = None
 
     @abc.abstractmethod
     def reset(self, n: int, rng: np.random.Generator) -> FloatArray:
@@ -120,6 +117,42 @@ class BatchedCore(abc.ABC):
         ``step`` terminates exactly where this holds for the next observation; learned
         models (MBOA, ch. 5) use it to end simulated episodes.
         """
+
+    # -- what else a domain knows about itself; every default says what it assumes --------
+
+    def observation_box(self) -> tuple[FloatArray, FloatArray]:
+        """Bounds ``(low, high)``, each ``obs_dim``, that hold every observation of a run.
+
+        What a tile coder (Q-learning with CMAC) covers. The default is the observation
+        space, which must then be bounded; domains with unbounded components override it.
+        """
+        return _finite_box(self, "observation_box")
+
+    def typical_box(self) -> tuple[FloatArray, FloatArray]:
+        """The region ``(low, high)`` of observations a competent policy keeps to.
+
+        LSPI spreads its radial basis centres over it. The default is the observation space.
+        """
+        return _finite_box(self, "typical_box")
+
+    def reference_controller(self) -> Controller:
+        """A hand-written controller that knows the physics: what a competent policy scores.
+
+        A sanity floor for every learner and the demo's baseline, and the target behaviour
+        of the automated expert of ch. 6.
+        """
+        raise ValueError(f"no reference controller for {type(self).__name__}")
+
+    def query_starts(self, n: int, rng: np.random.Generator) -> FloatArray:
+        """P̂0 of ch. 6: ``n`` start states ``n x state_dim`` of trajectory preference queries."""
+        raise ValueError(f"{type(self).__name__} defines no start states for preference queries")
+
+    def hand_model_features(self) -> Callable[[FloatArray, NDArray[Any]], FloatArray] | None:
+        """Hand-constructed transition features φ(s, a) for learned linear models (eq. 5.4).
+
+        ``None`` (the default) when the domain has none; MBOA then only has the generic set.
+        """
+        return None
 
     def info(self, state: FloatArray) -> dict[str, FloatArray]:
         """Extra per-system quantities for :class:`CoreEnv`'s ``info`` (none by default)."""
@@ -163,6 +196,19 @@ class BatchedCore(abc.ABC):
         if np.any(bad):
             raise ValueError(f"action out of range: expected {what}, got {arr[bad][:5].tolist()}")
         return arr
+
+
+def _finite_box(core: BatchedCore, what: str) -> tuple[FloatArray, FloatArray]:
+    low = np.asarray(core.observation_space.low, dtype=np.float64)
+    high = np.asarray(core.observation_space.high, dtype=np.float64)
+    with np.errstate(over="ignore"):
+        finite = np.all(np.isfinite(high - low))
+    if finite:
+        return low, high
+    raise ValueError(
+        f"{type(core).__name__} has an unbounded observation space ({core.observation_space}) "
+        f"and defines no {what}"
+    )
 
 
 class CoreEnv(gym.Env[FloatArray, Any]):

@@ -2,19 +2,15 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
-from bayesrl.envs.core import (
-    BatchedCore,
-    CoreEnv,
-    FloatArray,
-    StepResult,
-    check_positive_int,
-)
+from bayesrl.envs.core import BatchedCore, Controller, CoreEnv, PreferenceTask, StepResult
+from bayesrl.utils import FloatArray, check_positive_int
 
 MIN_POSITION = -1.2
 MAX_POSITION = 0.6
@@ -30,8 +26,8 @@ def mountain_car_features(obs: FloatArray) -> FloatArray:
 
     Position and velocity are first mapped to [−1, 1] by their ranges, x ← (x + 0.3) / 0.9
     and v ← v / 0.07 (our choice; the thesis does not say). On the raw state, v ≤ 0.07 makes
-    every policy in the thesis's search box [−1, 1]^16 nearly uniformly random, and none of
-    2,000 random policies reaches the goal; on the scaled state about 5% do.
+    every policy in the thesis's search box [−1, 1]^16 nearly uniformly random, and random
+    policies almost never reach the goal (docs/decisions.md).
 
     Args:
         obs: ``... x 2`` observations (position x, velocity v).
@@ -44,6 +40,32 @@ def mountain_car_features(obs: FloatArray) -> FloatArray:
     return np.stack([x, v, x**2, x**3, x * v, x**2 * v, x**3 * v, v**2], axis=-1)
 
 
+def energy_pumping(obs: FloatArray, rng: np.random.Generator | None = None) -> NDArray[np.int64]:
+    """The reference controller: push in the direction of motion (push right at rest).
+
+    It pumps energy every swing.
+    """
+    return (obs[:, 1] >= 0.0).astype(np.int64)
+
+
+@dataclass(frozen=True)
+class MountainCarTransitionFeatures:
+    """Hand-constructed mountain-car features φ(s, a) = [1, x, v, 1[a = 1], cos 3x] (sec. 5.3.2).
+
+    With push = 2a − 1, the true update v′ = v + 0.001·push − 0.0025·cos 3x, x′ = x + v′ is
+    linear in these five features away from the velocity and position clipping, so a least-
+    squares fit recovers it exactly from a few episodes. The model's clipping to the
+    observation box reproduces the speed limit and the left wall's position, but not the
+    wall's velocity reset (v ← 0), so simulated episodes that hit the wall linger there.
+    """
+
+    def __call__(self, obs: FloatArray, actions: NDArray[Any]) -> FloatArray:
+        s = np.asarray(obs, dtype=np.float64)
+        x, v = s[..., 0], s[..., 1]
+        push_right = (np.asarray(actions) == 1).astype(np.float64)
+        return np.stack([np.ones_like(x), x, v, push_right, np.cos(3.0 * x)], axis=-1)
+
+
 class MountainCarCore(BatchedCore):
     """Batched mountain-car dynamics (Gymnasium's ``MountainCar-v0`` with actions ±1).
 
@@ -51,6 +73,12 @@ class MountainCarCore(BatchedCore):
     """
 
     observation_names: ClassVar[tuple[str, ...]] = ("x", "v")
+
+    name: ClassVar[str] = "mountain-car"
+    kernel_actions: ClassVar[FloatArray] = np.array([[-1.0], [1.0]])
+    preference_task: ClassVar[PreferenceTask] = PreferenceTask(
+        {}, K=10, horizon=400, description="push in the direction of motion (energy pumping)"
+    )
 
     def __init__(self, max_steps: int = 400, goal_position: float = 0.5) -> None:
         self.max_steps = check_positive_int("max_steps", max_steps)
@@ -88,6 +116,22 @@ class MountainCarCore(BatchedCore):
 
     def features(self, obs: FloatArray) -> FloatArray:
         return mountain_car_features(obs)
+
+    def observation_box(self) -> tuple[FloatArray, FloatArray]:
+        """The state bounds: x ∈ [−1.2, 0.6], v ∈ [−0.07, 0.07]."""
+        return np.array([MIN_POSITION, -MAX_SPEED]), np.array([MAX_POSITION, MAX_SPEED])
+
+    def reference_controller(self) -> Controller:
+        """:func:`energy_pumping`."""
+        return energy_pumping
+
+    def query_starts(self, n: int, rng: np.random.Generator) -> FloatArray:
+        """P̂0 for mountain car: uniform on the state box, x ∈ [−1.2, 0.5), v ∈ [−0.07, 0.07]."""
+        return np.stack([rng.uniform(-1.2, 0.5, n), rng.uniform(-0.07, 0.07, n)], axis=-1)
+
+    def hand_model_features(self) -> MountainCarTransitionFeatures:
+        """:class:`MountainCarTransitionFeatures` (sec. 5.3.2)."""
+        return MountainCarTransitionFeatures()
 
 
 class MountainCarEnv(CoreEnv):

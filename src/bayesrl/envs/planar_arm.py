@@ -8,15 +8,8 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
-from bayesrl.envs.core import (
-    BatchedCore,
-    CoreEnv,
-    FloatArray,
-    StepResult,
-    check_nonnegative,
-    check_positive,
-    check_positive_int,
-)
+from bayesrl.envs.core import BatchedCore, Controller, CoreEnv, StepResult
+from bayesrl.utils import FloatArray, check_nonnegative, check_positive, check_positive_int
 
 N_LINKS = 3
 
@@ -39,6 +32,28 @@ def planar_arm_features(obs: FloatArray) -> FloatArray:
     return np.asarray(obs, dtype=np.float64)[..., 6:8].copy()
 
 
+def jacobian_transpose(
+    obs: FloatArray, rng: np.random.Generator | None = None
+) -> NDArray[np.int64]:
+    """The reference controller: each joint torques along the sign of Jᵀ(target − tip).
+
+    Joint velocities are damped towards the goal by braking when a joint already moves the
+    right way fast enough, which keeps bang-bang chatter inside the goal radius.
+    """
+    absolute = np.cumsum(obs[:, :3], axis=1)
+    # d tip / d θ_i = Σ_{j ≥ i} (−sin θ_abs_j, cos θ_abs_j)
+    dx = -np.cumsum(np.sin(absolute)[:, ::-1], axis=1)[:, ::-1]
+    dy = np.cumsum(np.cos(absolute)[:, ::-1], axis=1)[:, ::-1]
+    to_target = -obs[:, 6:8]
+    drive = dx * to_target[:, :1] + dy * to_target[:, 1:2]
+    distance = np.linalg.norm(to_target, axis=1, keepdims=True)
+    # Brake a joint whose velocity already exceeds what the remaining distance allows.
+    speed_limit = 2.0 * distance
+    braking = np.abs(obs[:, 3:6]) > speed_limit
+    direction = np.where(braking, -np.sign(obs[:, 3:6]), np.sign(drive))
+    return (direction > 0).astype(np.int64)
+
+
 class PlanarArmCore(BatchedCore):
     """Batched 3-link arm: θ̇ ← damping·θ̇ + dt·τ, θ ← θ + dt·θ̇, angles wrapped to [−π, π).
 
@@ -49,6 +64,8 @@ class PlanarArmCore(BatchedCore):
     observation_names: ClassVar[tuple[str, ...]] = (
         "theta1", "theta2", "theta3", "dtheta1", "dtheta2", "dtheta3", "dx", "dy"
     )  # fmt: skip
+
+    name: ClassVar[str] = "arm"
 
     def __init__(
         self,
@@ -106,6 +123,18 @@ class PlanarArmCore(BatchedCore):
 
     def info(self, state: FloatArray) -> dict[str, FloatArray]:
         return {"tip": tip_position(state[:, :3])}
+
+    def observation_box(self) -> tuple[FloatArray, FloatArray]:
+        """Angles ±π, velocities within ±dt / (1 − damping), and (dx, dy) within the arm's
+        reach, [−3 − target, 3 − target]."""
+        velocity = self.observation_space.high[3:6]
+        low = np.concatenate([np.full(3, -np.pi), -velocity, -N_LINKS - self.target])
+        high = np.concatenate([np.full(3, np.pi), velocity, N_LINKS - self.target])
+        return low, high
+
+    def reference_controller(self) -> Controller:
+        """:func:`jacobian_transpose`."""
+        return jacobian_transpose
 
 
 class PlanarArmEnv(CoreEnv):

@@ -25,11 +25,8 @@ from dataclasses import dataclass, field
 from functools import cache
 from typing import Any, Literal
 
-import numpy as np
-
-
-class ConfigError(ValueError):
-    """A bad configuration key or value; the message names the key and what is allowed."""
+from bayesrl.errors import ConfigError
+from bayesrl.utils import check_positive_int
 
 
 @dataclass(frozen=True)
@@ -137,7 +134,13 @@ class ConfigKey:
 
 @cache
 def field_docs(cls: type) -> dict[str, str]:
-    """The docstrings written under the fields of dataclass ``cls`` (first line each)."""
+    """The first paragraph of the docstring written under each field of dataclass ``cls``.
+
+    A field's docstring is the string literal right after its annotated assignment (as
+    CleanRL writes them). Its first paragraph is the text up to the first blank line,
+    whitespace-collapsed to one line: what ``bayesrl show`` prints for the key. Further
+    paragraphs are for readers of the source only. Fields without a docstring are left out.
+    """
     try:
         tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
     except (OSError, TypeError):  # pragma: no cover - source unavailable
@@ -152,7 +155,9 @@ def field_docs(cls: type) -> dict[str, str]:
             and isinstance(nxt.value, ast.Constant)
             and isinstance(nxt.value.value, str)
         ):
-            docs[node.target.id] = " ".join(nxt.value.value.split())
+            lines = nxt.value.value.strip().splitlines()
+            end = next((i for i, line in enumerate(lines) if not line.strip()), len(lines))
+            docs[node.target.id] = " ".join(" ".join(lines[:end]).split())
     return docs
 
 
@@ -292,8 +297,7 @@ def config_from_dict(cls: type, data: Mapping[str, Any]) -> Any:
 
 def positive_int(name: str, value: int) -> None:
     """Raise :class:`ConfigError` unless ``value`` is a positive integer."""
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value <= 0:
-        raise ConfigError(f"{name} must be a positive integer, got {value!r}")
+    check_positive_int(name, value, ConfigError)
 
 
 def in_range(name: str, value: float, low: float, high: float) -> None:

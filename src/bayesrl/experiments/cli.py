@@ -17,8 +17,9 @@ from typing import Any
 import numpy as np
 
 from bayesrl.envs import ENVIRONMENTS, make_core
+from bayesrl.errors import ConfigError
 from bayesrl.experiments import registry
-from bayesrl.experiments.base import ConfigError, apply_settings, config_from_dict, config_keys
+from bayesrl.experiments.base import apply_settings, config_from_dict, config_keys
 from bayesrl.experiments.runner import BACKENDS, RunReport, rebuild_outputs, run_experiment
 from bayesrl.experiments.store import ResultsStore
 
@@ -226,9 +227,9 @@ def controller_table(episodes: int, seed: int) -> str:
     The control domains are the policy-search ones (chapters 5 and 6); the coloured maze of
     chapter 3 has no parametric policy class to draw random policies from.
     """
+    from bayesrl.envs.rollout import rollout, run_controller
     from bayesrl.experiments.policy_search import ENV_SPECS
-    from bayesrl.policies import policy_for, rollout
-    from bayesrl.policies.reference import reference_controller, run_controller
+    from bayesrl.models.policy import policy_for
 
     lines = [f"{'environment':<24}{'d':>5}{'reference return':>22}{'random-policy return':>24}"]
     env_ids = [env_id for env_id, _ in ENV_SPECS.values()]
@@ -237,7 +238,7 @@ def controller_table(episodes: int, seed: int) -> str:
         kwargs = {"max_steps": DEMO_MAX_STEPS[env_id]} if env_id in DEMO_MAX_STEPS else {}
         core = make_core(env_id, **kwargs)
         rng = np.random.default_rng(seq)
-        r_ref = run_controller(core, reference_controller(core), episodes, rng).returns()
+        r_ref = run_controller(core, core.reference_controller(), episodes, rng).returns()
         policy = policy_for(core)
         thetas = rng.uniform(-1.0, 1.0, size=(episodes, policy.dim))
         r_rand = rollout(core, policy, thetas, 1, rng).returns()

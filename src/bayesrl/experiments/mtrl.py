@@ -26,20 +26,15 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from bayesrl.envs.colored_maze import MTRLTaskDistribution
-from bayesrl.experiments.base import (
-    CellResult,
-    ConfigError,
-    Experiment,
-    Figure,
-    in_range,
-    positive_int,
-)
+from bayesrl.errors import ConfigError
+from bayesrl.experiments.base import CellResult, Experiment, Figure, in_range, positive_int
 from bayesrl.inference.mdp_mixture import (
     adjusted_rand_index,
     assignment_probabilities,
     hpd_draw,
 )
 from bayesrl.policies.mtrl import AgentSettings, MTRLLearner, TaskOutcome, prior_for
+from bayesrl.utils import check_integer
 
 
 @dataclass(frozen=True)
@@ -83,7 +78,7 @@ class MTRLConfig:
     tune: int = 200
     """Tuning steps per hierarchy refit."""
     sampler: Literal["marginal", "explicit"] = "explicit"
-    """Hierarchy sampler: Gibbs assignments + NUTS (measured faster), or NUTS marginalised."""
+    """Hierarchy sampler: explicit (Gibbs assignments + NUTS, the default) or marginal (NUTS)."""
     class_rule: Literal["sample", "map"] = "sample"
     """Class of each sampled MDP: drawn from its posterior, or the posterior mode."""
     tolerance: float = 0.02
@@ -107,28 +102,9 @@ class MTRLConfig:
             positive_int(name, getattr(self, name))
         if self.size < 4:
             raise ConfigError(f"size must be at least 4, got {self.size!r}")
-        if (
-            isinstance(self.train_tasks, bool)
-            or not isinstance(self.train_tasks, int)
-            or (self.train_tasks < 0)
-        ):
-            raise ConfigError(
-                f"train_tasks must be a non-negative integer, got {self.train_tasks!r}"
-            )
-        if (
-            isinstance(self.aux_classes, bool)
-            or not isinstance(self.aux_classes, int)
-            or (self.aux_classes < 0)
-        ):
-            raise ConfigError(
-                f"aux_classes must be a non-negative integer, got {self.aux_classes!r}"
-            )
-        if (
-            isinstance(self.truncation, bool)
-            or not isinstance(self.truncation, int)
-            or (self.truncation < 2)
-        ):
-            raise ConfigError(f"truncation must be an integer >= 2, got {self.truncation!r}")
+        check_integer("train_tasks", self.train_tasks, 0, ConfigError)
+        check_integer("aux_classes", self.aux_classes, 0, ConfigError)
+        check_integer("truncation", self.truncation, 2, ConfigError)
         in_range("sigma", self.sigma, 1e-6, 1e6)
         in_range("tolerance", self.tolerance, 0.0, 1.0)
         self.alpha_gamma()

@@ -19,15 +19,10 @@ from tqdm.auto import tqdm
 
 from bayesrl.envs import make_core
 from bayesrl.envs.core import BatchedCore
-from bayesrl.experiments.base import (
-    CellResult,
-    ConfigError,
-    Experiment,
-    Figure,
-    in_range,
-    positive_int,
-)
-from bayesrl.policies import policy_for
+from bayesrl.envs.rollout import evaluate
+from bayesrl.errors import ConfigError
+from bayesrl.experiments.base import CellResult, Experiment, Figure, in_range, positive_int
+from bayesrl.models.policy import policy_for
 from bayesrl.policies.baselines.direct_search import (
     CMAESSettings,
     RandomSearchSettings,
@@ -40,7 +35,8 @@ from bayesrl.policies.baselines.olpomdp import OLPOMDPSettings, olpomdp
 from bayesrl.policies.baselines.ppo import PPOSettings, ppo
 from bayesrl.policies.baselines.q_cmac import QCMACSettings, q_cmac
 from bayesrl.policies.bo import BOSettings, boa, boa_bbk, mboa, mboa_bbk, mboa_hand
-from bayesrl.policies.learners import Checkpoint, Learner, PolicySearchProblem, evaluate
+from bayesrl.policies.learners import Checkpoint, Learner, PolicySearchProblem
+from bayesrl.utils import check_integer
 
 EnvName = Literal["mountain-car", "acrobot", "cartpole", "arm", "bicycle"]
 
@@ -58,7 +54,7 @@ THRESHOLDS: dict[str, float] = {
     "mountain-car": -200.0,  # goal within 200 steps
     "acrobot": -200.0,  # foot over the line within 200 steps
     "cartpole": 1000.0,  # balanced all 1000 steps (only the bonus takes a return past 1000)
-    "arm": -100.0,  # tip in the goal region quickly (the reference controller: about -57)
+    "arm": -100.0,  # tip in the goal region quickly (the reference controller beats it)
     "bicycle": -1.0,  # did not fall (a fall costs 10)
 }
 
@@ -105,8 +101,7 @@ class PolicySearchConfig:
         positive_int("episodes_per_policy", self.episodes_per_policy)
         positive_int("eval_every", self.eval_every)
         positive_int("eval_episodes", self.eval_episodes)
-        if isinstance(self.horizon, bool) or not isinstance(self.horizon, int) or self.horizon < 0:
-            raise ConfigError(f"horizon must be a non-negative integer, got {self.horizon!r}")
+        check_integer("horizon", self.horizon, 0, ConfigError)
         in_range("gamma", self.gamma, 0.0, 1.0)
         if self.eval_every > self.episodes:
             raise ConfigError(

@@ -19,26 +19,20 @@ from typing import Any, Literal, cast
 
 import numpy as np
 
-from bayesrl.experiments.base import (
-    CellResult,
-    ConfigError,
-    Experiment,
-    Figure,
-    in_range,
-    positive_int,
-)
+from bayesrl.errors import ConfigError
+from bayesrl.experiments.base import CellResult, Experiment, Figure, in_range, positive_int
 from bayesrl.inference.preference import SamplerSettings
 from bayesrl.models.preference import PRIOR_SIGMA
-from bayesrl.policies.preference import (
+from bayesrl.policies.preference.domains import (
     DOMAINS,
-    QuerySettings,
     evaluate_policy,
     make_domain,
-    pairwise_gp_learning,
-    preference_learning,
     random_policy_return,
     target_return,
 )
+from bayesrl.policies.preference.learning import pairwise_gp_learning, preference_learning
+from bayesrl.policies.preference.queries import QuerySettings
+from bayesrl.utils import check_integer
 
 EnvName = Literal["mountain-car", "acrobot", "cartpole", "bicycle"]
 Strategy = Literal["random", "qbd", "ebc"]
@@ -81,7 +75,7 @@ class PreferenceConfig:
     qbd_tries: int = 20
     """QBD: start states tried before falling back to the most disagreeing pair."""
     sampler: Literal["smc", "nuts", "slice"] = "smc"
-    """PyMC sampler of each posterior update (smc measured fastest; see inference.preference)."""
+    """PyMC sampler of each posterior update (smc, the default: see docs/decisions.md)."""
     posterior_draws: int = 150
     """Posterior draws per chain per update (SMC: particles per chain)."""
     tune: int = 100
@@ -121,9 +115,7 @@ class PreferenceConfig:
         ):
             positive_int(name, getattr(self, name))
         for name in ("K", "horizon"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-                raise ConfigError(f"{name} must be a non-negative integer, got {value!r}")
+            check_integer(name, getattr(self, name), 0, ConfigError)
         in_range("sigma_r", self.sigma_r, 1e-6, 1e6)
         in_range("prior_sigma", self.prior_sigma, 1e-6, 1e6)
         in_range("prior_mu", self.prior_mu, -1e6, 1e6)

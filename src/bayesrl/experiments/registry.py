@@ -12,7 +12,8 @@ import importlib
 import pkgutil
 from functools import cache
 
-from bayesrl.experiments.base import ConfigError, Experiment, Figure
+from bayesrl.errors import ConfigError
+from bayesrl.experiments.base import Experiment, Figure
 
 ROLES_MISSING = (
     "experiment 'roles' (policy search with a role DP prior, ch. 4) is not implemented yet"

@@ -26,13 +26,8 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
-from bayesrl.experiments.base import (
-    CellResult,
-    ConfigError,
-    Experiment,
-    config_from_dict,
-    config_to_dict,
-)
+from bayesrl.errors import ConfigError
+from bayesrl.experiments.base import CellResult, Experiment, config_from_dict, config_to_dict
 from bayesrl.experiments.store import ResultsStore
 
 BACKENDS = ("local", "ray")

@@ -17,10 +17,8 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import platform
 import subprocess
-import tempfile
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from importlib import metadata
@@ -30,28 +28,15 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
-from bayesrl.experiments.base import CellResult, ConfigError, Experiment
+from bayesrl.errors import ConfigError
+from bayesrl.experiments.base import CellResult, Experiment
+from bayesrl.utils import atomic_path, atomic_write
 
 MANIFEST = "manifest.json"
 PACKAGES = (
     "bayesrl", "numpy", "scipy", "pymc", "pytensor", "arviz", "torch", "gpytorch", "botorch",
     "gymnasium", "cma", "stable-baselines3", "ray",
 )  # fmt: skip
-
-
-def atomic_write(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` so that readers see the old file or the whole new one."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _json_ready(value: Any) -> Any:
@@ -144,11 +129,8 @@ class ResultsStore:
         posterior_files = []
         for key, idata in sorted(result.posteriors.items()):
             path = self.posteriors_dir / f"{name}__{key}.nc"
-            path.parent.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-            os.close(fd)
-            idata.to_netcdf(tmp)
-            os.replace(tmp, path)
+            with atomic_path(path) as tmp:
+                idata.to_netcdf(tmp)
             posterior_files.append(str(path.relative_to(self.root)))
         record = {
             "algorithm": algorithm,

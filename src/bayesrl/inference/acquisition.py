@@ -13,8 +13,8 @@ Three optimisers behind one function, :func:`maximize_acquisition`:
 DIRECT up to 15 dimensions ("DIRECT is poorly suited for problems with more than 15
 dimensions"), and ``"direct"`` remains available; but a non-differentiable model here is
 MBOA's, whose every acquisition value runs N model roll-outs, and CMA-ES scores a whole
-generation in one batched roll-out where DIRECT asks for one point at a time (measured on
-cart-pole: DIRECT's 2000 evaluations took minutes per BO iteration).
+generation in one batched roll-out where DIRECT asks for one point at a time
+(docs/decisions.md).
 """
 
 from __future__ import annotations
@@ -30,6 +30,8 @@ from botorch.acquisition import AcquisitionFunction
 from botorch.optim import optimize_acqf
 from scipy.optimize import direct
 
+from bayesrl.utils import check_positive_int
+
 Optimizer = Literal["auto", "lbfgs", "direct", "cma-es"]
 
 
@@ -44,14 +46,15 @@ class AcquisitionSettings:
     raw_samples: int = 256
     """Quasi-random points scored to choose the L-BFGS-B starts."""
     lbfgs_maxiter: int | None = None
-    """L-BFGS-B iterations per batch of starts; None keeps BoTorch's default (2000). On the
-    behaviour kernel's rugged log EI, L-BFGS-B can climb for the full 2000 iterations.
-    Measured (mountain car, n = 100, d = 16, one iteration): 18.8 s to log EI −3.85 at the
-    default, 2.5 s to −7.66 at 200, 1.7 s to −12.7 at 50."""
+    """L-BFGS-B iterations per batch of starts; None keeps BoTorch's default (2000).
+
+    On the behaviour kernel's rugged log EI, L-BFGS-B can climb for the full 2000
+    iterations; a cap saves time and gives up acquisition value (docs/decisions.md)."""
     direct_evaluations: int = 2000
-    """DIRECT's budget of acquisition evaluations (maxfun). It is the stopping rule: SciPy's
-    default volume tolerance would end DIRECT early (after 585 evaluations, short of the
-    maximum, on a 12-D return GP), so it is switched off."""
+    """DIRECT's budget of acquisition evaluations (maxfun), its stopping rule.
+
+    SciPy's default volume tolerance would end DIRECT short of the maximum, so it is
+    switched off (docs/decisions.md)."""
     cma_generations: int = 30
     """CMA-ES generations per acquisition maximisation."""
     cma_sigma0: float = 0.5
@@ -63,17 +66,14 @@ class AcquisitionSettings:
                 f"optimizer must be auto, lbfgs, direct or cma-es, got {self.optimizer!r}"
             )
         for name in ("restarts", "raw_samples", "direct_evaluations", "cma_generations"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or value <= 0:
-                raise ValueError(f"{name} must be a positive integer, got {value!r}")
-        if self.lbfgs_maxiter is not None and (
-            isinstance(self.lbfgs_maxiter, bool)
-            or not isinstance(self.lbfgs_maxiter, int)
-            or self.lbfgs_maxiter <= 0
-        ):
-            raise ValueError(
-                f"lbfgs_maxiter must be a positive integer or None, got {self.lbfgs_maxiter!r}"
-            )
+            check_positive_int(name, getattr(self, name))
+        if self.lbfgs_maxiter is not None:
+            try:
+                check_positive_int("lbfgs_maxiter", self.lbfgs_maxiter)
+            except ValueError:
+                raise ValueError(
+                    f"lbfgs_maxiter must be a positive integer or None, got {self.lbfgs_maxiter!r}"
+                ) from None
         if not self.cma_sigma0 > 0:
             raise ValueError(f"cma_sigma0 must be positive, got {self.cma_sigma0!r}")
 

@@ -1,20 +1,13 @@
-"""Learned linear domain models and model roll-outs for MBOA (Wilson 2012, sec. 5.2.3, 5.3.1).
+"""Fitting learned linear domain models and rolling policies out in them (sec. 5.2.3).
 
-The model-based Bayesian optimisation algorithm (MBOA, Algorithm 11) refits, after every policy
-evaluation, linear models of the transition and reward functions (eq. 5.4),
+MBOA (Algorithm 11) refits, after every policy evaluation, the linear transition and reward
+models of :mod:`bayesrl.models.linear_dynamics` by ordinary least squares on every observed
+transition (:func:`fit_linear_dynamics`); it simulates N trajectories of each candidate
+policy π_θ in the learned model and uses their mean return m(D, θ) (eq. 5.2) as the mean
+function of the return GP, scaled by a maximum-likelihood weight β.
 
-    s_i^t = w_i · φ(s^{t−1}, a^{t−1}),    r^t = w_r · ψ(s^{t−1}, a^{t−1}, s^t),
-
-by ordinary least squares on every observed transition; it simulates N trajectories of each
-candidate policy π_θ in the learned model and uses their mean return m(D, θ) (eq. 5.2) as the
-mean function of the return GP, scaled by a maximum-likelihood weight β.
-
-- :class:`LinearTransitionFeatures`, :class:`QuadraticRewardFeatures` and
-  :class:`MountainCarTransitionFeatures` are the feature maps φ and ψ; any callable of the
-  same signature (:class:`TransitionFeatures`, :class:`RewardFeatures`) can replace them, and
-  :func:`default_features` picks the "poor" (generic) or "hand"-constructed set (sec. 5.3.2).
-- :class:`LinearDynamicsModel` holds the fitted weights and the learner's start distribution.
-- :func:`model_rollouts` / :func:`model_returns` simulate P·N systems together (eq. 5.2).
+- :func:`model_rollouts` / :func:`model_returns` simulate P·N systems together (eq. 5.2)
+  through the roll-out engine on a :class:`~bayesrl.models.linear_dynamics.LearnedCore`.
 - :func:`model_based_beta` is the closed-form maximum-likelihood β of sec. 5.2.3.
 """
 
@@ -22,371 +15,124 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, Protocol, cast
+from typing import Any, cast
 
 import numpy as np
 import scipy.linalg
 from gymnasium import spaces
 from numpy.typing import ArrayLike, NDArray
 
-from bayesrl.envs.core import (
-    BatchedCore,
-    FloatArray,
-    check_choice,
-    check_nonnegative,
-    check_positive_int,
+from bayesrl.envs.core import BatchedCore
+from bayesrl.envs.rollout import FixedStartCore, ParametricPolicy, Trajectories, simulate
+from bayesrl.models.linear_dynamics import (
+    LearnedCore,
+    LinearDynamicsModel,
+    ModelFeatures,
+    default_features,
 )
-from bayesrl.envs.mountain_car import MountainCarCore
-from bayesrl.policies.parametric import Policy
-from bayesrl.policies.rollout import Trajectories
-
-FEATURE_KINDS = ("poor", "hand")
+from bayesrl.utils import FloatArray, check_nonnegative, check_positive_int
 
 
-class TransitionFeatures(Protocol):
-    """A transition feature map φ(s, a) of eq. 5.4, vectorised over leading batch axes."""
+def fit_linear_dynamics(
+    trajectories: Trajectories | Sequence[Trajectories],
+    core: BatchedCore,
+    features: ModelFeatures | str = "poor",
+    *,
+    env_action: Callable[[NDArray[Any]], NDArray[Any]] | None = None,
+    ridge: float = 0.0,
+    box_margin: float = 10.0,
+    drop_saturated: bool = True,
+) -> LinearDynamicsModel:
+    """Least-squares fit of eq. 5.4 on every real step of ``trajectories``, from scratch.
 
-    def __call__(self, obs: FloatArray, actions: NDArray[Any]) -> FloatArray:
-        """Features ``... x n_phi`` of observations ``... x obs_dim`` and environment actions
-        (``...`` for discrete, ``... x k`` for multi-discrete or continuous)."""
-        ...
+    MBOA refits after every evaluation on all data (Algorithm 11, step 2); pass the whole
+    history each time. Each next-observation variable and the reward are regressed on
+    their features by ``numpy.linalg.lstsq`` (the minimum-norm solution if the design is
+    rank-deficient), optionally with a ridge penalty λ‖w‖² on every weight.
 
-
-class RewardFeatures(Protocol):
-    """A reward feature map ψ(s, a, s′) of eq. 5.4, vectorised over leading batch axes."""
-
-    def __call__(self, obs: FloatArray, actions: NDArray[Any], next_obs: FloatArray) -> FloatArray:
-        """Features ``... x n_psi`` of a transition (s, a, s′), shapes as for φ."""
-        ...
-
-
-def encode_actions(action_space: spaces.Space[Any], actions: NDArray[Any]) -> FloatArray:
-    """Environment actions as regression columns ``... x m``.
-
-    ``Discrete(n)``: indicators of all but the first action (the first action is the baseline
-    absorbed by the constant feature, so a full one-hot would make the design rank-deficient
-    and the weights unidentifiable). ``MultiDiscrete``: the same for each controller,
-    concatenated. ``Box``: the action components themselves.
+    The prediction box is, per observation component, the observed data range widened by
+    ``box_margin`` times its width on either side (a unit width for a component constant
+    in the data), intersected with ``core.observation_space``. The default margin is wide
+    on purpose: the box only guards against divergence, and must not stop an accurate
+    model from extrapolating beyond the few states seen so far (docs/decisions.md).
 
     Args:
-        action_space: the core's action space.
-        actions: ``...`` integers (discrete), ``... x k`` (multi-discrete or box).
+        trajectories: one :class:`~bayesrl.envs.rollout.Trajectories` or a sequence
+            of them (any lengths), e.g. all episodes so far.
+        core: the domain; gives the action space, the observation bounds and the default
+            feature maps.
+        features: a :class:`ModelFeatures`, or a kind for :func:`default_features`.
+        env_action: maps recorded (sampled) actions ``n (x k)`` to what the environment
+            received, e.g. ``policy.env_action``. Default: clipping to a ``Box`` action
+            space (what :class:`~bayesrl.models.policy.LinearGaussianPolicy` does),
+            the identity for discrete spaces.
+        ridge: λ ≥ 0; 0 is ordinary least squares.
+        box_margin: widening of the prediction box, in data widths (≥ 0).
+        drop_saturated: leave out of the transition fit the steps whose next observation
+            lies on a bound of ``core.observation_space`` (the environment clipped them, so
+            they do not follow the unclipped law the linear model describes; clipping the
+            predictions to the box reproduces the saturation). The reward fit uses every
+            step.
 
     Returns:
-        ``... x m`` float columns: m = n − 1, Σ_k (n_k − 1) or the box's size.
-    """
-    a = np.asarray(actions)
-    if isinstance(action_space, spaces.Discrete):
-        index = a.astype(np.int64) - int(action_space.start)
-        return (index[..., None] == np.arange(1, int(action_space.n))).astype(np.float64)
-    if isinstance(action_space, spaces.MultiDiscrete):
-        if action_space.nvec.ndim != 1:
-            raise ValueError(f"multi-discrete actions must be a vector, got nvec {action_space}")
-        columns = [
-            (a[..., k, None] == np.arange(1, int(n))).astype(np.float64)
-            for k, n in enumerate(action_space.nvec)
-        ]
-        return np.concatenate(columns, axis=-1)
-    if isinstance(action_space, spaces.Box):
-        lead = a.shape[: a.ndim - len(action_space.shape)]
-        return a.astype(np.float64).reshape((*lead, int(np.prod(action_space.shape))))
-    raise ValueError(f"no action encoding for action space {action_space!r}")
-
-
-@dataclass(frozen=True)
-class LinearTransitionFeatures:
-    """The generic ("poor") transition features φ(s, a) = [1, s, u, u ⊗ s] (eq. 5.4).
-
-    u is :func:`encode_actions` of the environment action: for discrete actions this is
-    [1, s, onehot(a) ⊗ (1, s)] with the first action as baseline (each action gets its own
-    intercept and linear dynamics), for continuous actions [1, s, a, a ⊗ s]. Columns are laid
-    out as 1, then s_0..s_{D−1}, then u_0..u_{m−1}, then u_i s_j at 1 + D + m + i·D + j.
-    Linear systems x′ = A x + B a + c are represented exactly.
-
-    Args:
-        action_space: the core's action space.
-    """
-
-    action_space: spaces.Space[Any]
-
-    def __call__(self, obs: FloatArray, actions: NDArray[Any]) -> FloatArray:
-        s = np.asarray(obs, dtype=np.float64)
-        u = encode_actions(self.action_space, actions)
-        lead = s.shape[:-1]
-        outer = (u[..., :, None] * s[..., None, :]).reshape((*lead, -1))
-        return np.concatenate([np.ones((*lead, 1)), s, u, outer], axis=-1)
-
-
-@dataclass(frozen=True)
-class QuadraticRewardFeatures:
-    """Reward features ψ(s, a, s′) = [1, s′, s′², u] (discrete) or [1, s′, s′², u, u²] (box).
-
-    Our choice (the thesis does not list its reward features): element-wise squares of the next
-    observation, and of continuous actions, let quadratic state and action costs be fit; u is
-    :func:`encode_actions` (indicators are their own squares, so discrete actions get no
-    squared columns). The current observation s is not used.
-
-    Args:
-        action_space: the core's action space.
-    """
-
-    action_space: spaces.Space[Any]
-
-    def __call__(self, obs: FloatArray, actions: NDArray[Any], next_obs: FloatArray) -> FloatArray:
-        s_next = np.asarray(next_obs, dtype=np.float64)
-        u = encode_actions(self.action_space, actions)
-        columns = [np.ones((*s_next.shape[:-1], 1)), s_next, s_next**2, u]
-        if isinstance(self.action_space, spaces.Box):
-            columns.append(u**2)
-        return np.concatenate(columns, axis=-1)
-
-
-@dataclass(frozen=True)
-class MountainCarTransitionFeatures:
-    """Hand-constructed mountain-car features φ(s, a) = [1, x, v, 1[a = 1], cos 3x] (sec. 5.3.2).
-
-    With push = 2a − 1, the true update v′ = v + 0.001·push − 0.0025·cos 3x, x′ = x + v′ is
-    linear in these five features away from the velocity and position clipping, so a least-
-    squares fit recovers it exactly from a few episodes. The model's clipping to the
-    observation box reproduces the speed limit and the left wall's position, but not the
-    wall's velocity reset (v ← 0), so simulated episodes that hit the wall linger there.
-    """
-
-    def __call__(self, obs: FloatArray, actions: NDArray[Any]) -> FloatArray:
-        s = np.asarray(obs, dtype=np.float64)
-        x, v = s[..., 0], s[..., 1]
-        push_right = (np.asarray(actions) == 1).astype(np.float64)
-        return np.stack([np.ones_like(x), x, v, push_right, np.cos(3.0 * x)], axis=-1)
-
-
-@dataclass(frozen=True)
-class ModelFeatures:
-    """The pair of feature maps of a linear domain model (eq. 5.4).
-
-    Attributes:
-        transition: φ(s, a), shared by every next-observation variable.
-        reward: ψ(s, a, s′).
-    """
-
-    transition: TransitionFeatures
-    reward: RewardFeatures
-
-
-#: Cores with hand-constructed transition features, and the feature map for each.
-HAND_FEATURES: dict[type[BatchedCore], Callable[[], TransitionFeatures]] = {
-    MountainCarCore: MountainCarTransitionFeatures,
-}
-
-
-def default_features(core: BatchedCore, kind: str = "poor") -> ModelFeatures:
-    """The library's feature maps for ``core``'s linear models (sec. 5.3.1, 5.3.2).
-
-    Args:
-        core: the domain.
-        kind: ``"poor"`` for the generic :class:`LinearTransitionFeatures`, ``"hand"`` for the
-            hand-constructed map registered in :data:`HAND_FEATURES` (mountain car only).
-            Both use :class:`QuadraticRewardFeatures`.
-
-    Returns:
-        The transition and reward feature maps.
+        The fitted model.
 
     Raises:
-        ValueError: for an unknown ``kind``, or ``"hand"`` on a core without hand features.
-
-    >>> from bayesrl.envs import MountainCarCore
-    >>> features = default_features(MountainCarCore(), "hand")
-    >>> features.transition(np.array([[-0.5, 0.0]]), np.array([1])).shape
-    (1, 5)
+        ValueError: on empty or malformed data, a bad ``ridge``/``box_margin``, or when no
+            step is left to fit the transitions.
     """
-    kind = check_choice("kind", kind, FEATURE_KINDS)
-    reward = QuadraticRewardFeatures(core.action_space)
-    if kind == "poor":
-        return ModelFeatures(LinearTransitionFeatures(core.action_space), reward)
-    for core_type, make in HAND_FEATURES.items():
-        if isinstance(core, core_type):
-            return ModelFeatures(make(), reward)
-    available = ", ".join(t.__name__ for t in HAND_FEATURES)
-    raise ValueError(
-        f'kind="hand" is not defined for {type(core).__name__}; hand-constructed features '
-        f'exist for: {available}. Use kind="poor" or pass a ModelFeatures.'
-    )
-
-
-@dataclass(frozen=True)
-class LinearDynamicsModel:
-    """A fitted linear transition and reward model (eq. 5.4) with the learner's P̂0.
-
-    Predicted next observations are clipped to the box [``low``, ``high``]: a poor linear
-    model can be unstable (eigenvalues outside the unit circle) and diverge over hundreds of
-    simulated steps; clipping keeps every roll-out, and its return, finite.
-
-    Attributes:
-        features: the feature maps φ and ψ.
-        transition_weights: ``n_phi x obs_dim``; s′_i = φ(s, a) · ``transition_weights[:, i]``.
-        reward_weights: ``n_psi``; r = ψ(s, a, s′) · ``reward_weights``.
-        start_observations: ``n0 x obs_dim`` the observed start observations, one per episode;
-            roll-outs start from them resampled uniformly (the empirical P̂0).
-        low, high: ``obs_dim`` finite bounds of predicted observations.
-    """
-
-    features: ModelFeatures
-    transition_weights: FloatArray
-    reward_weights: FloatArray
-    start_observations: FloatArray
-    low: FloatArray
-    high: FloatArray
-
-    def __post_init__(self) -> None:
-        weights = self.transition_weights
-        if weights.ndim != 2:
-            raise ValueError(f"transition_weights must be n_phi x obs_dim, got {weights.shape}")
-        d = weights.shape[1]
-        if self.reward_weights.ndim != 1:
-            raise ValueError(f"reward_weights must be a vector, got {self.reward_weights.shape}")
-        starts = self.start_observations
-        if starts.ndim != 2 or starts.shape[1] != d or starts.shape[0] == 0:
-            raise ValueError(f"start_observations must be n0 x {d} with n0 > 0, got {starts.shape}")
-        for name in ("low", "high"):
-            bound = getattr(self, name)
-            if bound.shape != (d,) or not np.all(np.isfinite(bound)):
-                raise ValueError(f"{name} must be {d} finite bounds, got {bound!r}")
-        if np.any(self.low > self.high):
-            raise ValueError(f"low must not exceed high, got low={self.low}, high={self.high}")
-
-    @property
-    def obs_dim(self) -> int:
-        """The observation dimension D."""
-        return int(self.transition_weights.shape[1])
-
-    @classmethod
-    def fit(
-        cls,
-        trajectories: Trajectories | Sequence[Trajectories],
-        core: BatchedCore,
-        features: ModelFeatures | str = "poor",
-        *,
-        env_action: Callable[[NDArray[Any]], NDArray[Any]] | None = None,
-        ridge: float = 0.0,
-        box_margin: float = 10.0,
-        drop_saturated: bool = True,
-    ) -> LinearDynamicsModel:
-        """Least-squares fit of eq. 5.4 on every real step of ``trajectories``, from scratch.
-
-        MBOA refits after every evaluation on all data (Algorithm 11, step 2); pass the whole
-        history each time. Each next-observation variable and the reward are regressed on
-        their features by ``numpy.linalg.lstsq`` (the minimum-norm solution if the design is
-        rank-deficient), optionally with a ridge penalty λ‖w‖² on every weight.
-
-        The prediction box is, per observation component, the observed data range widened by
-        ``box_margin`` times its width on either side (a unit width for a component constant
-        in the data), intersected with ``core.observation_space``. The default margin is wide
-        on purpose: the box only guards against divergence, and must not stop an accurate
-        model from extrapolating beyond the few states seen so far (after one mountain-car
-        episode the data span a quarter of the track; the margin restores the task's bounds).
-
-        Args:
-            trajectories: one :class:`~bayesrl.policies.rollout.Trajectories` or a sequence
-                of them (any lengths), e.g. all episodes so far.
-            core: the domain; gives the action space, the observation bounds and the default
-                feature maps.
-            features: a :class:`ModelFeatures`, or a kind for :func:`default_features`.
-            env_action: maps recorded (sampled) actions ``n (x k)`` to what the environment
-                received, e.g. ``policy.env_action``. Default: clipping to a ``Box`` action
-                space (what :class:`~bayesrl.policies.parametric.LinearGaussianPolicy` does),
-                the identity for discrete spaces.
-            ridge: λ ≥ 0; 0 is ordinary least squares.
-            box_margin: widening of the prediction box, in data widths (≥ 0).
-            drop_saturated: leave out of the transition fit the steps whose next observation
-                lies on a bound of ``core.observation_space`` (the environment clipped them, so
-                they do not follow the unclipped law the linear model describes; clipping the
-                predictions to the box reproduces the saturation). The reward fit uses every
-                step.
-
-        Returns:
-            The fitted model.
-
-        Raises:
-            ValueError: on empty or malformed data, a bad ``ridge``/``box_margin``, or when no
-                step is left to fit the transitions.
-        """
-        batches = [trajectories] if isinstance(trajectories, Trajectories) else list(trajectories)
-        if not batches or not all(isinstance(b, Trajectories) for b in batches):
-            raise ValueError(
-                "trajectories must be a Trajectories or a non-empty sequence of Trajectories"
-            )
-        ridge = check_nonnegative("ridge", ridge)
-        box_margin = check_nonnegative("box_margin", box_margin)
-        model_features = default_features(core, features) if isinstance(features, str) else features
-
-        obs_dim = int(core.observation_space.shape[0])
-        obs = np.concatenate([b.observations[:, :-1][b.mask] for b in batches])
-        next_obs = np.concatenate([b.observations[:, 1:][b.mask] for b in batches])
-        actions = np.concatenate([b.actions[b.mask] for b in batches])
-        rewards = np.concatenate([b.rewards[b.mask] for b in batches])
-        starts = np.concatenate([b.observations[:, 0] for b in batches])
-        if obs.shape[0] == 0:
-            raise ValueError("trajectories hold no real (masked) steps to fit")
-        if obs.shape[1] != obs_dim:
-            raise ValueError(
-                f"trajectories have {obs.shape[1]}-dimensional observations, the core {obs_dim}"
-            )
-        if env_action is not None:
-            actions = env_action(actions)
-        elif isinstance(core.action_space, spaces.Box):
-            actions = np.clip(actions, core.action_space.low, core.action_space.high)
-
-        space_low = np.asarray(core.observation_space.low, dtype=np.float64)
-        space_high = np.asarray(core.observation_space.high, dtype=np.float64)
-        seen = np.concatenate([starts, obs, next_obs])
-        data_low, data_high = seen.min(axis=0), seen.max(axis=0)
-        width = np.where(data_high > data_low, data_high - data_low, 1.0)
-        low = np.maximum(data_low - box_margin * width, space_low)
-        high = np.minimum(data_high + box_margin * width, space_high)
-
-        keep = np.ones(len(obs), dtype=bool)
-        if drop_saturated:
-            keep = ~np.any((next_obs <= space_low) | (next_obs >= space_high), axis=1)
-            if not np.any(keep):
-                raise ValueError(
-                    "every step ends on the observation-space boundary; "
-                    "pass drop_saturated=False to fit them anyway"
-                )
-        phi = model_features.transition(obs[keep], actions[keep])
-        psi = model_features.reward(obs, actions, next_obs)
-        return cls(
-            features=model_features,
-            transition_weights=_least_squares(phi, next_obs[keep], ridge, "transition"),
-            reward_weights=_least_squares(psi, rewards, ridge, "reward"),
-            start_observations=starts.astype(np.float64),
-            low=low,
-            high=high,
+    batches = [trajectories] if isinstance(trajectories, Trajectories) else list(trajectories)
+    if not batches or not all(isinstance(b, Trajectories) for b in batches):
+        raise ValueError(
+            "trajectories must be a Trajectories or a non-empty sequence of Trajectories"
         )
+    ridge = check_nonnegative("ridge", ridge)
+    box_margin = check_nonnegative("box_margin", box_margin)
+    model_features = default_features(core, features) if isinstance(features, str) else features
 
-    def predict(self, obs: FloatArray, actions: NDArray[Any]) -> tuple[FloatArray, FloatArray]:
-        """One model step: clipped next observations and rewards (eq. 5.4).
+    obs_dim = int(core.observation_space.shape[0])
+    obs = np.concatenate([b.observations[:, :-1][b.mask] for b in batches])
+    next_obs = np.concatenate([b.observations[:, 1:][b.mask] for b in batches])
+    actions = np.concatenate([b.actions[b.mask] for b in batches])
+    rewards = np.concatenate([b.rewards[b.mask] for b in batches])
+    starts = np.concatenate([b.observations[:, 0] for b in batches])
+    if obs.shape[0] == 0:
+        raise ValueError("trajectories hold no real (masked) steps to fit")
+    if obs.shape[1] != obs_dim:
+        raise ValueError(
+            f"trajectories have {obs.shape[1]}-dimensional observations, the core {obs_dim}"
+        )
+    if env_action is not None:
+        actions = env_action(actions)
+    elif isinstance(core.action_space, spaces.Box):
+        actions = np.clip(actions, core.action_space.low, core.action_space.high)
 
-        Args:
-            obs: ``... x obs_dim`` observations.
-            actions: environment actions, ``...`` or ``... x k``.
+    space_low = np.asarray(core.observation_space.low, dtype=np.float64)
+    space_high = np.asarray(core.observation_space.high, dtype=np.float64)
+    seen = np.concatenate([starts, obs, next_obs])
+    data_low, data_high = seen.min(axis=0), seen.max(axis=0)
+    width = np.where(data_high > data_low, data_high - data_low, 1.0)
+    low = np.maximum(data_low - box_margin * width, space_low)
+    high = np.minimum(data_high + box_margin * width, space_high)
 
-        Returns:
-            ``... x obs_dim`` predicted next observations, clipped to [``low``, ``high``], and
-            ``...`` predicted rewards ψ(s, a, ŝ′) · w_r on those predictions.
-        """
-        phi = self.features.transition(obs, actions)
-        if phi.shape[-1] != self.transition_weights.shape[0]:
+    keep = np.ones(len(obs), dtype=bool)
+    if drop_saturated:
+        keep = ~np.any((next_obs <= space_low) | (next_obs >= space_high), axis=1)
+        if not np.any(keep):
             raise ValueError(
-                f"transition features have {phi.shape[-1]} columns, "
-                f"the weights {self.transition_weights.shape[0]}"
+                "every step ends on the observation-space boundary; "
+                "pass drop_saturated=False to fit them anyway"
             )
-        next_obs = np.clip(phi @ self.transition_weights, self.low, self.high)
-        psi = self.features.reward(obs, actions, next_obs)
-        if psi.shape[-1] != self.reward_weights.shape[0]:
-            raise ValueError(
-                f"reward features have {psi.shape[-1]} columns, "
-                f"the weights {self.reward_weights.shape[0]}"
-            )
-        return next_obs, psi @ self.reward_weights
+    phi = model_features.transition(obs[keep], actions[keep])
+    psi = model_features.reward(obs, actions, next_obs)
+    return LinearDynamicsModel(
+        features=model_features,
+        transition_weights=_least_squares(phi, next_obs[keep], ridge, "transition"),
+        reward_weights=_least_squares(psi, rewards, ridge, "reward"),
+        start_observations=starts.astype(np.float64),
+        low=low,
+        high=high,
+    )
 
 
 def _least_squares(design: FloatArray, targets: FloatArray, ridge: float, what: str) -> FloatArray:
@@ -461,7 +207,7 @@ class _SharedNoise:
 def model_rollouts(
     model: LinearDynamicsModel,
     core: BatchedCore,
-    policy: Policy,
+    policy: ParametricPolicy,
     thetas: ArrayLike,
     n_rollouts: int,
     horizon: int | None,
@@ -470,15 +216,17 @@ def model_rollouts(
 ) -> ModelRollouts:
     """Simulate N episodes of π_θ in the learned model for every θ (sec. 5.2.3).
 
-    All P·N systems step together, one loop over time: each step draws actions with
+    All P·N systems step together through :func:`~bayesrl.envs.rollout.simulate` on a
+    :class:`~bayesrl.models.linear_dynamics.LearnedCore`: each step draws actions with
     ``policy.sample`` on ``core.features(obs)``, feeds ``policy.env_action`` of them to
-    :meth:`LinearDynamicsModel.predict`, and ends the episodes whose predicted observation
-    lies in ``core.terminal``. The model learns transitions and rewards only; the terminal set
-    (goal or failure) is the task's, known to the designer, as the episode cap is. Episodes
-    start from the model's observed start observations, resampled uniformly.
+    :meth:`~bayesrl.models.linear_dynamics.LinearDynamicsModel.predict`, and ends the
+    episodes whose predicted observation lies in ``core.terminal``. The model learns
+    transitions and rewards only; the terminal set (goal or failure) is the task's, known to
+    the designer, as the episode cap is. Episodes start from the model's observed start
+    observations, resampled uniformly.
 
     Randomness: with a ``Generator``, draws are made in exactly the order of
-    :func:`~bayesrl.policies.rollout.rollout` (start indices for all P·N systems, then the
+    :func:`~bayesrl.envs.rollout.rollout` (start indices for all P·N systems, then the
     policy's noise for the live systems at each step), so an exact model fed the same stream
     reproduces the real roll-out. With an integer seed (common random numbers), a fresh
     generator is seeded on every call and roll-out j of every θ sees the same start and the
@@ -525,50 +273,43 @@ def model_rollouts(
     batch = n_theta * n_rollouts
     theta_index = np.repeat(np.arange(n_theta), n_rollouts)
     rollout_index = np.tile(np.arange(n_rollouts), n_theta)
-    n_starts = len(model.start_observations)
+    learned: BatchedCore = LearnedCore(model, core)
     shared: _SharedNoise | None = None
     if isinstance(rng, np.random.Generator):
         noise = rng
-        start_index = rng.integers(n_starts, size=batch)
     elif isinstance(rng, int | np.integer) and not isinstance(rng, bool) and rng >= 0:
         seeded = np.random.default_rng(int(rng))
-        start_index = seeded.integers(n_starts, size=n_rollouts)[rollout_index]
+        starts = model.start_observations
+        start_index = seeded.integers(len(starts), size=n_rollouts)[rollout_index]
+        learned = FixedStartCore(learned, starts[start_index], core.max_steps)
         shared = _SharedNoise(seeded, n_rollouts)
         # policy.sample only calls .random / .standard_normal, which _SharedNoise provides.
         noise = cast(np.random.Generator, shared)
     else:
         raise ValueError(f"rng must be a numpy Generator or a non-negative int seed, got {rng!r}")
 
-    obs = model.start_observations[start_index].copy()
-    returns = np.zeros(batch)
-    lengths = np.zeros(batch, dtype=np.int64)
-    done = np.zeros(batch, dtype=bool)
-    for t in range(horizon):
-        rows = np.flatnonzero(~done)
-        if rows.size == 0:
-            break
+    def act(
+        rows: NDArray[np.int64], obs: FloatArray, _rng: np.random.Generator
+    ) -> tuple[NDArray[Any], NDArray[Any], FloatArray]:
         if shared is not None:
             shared.rollout_of_row = rollout_index[rows]
-        actions = policy.sample(theta[theta_index[rows]], core.features(obs[rows]), noise)
-        next_obs, rewards = model.predict(obs[rows], policy.env_action(actions))
-        returns[rows] += gamma**t * rewards
-        lengths[rows] += 1
-        obs[rows] = next_obs
-        done[rows] = core.terminal(next_obs)
+        actions = policy.sample(theta[theta_index[rows]], core.features(obs), noise)
+        return actions, policy.env_action(actions), np.zeros(len(rows))
 
+    traj = simulate(learned, act, batch, noise, horizon, theta, theta_index)
     shape = (n_theta, n_rollouts)
     return ModelRollouts(
-        returns=returns.reshape(shape),
-        lengths=lengths.reshape(shape),
-        terminated=done.reshape(shape),
-        final_observations=obs.reshape((*shape, model.obs_dim)),
+        returns=traj.returns(gamma).reshape(shape),
+        lengths=traj.lengths.reshape(shape),
+        terminated=traj.terminated.reshape(shape),
+        final_observations=traj.observations[:, -1].reshape((*shape, model.obs_dim)),
     )
 
 
 def model_returns(
     model: LinearDynamicsModel,
     core: BatchedCore,
-    policy: Policy,
+    policy: ParametricPolicy,
     thetas: ArrayLike,
     n_rollouts: int,
     horizon: int | None,

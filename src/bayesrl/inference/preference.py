@@ -16,28 +16,15 @@ Metropolis correction is not exact. We make it deterministic instead:
   thus follows the posterior as it concentrates (adaptive importance sampling).
 - **Compiles.** For NUTS and Slice the model is built once per learner with ``pm.Data`` for
   the bank and the step (its compiled log-density and gradient) is reused, so a later update
-  is ``pm.set_data`` plus sampling; the first compile takes 10–25 s. ``pm.sample_smc``
-  compiles its own functions on every call (a few seconds, included in the timings below).
+  is ``pm.set_data`` plus sampling. ``pm.sample_smc`` compiles its own functions on every
+  call.
 
-Sampler choice, measured (``benchmarks/bench_preference.py`` prints the comparison). The
-bank likelihood is smooth, so NUTS (HMC, as the thesis) applies; we measured it against
-PyMC's SMC and Slice on the same banks on mountain car (16 parameters), on a loaded 2-core
-machine (wall times are relative):
-
-- 5 queries, against the reference of :func:`reference_posterior` (20,000 prior draws, 8
-  fresh simulations per draw and query, ESS 1467): NUTS 34.8 s, max|z| 0.30, R-hat 1.04,
-  ESS 107; Slice 15.2 s, max|z| 0.48, R-hat 1.02, ESS 139; SMC 9.0 s, max|z| 0.24,
-  R-hat 1.01, ESS 444.
-- 20 queries: NUTS 37.2 s, R-hat 1.03, ESS 127; Slice 29.8 s, R-hat 1.06, ESS 62; SMC 7.9 s,
-  R-hat 1.01, ESS 451 (SMC's mean within 0.24 NUTS sd of NUTS's).
-
-(max|z|: largest |posterior mean − reference mean| in reference sd over the 16 coordinates;
-the sd ratios were 0.90–1.15 for all three.) SMC (tempered importance sampling with
-independent Metropolis–Hastings moves, ``pm.sample_smc``) was 4× faster than NUTS at equal or
-better accuracy and is the default; on the acrobot's sharper posteriors NUTS needed 100–190
-leapfrog steps per draw and still diverged (R-hat up to 2 in a NUTS run of ``fig6.1
---quick``). NUTS and Slice stay selectable (``SamplerSettings.sampler``); for them the
-model is compiled once and every update only swaps the bank with ``pm.set_data``.
+Samplers (``SamplerSettings.sampler``): the bank likelihood is smooth, so NUTS (HMC, as the
+thesis) applies; Slice and SMC (tempered importance sampling with independent
+Metropolis–Hastings moves, ``pm.sample_smc``) sample the same model. SMC is the default: on
+these posteriors it is faster than NUTS at equal or better accuracy against the sampler-free
+reference of :mod:`bayesrl.inference.preference_reference` (docs/decisions.md;
+``benchmarks/bench_preference.py`` prints the comparison).
 
 MAP and mean policies (sec. 6.4.1): the MAP policy is the posterior draw of highest energy
 log P(D | θ) P(θ) under the current bank, as the thesis selects it; the posterior-mean policy
@@ -59,215 +46,18 @@ import numpy as np
 import pymc as pm
 from numpy.typing import NDArray
 
-from bayesrl.envs.core import BatchedCore, StepResult, check_positive_int
+from bayesrl.inference.preference_bank import BankSpec, build_bank
 from bayesrl.models.preference import (
     PRIOR_MU,
     PRIOR_SIGMA,
     SIGMA_R,
     PreferenceBank,
-    StateActionKernel,
     TrajectoryPreferenceQuery,
-    action_vectors,
-    bank_action_statistics,
-    expected_dissimilarity,
     log_likelihood,
     preference_model,
     response_probability,
-    state_action_distance,
-    trajectory_distance,
 )
-from bayesrl.policies.learners import run_controller
-from bayesrl.policies.parametric import SoftmaxPolicy, log_softmax
-from bayesrl.policies.rollout import Trajectories, rollout
-
-FloatArray = NDArray[np.float64]
-Controller = Any  # ``controller(obs, rng) -> actions`` as in :mod:`bayesrl.policies.learners`
-
-
-class FixedStartCore(BatchedCore):
-    """A core whose ``reset`` returns given start states: roll-outs from chosen states.
-
-    The roll-out engine draws start states from ``core.reset``; queries start from states of
-    P̂0 (sec. 6.3), so this wrapper hands ``starts`` (``B x state_dim``, one per system) to
-    it and delegates everything else to ``core``.
-    """
-
-    def __init__(self, core: BatchedCore, starts: FloatArray, max_steps: int) -> None:
-        self.core = core
-        self.starts = np.asarray(starts, dtype=np.float64)
-        self.observation_space = core.observation_space
-        self.action_space = core.action_space
-        self.n_features = core.n_features
-        self.max_steps = max_steps
-        self.observation_names = core.observation_names  # type: ignore[misc]
-
-    def reset(self, n: int, rng: np.random.Generator) -> FloatArray:
-        if n != len(self.starts):
-            raise ValueError(f"FixedStartCore holds {len(self.starts)} start states, asked {n}")
-        return self.starts.copy()
-
-    def step(self, state: FloatArray, action: NDArray[Any], rng: np.random.Generator) -> StepResult:
-        return self.core.step(state, action, rng)
-
-    def observe(self, state: FloatArray) -> FloatArray:
-        return self.core.observe(state)
-
-    def features(self, obs: FloatArray) -> FloatArray:
-        return self.core.features(obs)
-
-    def terminal(self, obs: FloatArray) -> NDArray[np.bool_]:
-        return self.core.terminal(obs)
-
-    def validate_action(self, action: Any, n: int) -> NDArray[Any]:
-        return self.core.validate_action(action, n)
-
-
-def pad_trajectories(traj: Trajectories, K: int) -> Trajectories:
-    """``traj`` with its time axis padded to exactly K steps (episodes that all ended early).
-
-    Padding repeats the final observation and adds masked, zero actions and log-probs, the
-    engine's own filler convention.
-    """
-    t = traj.rewards.shape[1]
-    if t == K:
-        return traj
-    extra = K - t
-    obs = np.concatenate([traj.observations, np.repeat(traj.observations[:, -1:], extra, 1)], 1)
-    act = np.concatenate(
-        [
-            traj.actions,
-            np.zeros((len(traj.actions), extra, *traj.actions.shape[2:]), traj.actions.dtype),
-        ],
-        1,
-    )
-    zeros = np.zeros((traj.n_episodes, extra))
-    return Trajectories(
-        observations=obs,
-        actions=act,
-        rewards=np.concatenate([traj.rewards, zeros], 1),
-        log_probs=np.concatenate([traj.log_probs, zeros], 1),
-        mask=np.concatenate([traj.mask, zeros.astype(bool)], 1),
-        terminated=traj.terminated,
-        theta=traj.theta,
-        theta_index=traj.theta_index,
-    )
-
-
-def rollout_from(
-    core: BatchedCore,
-    policy: SoftmaxPolicy,
-    thetas: FloatArray,
-    starts: FloatArray,
-    K: int,
-    rng: np.random.Generator,
-) -> Trajectories:
-    """One K-step trajectory of π_θb from start state b, for every row b, in one batch.
-
-    The learner's strong simulator of sec. 6.1: ``thetas`` ``B x d`` and ``starts``
-    ``B x state_dim``; the result has exactly K steps (padded where episodes ended).
-    """
-    K = check_positive_int("K", K)
-    thetas = np.atleast_2d(thetas)
-    if len(thetas) != len(starts):
-        raise ValueError(f"need one start state per policy, got {len(thetas)} and {len(starts)}")
-    traj = rollout(FixedStartCore(core, starts, K), policy, thetas, 1, rng, K)
-    return pad_trajectories(traj, K)
-
-
-def controller_from(
-    core: BatchedCore,
-    controller: Controller,
-    starts: FloatArray,
-    K: int,
-    rng: np.random.Generator,
-) -> Trajectories:
-    """One K-step trajectory of a controller ``(obs, rng) -> actions`` from each start state."""
-    K = check_positive_int("K", K)
-    traj = run_controller(FixedStartCore(core, starts, K), controller, len(starts), rng, K)
-    return pad_trajectories(traj, K)
-
-
-def kernel_arrays(traj: Trajectories, action_table: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """The states ``B x (K+1) x obs_dim`` and action vectors ``B x K x act_dim`` of ``traj``."""
-    return traj.observations, action_vectors(action_table, traj.actions, traj.mask)
-
-
-def policy_log_density(
-    policy: SoftmaxPolicy, thetas: FloatArray, phi: FloatArray, actions: NDArray[Any], mask: Any
-) -> FloatArray:
-    """Σ_t log π(a_t | s_t, θ_p) for P policies and trajectories ``... x K``: ``P x ...``.
-
-    Chunked over P so the largest intermediate stays near 2**23 elements.
-    """
-    thetas = np.atleast_2d(thetas)
-    per = int(np.prod(phi.shape[:-1])) * policy.n_actions * policy.n_features
-    chunk = max(1, 2**23 // max(per, 1))
-    out = []
-    for lo in range(0, len(thetas), chunk):
-        th = thetas[lo : lo + chunk].reshape((-1,) + (1,) * (phi.ndim - 1) + (policy.dim,))
-        out.append((policy.log_prob(th, phi, actions) * mask).sum(axis=-1))
-    return np.concatenate(out, axis=0)
-
-
-@dataclass(frozen=True)
-class BankSpec:
-    """What a bank needs to know about the domain.
-
-    Attributes:
-        core: the batched simulator (the learner's strong simulator, sec. 6.1).
-        policy: the learner's softmax policy class.
-        action_table: ``n_actions x act_dim`` real vector of each discrete action.
-        K: query trajectory length.
-        kernel: the state-action kernel of f.
-    """
-
-    core: BatchedCore
-    policy: SoftmaxPolicy
-    action_table: FloatArray
-    K: int
-    kernel: StateActionKernel = state_action_distance
-
-
-def build_bank(
-    spec: BankSpec,
-    queries: list[TrajectoryPreferenceQuery],
-    y: NDArray[np.int64],
-    proposals: FloatArray,
-    rng: np.random.Generator,
-) -> PreferenceBank:
-    """Simulate the trajectory bank of ``queries`` under ``proposals`` (``N x d``).
-
-    Every query gets N trajectories from its start state, trajectory n by proposal θ_n, and
-    log q(ξ*) = log (1/N) Σ_m P(ξ* | θ_m) (policy terms), the deterministic mixture.
-    """
-    q, n = len(queries), len(proposals)
-    if q == 0:
-        raise ValueError("build_bank needs at least one answered query")
-    starts = np.repeat(np.stack([qu.start for qu in queries]), n, axis=0)
-    thetas = np.tile(proposals, (q, 1))
-    traj = rollout_from(spec.core, spec.policy, thetas, starts, spec.K, rng)
-    phi = spec.core.features(traj.observations[:, :-1]).reshape(q, n, spec.K, -1)
-    actions = traj.actions.reshape(q, n, spec.K)
-    mask = traj.mask.reshape(q, n, spec.K)
-    log_mix = policy_log_density(spec.policy, proposals, phi, actions, mask)  # N_m x Q x N
-    log_proposal = _logmeanexp(log_mix, axis=0)
-    obs, act = kernel_arrays(traj, spec.action_table)
-    obs = obs.reshape(q, n, *obs.shape[1:])
-    act = act.reshape(q, n, *act.shape[1:])
-    obs_i = np.stack([qu.obs_i for qu in queries])[:, None]
-    act_i = np.stack([qu.act_i for qu in queries])[:, None]
-    obs_j = np.stack([qu.obs_j for qu in queries])[:, None]
-    act_j = np.stack([qu.act_j for qu in queries])[:, None]
-    return PreferenceBank(
-        phi=phi,
-        actions=actions.astype(np.int64),
-        mask=mask,
-        log_proposal=log_proposal,
-        dist_i=trajectory_distance(obs_i, act_i, obs, act, spec.kernel),
-        dist_j=trajectory_distance(obs_j, act_j, obs, act, spec.kernel),
-        y=np.asarray(y, dtype=np.int64),
-        action_stats=bank_action_statistics(spec.policy, phi, actions, mask),
-    )
+from bayesrl.utils import FloatArray, check_positive_int
 
 
 @contextmanager
@@ -285,11 +75,6 @@ def _quiet_pymc() -> Iterator[None]:
         logger.setLevel(level)
 
 
-def _logmeanexp(x: FloatArray, axis: int) -> FloatArray:
-    m = np.max(x, axis=axis, keepdims=True)
-    return np.squeeze(m, axis) + np.log(np.mean(np.exp(x - m), axis=axis))
-
-
 @dataclass(frozen=True)
 class SamplerSettings:
     """How each posterior update samples (sec. 6.2.2)."""
@@ -305,7 +90,7 @@ class SamplerSettings:
     prior_fraction: float = 0.25
     """Fraction of the bank's proposal policies drawn from the prior (defensive IS)."""
     sampler: Literal["nuts", "slice", "smc"] = "smc"
-    """PyMC sampler: smc (default, measured fastest at equal accuracy), nuts or slice."""
+    """PyMC sampler: smc (the default, see docs/decisions.md), nuts or slice."""
     target_accept: float = 0.8
     """NUTS target acceptance rate."""
     max_treedepth: int = 7
@@ -539,119 +324,8 @@ class PreferencePosterior:
         return np.asarray(response_probability(d_j - d_i, self.sigma_r)).mean(axis=0)
 
 
-def simulated_dissimilarity(
-    spec: BankSpec,
-    thetas: FloatArray,
-    queries: list[TrajectoryPreferenceQuery],
-    n_sims: int,
-    rng: np.random.Generator,
-) -> tuple[FloatArray, FloatArray]:
-    """Monte-Carlo (d(ξ_i, θ_p), d(ξ_j, θ_p)) for every policy and query: two ``P x C``.
-
-    ``n_sims`` fresh K-step trajectories of π_θp from each query's start state (the thesis's
-    estimate, sec. 6.2.2); all P · C · n_sims trajectories run in one batch.
-    """
-    p, c = len(thetas), len(queries)
-    n_sims = check_positive_int("n_sims", n_sims)
-    starts = np.stack([q.start for q in queries])
-    rows_theta = np.repeat(thetas, c * n_sims, axis=0)
-    rows_start = np.tile(np.repeat(starts, n_sims, axis=0), (p, 1))
-    traj = rollout_from(spec.core, spec.policy, rows_theta, rows_start, spec.K, rng)
-    obs, act = kernel_arrays(traj, spec.action_table)
-    obs = obs.reshape(p, c, n_sims, *obs.shape[1:])
-    act = act.reshape(p, c, n_sims, *act.shape[1:])
-    obs_i = np.stack([q.obs_i for q in queries])[None, :, None]
-    act_i = np.stack([q.act_i for q in queries])[None, :, None]
-    obs_j = np.stack([q.obs_j for q in queries])[None, :, None]
-    act_j = np.stack([q.act_j for q in queries])[None, :, None]
-    d_i = trajectory_distance(obs_i, act_i, obs, act, spec.kernel).mean(axis=-1)
-    d_j = trajectory_distance(obs_j, act_j, obs, act, spec.kernel).mean(axis=-1)
-    return d_i, d_j
-
-
-@dataclass(frozen=True)
-class WeightedSample:
-    """Importance-weighted draws: ``thetas`` ``P x d`` and normalised ``weights`` ``P``."""
-
-    thetas: FloatArray
-    weights: FloatArray
-
-    @property
-    def mean(self) -> FloatArray:
-        return self.weights @ self.thetas
-
-    @property
-    def sd(self) -> FloatArray:
-        centred = self.thetas - self.mean
-        return np.sqrt(self.weights @ (centred * centred))
-
-    @property
-    def ess(self) -> float:
-        """Kish's effective sample size 1 / Σ w²."""
-        return float(1.0 / np.sum(self.weights**2))
-
-
-def reference_posterior(
-    spec: BankSpec,
-    queries: list[TrajectoryPreferenceQuery],
-    y: NDArray[np.int64],
-    n_prior: int,
-    n_sims: int,
-    rng: np.random.Generator,
-    prior_mu: float = PRIOR_MU,
-    prior_sigma: float = PRIOR_SIGMA,
-    sigma_r: float = SIGMA_R,
-) -> WeightedSample:
-    """A sampler-free reference: importance sampling from the prior with fresh simulations.
-
-    θ_p ~ N(μ, σ² I), p = 1 … n_prior; weight ∝ Π_q Φ((2y_q − 1)(d̂_j − d̂_i)/σ_r) with d̂ the
-    Monte-Carlo estimate of :func:`simulated_dissimilarity` (``n_sims`` trajectories per
-    policy and query, no bank). Consistent as n_prior, n_sims → ∞, so it checks the bank
-    likelihood and the sampler together.
-    """
-    thetas = prior_mu + prior_sigma * rng.standard_normal((n_prior, spec.policy.dim))
-    chunk = max(1, 4096 // max(len(queries) * n_sims, 1))
-    d_i, d_j = [], []
-    for lo in range(0, n_prior, chunk):
-        a, b = simulated_dissimilarity(spec, thetas[lo : lo + chunk], queries, n_sims, rng)
-        d_i.append(a)
-        d_j.append(b)
-    sign = 2.0 * np.asarray(y) - 1.0
-    from scipy import special
-
-    log_w = special.log_ndtr(sign * (np.concatenate(d_j) - np.concatenate(d_i)) / sigma_r).sum(1)
-    weights = np.exp(log_softmax(log_w, np))
-    return WeightedSample(thetas, weights)
-
-
-def compare_with_reference(samples: FloatArray, reference: WeightedSample) -> dict[str, float]:
-    """How far a posterior sample is from the reference, per coordinate of θ.
-
-    Returns the largest |mean − reference mean| in reference standard deviations, the range
-    of the ratio sd / reference sd, and the reference's effective sample size.
-    """
-    z = np.abs(samples.mean(axis=0) - reference.mean) / reference.sd
-    ratio = samples.std(axis=0) / reference.sd
-    return {
-        "max_abs_mean_z": float(z.max()),
-        "sd_ratio_min": float(ratio.min()),
-        "sd_ratio_max": float(ratio.max()),
-        "reference_ess": reference.ess,
-    }
-
-
 __all__ = [
-    "BankSpec",
-    "FixedStartCore",
     "PreferencePosterior",
     "SamplerSettings",
     "UpdateDiagnostics",
-    "WeightedSample",
-    "build_bank",
-    "compare_with_reference",
-    "controller_from",
-    "expected_dissimilarity",
-    "reference_posterior",
-    "rollout_from",
-    "simulated_dissimilarity",
 ]

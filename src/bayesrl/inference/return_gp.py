@@ -53,8 +53,8 @@ def fit_return_gp(model: SingleTaskGP) -> SingleTaskGP:
         _fit(mll)
     except ModelFittingError:
         # A behaviour kernel's α fitted jointly can drive the Gram matrix to where every
-        # retry of BoTorch's fallback fails (seen once in four cart-pole runs); keep α at
-        # its starting value (the median heuristic) and fit the rest.
+        # retry of BoTorch's fallback fails (docs/decisions.md); keep α at its starting
+        # value (the median heuristic) and fit the rest.
         free = [
             m
             for m in model.modules()

@@ -36,8 +36,8 @@ handful of tasks and an LKJ-Cholesky factor per class would add 780 parameters e
 (2) mean and covariance are a priori independent instead of coupled through κ. A full
 covariance would replace the Inv-Gamma variances with ``pm.LKJCholeskyCov`` per class.
 
-This module declares; :mod:`bayesrl.inference.mdp_mixture` fits (between tasks) and holds the
-exact within-task posteriors (sec. 3.5).
+This module declares; :mod:`bayesrl.inference.mdp_mixture` fits it (between tasks), and
+:mod:`bayesrl.inference.task_posterior` holds the exact within-task posteriors (sec. 3.5).
 """
 
 from __future__ import annotations
@@ -51,7 +51,8 @@ import pymc as pm
 import pytensor.tensor as pt
 from numpy.typing import NDArray
 
-FloatArray = NDArray[np.float64]
+from bayesrl.utils import FloatArray, check_integer
+
 Assignments = Literal["marginal", "explicit"]
 
 
@@ -190,8 +191,7 @@ def diagonal_mixture_logp(
     Σ_d μ²_kd/σ²_kd. The class parameters are shared by every row; ``pm.CustomDist`` passes
     them with leading broadcast axes of length 1, which are dropped. ``pm.Mixture`` over
     ``pm.MvNormal`` components with diagonal Cholesky factors gives the same density but
-    solves a D × D triangular system per pair: at N = 50, D = 40, K = 10 its NUTS run did not
-    finish 600 iterations in 10 minutes, against about 15 s here.
+    solves a D × D triangular system per pair, far slower under NUTS (docs/decisions.md).
     """
     weights = pt.as_tensor_variable(weights)
     mean = pt.as_tensor_variable(mean)
@@ -232,8 +232,7 @@ def build_mdp_mixture(
         )
     if not np.all(np.isfinite(estimates)):
         raise ValueError("estimates must be finite")
-    if isinstance(truncation, bool) or not isinstance(truncation, int) or truncation < 2:
-        raise ValueError(f"truncation must be an integer >= 2, got {truncation!r}")
+    check_integer("truncation", truncation, 2)
     if assignments not in ("marginal", "explicit"):
         raise ValueError(f"assignments must be 'marginal' or 'explicit', got {assignments!r}")
     coords = {

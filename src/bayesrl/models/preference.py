@@ -27,7 +27,7 @@ refreshing it from the posterior is :mod:`bayesrl.inference.preference`.
 
 What this adds to PyMC: the trajectory-comparison likelihood itself (a probit over an
 importance-weighted expectation of trajectory distances) written once against the array
-namespace of :mod:`bayesrl.policies.parametric`, so the PyMC graph, the numpy evaluation of
+namespace of :mod:`bayesrl.models.policy`, so the PyMC graph, the numpy evaluation of
 many θ at once (EBC's prior sample, sec. 6.3.2) and the tests use one expression.
 """
 
@@ -43,9 +43,8 @@ import pymc as pm
 from numpy.typing import NDArray
 from scipy import special
 
-from bayesrl.policies.parametric import SoftmaxPolicy, array_namespace, log_softmax
-
-FloatArray = NDArray[np.float64]
+from bayesrl.models.policy import SoftmaxPolicy, array_namespace, log_softmax
+from bayesrl.utils import FloatArray
 
 #: ``k(s, a, s', a') -> ...``: distance of state-action pairs ``... x obs_dim``, ``... x act_dim``.
 StateActionKernel = Callable[[Any, Any, Any, Any], Any]
@@ -140,10 +139,10 @@ def _pytensor_logsumexp(x: Any) -> Any:
     """logsumexp over the last axis of a PyTensor matrix, stable under graph rewrites.
 
     ``pt.logsumexp(x, axis=-1).reshape(...)`` is *not* stable in PyTensor 2.x: with the
-    reshape after it, the compiled graph becomes ``log(sum(exp(x)))`` without the max shift
-    (measured: ``inf`` at logits ≈ 840, which made the bank log-density NaN on masked steps
-    and SMC's tempering weights NaN on the bicycle). Writing the shift out survives the
-    rewrites; the shift is ``disconnected_grad`` so the gradient is exactly the softmax.
+    reshape after it, the compiled graph becomes ``log(sum(exp(x)))`` without the max shift,
+    which overflows for logits beyond exp's range (docs/decisions.md). Writing the shift out
+    survives the rewrites; the shift is ``disconnected_grad`` so the gradient is exactly the
+    softmax.
     """
     import pytensor.tensor as pt
     from pytensor.gradient import disconnected_grad
@@ -250,11 +249,11 @@ def bank_log_density(
     the gradient NUTS needs costs O(Q·N·K·F·A) with no K-fold broadcast intermediates.
     ``theta`` is ``d`` (numpy, torch, PyTensor) or ``P x d`` (numpy).
 
-    Logits beyond exp's range (≈ 709) are ordinary on the bicycle: a fallen bike's handlebar
-    spins at ~16 rad/s, its features θ̇², ω̇² reach ~270, and a prior θ ~ N(0, 2) then gives
-    logits of ~800. The PyTensor branch therefore max-shifts the normaliser itself (see
-    :func:`_pytensor_logsumexp`) and drops masked steps with a ``switch`` rather than a
-    product, so a step past an episode's end can never contribute ``inf · 0 = NaN``.
+    Logits beyond exp's range (≈ 709) are ordinary on the bicycle, whose quadratic features
+    of a fallen bike's spinning handlebar are large (docs/decisions.md). The PyTensor branch
+    therefore max-shifts the normaliser itself (see :func:`_pytensor_logsumexp`) and drops
+    masked steps with a ``switch`` rather than a product, so a step past an episode's end can
+    never contribute ``inf · 0 = NaN``.
     """
     b = bank if isinstance(bank, dict) else bank.__dict__
     phi, mask, stats = b["phi"], b["mask"], b["action_stats"]
@@ -297,17 +296,14 @@ def log_likelihood(
 ) -> Any:
     """Per-query log P(y_q | ξ_i, ξ_j, θ) = log Φ((2y − 1) f̂* / σ_r), ``... x Q`` (sec. 6.2.2).
 
-    Scale (our choice where the thesis is silent): we keep the thesis's kernel and σ_r = 1 on
-    every domain. On the bicycle (K = 300) f sums 301 steps and a fallen bike's frozen state
-    (handlebar at ±80°, θ̇ of several rad/s) enters every remaining step, so f reaches the
-    thousands and a prior θ's log-likelihood −10⁶ per query: the expert is in effect
-    deterministic there. Per-dimension state scales would only rescale per-step terms that
-    are already of order one; f would still grow with K into the hundreds, so we did not add
-    them (a scaled kernel can be passed as ``kernel``). log Φ is evaluated stably in the tail
+    Scale (our choice where the thesis is silent): the thesis's kernel and σ_r = 1 on every
+    domain, without per-dimension state scales (a scaled kernel can be passed as ``kernel``).
+    f sums K + 1 steps, so on long queries (the bicycle, K = 300) it is large and the expert
+    is in effect deterministic (docs/decisions.md). log Φ is evaluated stably in the tail
     (scipy's ``log_ndtr``, PyMC's ``normal_lcdf``), and the bank log-density stays finite for
     large logits (:func:`bank_log_density`), which is what SMC's tempering needs.
 
-    >>> from bayesrl.policies import SoftmaxPolicy
+    >>> from bayesrl.models.policy import SoftmaxPolicy
     >>> policy = SoftmaxPolicy(n_features=1, n_actions=2)
     >>> phi, actions, mask = np.ones((1, 2, 1, 1)), np.array([[[0], [1]]]), np.ones((1, 2, 1), bool)
     >>> bank = PreferenceBank(phi=phi, actions=actions, mask=mask,

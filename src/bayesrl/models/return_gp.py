@@ -38,12 +38,8 @@ from gpytorch.priors import GammaPrior
 from torch import Tensor
 from torch.nn import Module
 
-from bayesrl.inference.divergence import (
-    TrajectoryBank,
-    new_policy_divergence,
-    observed_divergence,
-)
-from bayesrl.policies.parametric import Policy
+from bayesrl.models.divergence import TrajectoryBank, new_policy_divergence, observed_divergence
+from bayesrl.models.policy import Policy
 
 
 def squared_exponential_kernel(dim: int, rho: float | None = None) -> ScaleKernel:
@@ -112,13 +108,11 @@ class BehaviourKernel(Kernel):
       D̂(θ_i, θ_j) = ½[D̂_j(θ_i) + D̂_i(θ_j)] with D̂_j(θ) the importance-sampled estimate on
       ξ_j. Then k(θ, θ_j) is one function of θ, continuous at the observed θ_i.
     - ``"own"`` (the thesis's formula): each KL from its own policy's trajectories.
-      With few episodes per policy this makes the kernel inconsistent. With one episode the
-      self-normalised forward term on ξ_j is −(reverse term), so D̂_j(θ) = r(|log w|). That
-      is about half the own-trajectory estimate (median 2.1 against 4.8 on mountain car,
-      n = 100). Every candidate then looks closer to the data than the data are to one
-      another, and k*ᵀ(K + σ²I)⁻¹k* came out 2.6–4.4 > 1 at random candidates: a negative
-      predictive variance, clamped by GPyTorch, at every candidate, and log EI ≈ −900
-      everywhere. The acquisition was blind.
+      With few episodes per policy this makes the kernel inconsistent: with one episode the
+      self-normalised forward term on ξ_j is −(reverse term), so D̂_j(θ) = r(|log w|), on a
+      smaller scale than the own-trajectory estimate. Every candidate then looks closer to
+      the data than the data are to one another, and k*ᵀ(K + σ²I)⁻¹k* > 1 makes the
+      predictive variance negative (docs/decisions.md).
 
     Positive-definiteness: D is not a metric of a Hilbert space, so exp(−αD̂) need not be
     positive semi-definite (the thesis notes D is "not a proper kernel"). The Gram matrix
@@ -126,14 +120,9 @@ class BehaviourKernel(Kernel):
     at ``psd_floor`` — before it enters the GP (while α is fitted its diagonal is raised
     instead, see :meth:`observed_gram`). Cross-covariances with new points use the raw
     estimates, which need not be consistent with that matrix: the estimated joint covariance
-    of the data and a candidate can be indefinite. Measured at 256 random candidates
-    (bench_bo data, α, output scale and noise fitted, before the shrinkage below), the
-    predictive variance came out negative (and was clamped by GPyTorch) at 4% of them on the
-    arm (n = 60), 62% on cart-pole (n = 60), 66% on mountain car (n = 100); with ``"own"``
-    at 94%, 97% and 100%.
-    Worse, the posterior mean k*ᵀ(K + τI)⁻¹y is then unbounded, and the acquisition
-    optimiser seeks out exactly those candidates (measured on the arm: predicted returns
-    of +3000 where every observed return was below −50, chosen by EI again and again).
+    of the data and a candidate can be indefinite, its predictive variance negative (clamped
+    by GPyTorch) and its posterior mean k*ᵀ(K + τI)⁻¹y unbounded, which the acquisition
+    optimiser then seeks out (docs/decisions.md has the measured fractions).
 
     Once the GP's noise is known (:func:`return_gp` attaches its likelihood when the
     training inputs are the bank's policies), each candidate's cross-covariance vector k*
@@ -256,16 +245,11 @@ class BehaviourKernel(Kernel):
             return self._gram_cache[1]
         gram = torch.exp(-self.alpha * self.observed_distances())
         if fitting:
-            # While α is fitted: shift the diagonal by the (detached) deficit of the smallest
-            # eigenvalue instead. The gradient of an eigendecomposition divides by eigenvalue
-            # gaps; at large α the Gram matrix tends to I, the gaps to 0, the gradient to NaN
-            # (measured: a NaN α, then a failed eigh, in a cart-pole fit).
-            lowest = torch.linalg.eigvalsh(gram.detach()).min()
-            shift = (self.psd_floor - lowest).clamp_min(0.0)
-            projected = gram + shift * torch.eye(gram.shape[-1], dtype=gram.dtype)
+            # The gradient of an eigendecomposition divides by eigenvalue gaps, which vanish
+            # as the Gram matrix tends to I at large α: raise the diagonal instead.
+            projected = raise_diagonal(gram, self.psd_floor)
         else:
-            values, vectors = torch.linalg.eigh(gram)
-            projected = (vectors * values.clamp_min(self.psd_floor)) @ vectors.transpose(-1, -2)
+            projected = project_psd(gram, self.psd_floor)
         if constant:
             projected = projected.detach()
             self._gram_cache = (key, projected)
@@ -291,12 +275,9 @@ class BehaviourKernel(Kernel):
             gram = self.observed_gram().detach()
             eye = torch.eye(gram.shape[-1], dtype=gram.dtype)
             self._noisy_cache = (key, torch.linalg.cholesky(gram + tau * eye))
-        chol = self._noisy_cache[1]
-        cross = torch.exp(-alpha * d)  # ... x m x n
-        whitened = torch.linalg.solve_triangular(chol, cross.transpose(-1, -2), upper=False)
-        explained = (whitened**2).sum(-2)  # k*ᵀ (K + τI)⁻¹ k*, ... x m
-        cap = 1.0 - self.unexplained_floor
-        return torch.sqrt(cap / explained.clamp_min(cap))
+        return cross_covariance_shrinkage(
+            torch.exp(-alpha * d), self._noisy_cache[1], self.unexplained_floor
+        )
 
     def _new_divergences(self, x: Tensor, observed: Tensor) -> Tensor:
         """``... x m x n_bank`` importance-sampled D̂ for the rows of ``x`` that are not observed.
@@ -316,8 +297,8 @@ class BehaviourKernel(Kernel):
     def _match(self, x: Tensor) -> Tensor:
         """Index of the bank policy equal to each row of ``x`` (``... x n``), −1 if none.
 
-        A hash of each row's bytes (+0.0 turns −0.0 into 0.0): comparing every row with every
-        bank row elementwise took a fifth of an acquisition optimisation at n = 100.
+        A hash of each row's bytes (+0.0 turns −0.0 into 0.0), looked up in a dict built once
+        per bank size; an elementwise comparison with every bank row is much slower.
         """
         n = self.bank.n_policies
         if self._index_cache is None or self._index_cache[0] != n:
@@ -330,6 +311,25 @@ class BehaviourKernel(Kernel):
         return torch.tensor(found, dtype=torch.int64, device=x.device).reshape(x.shape[:-1])
 
     def forward(self, x1: Tensor, x2: Tensor, diag: bool = False, **params: Any) -> Tensor:
+        """k(θ, θ′) = exp(−α D̂(θ, θ′)) between the rows of ``x1`` and ``x2`` (eq. 5.7).
+
+        Pairs of observed policies (rows equal to a bank policy) take the projected Gram
+        matrix (:meth:`observed_gram`); a new and an observed policy the importance-sampled
+        estimate, shrunk per candidate once the noise is attached
+        (:func:`cross_covariance_shrinkage`); a new policy with itself 1.
+
+        Args:
+            x1: ``batch_shape x n1 x d`` policy parameters.
+            x2: ``batch_shape x n2 x d`` policy parameters (the batch shapes broadcast).
+            diag: return only the diagonal (``n1 == n2``).
+
+        Returns:
+            ``batch_shape x n1 x n2`` covariances, or ``batch_shape x n1`` with ``diag``.
+
+        Raises:
+            ValueError: for a pair of two different untried policies (no trajectories of
+                either to estimate D from; use q = 1 acquisition).
+        """
         same_inputs = x1 is x2
         batch = torch.broadcast_shapes(x1.shape[:-2], x2.shape[:-2])
         x1 = x1.expand(*batch, *x1.shape[-2:])
@@ -389,6 +389,51 @@ class BehaviourKernel(Kernel):
         return k
 
 
+def project_psd(gram: Tensor, floor: float) -> Tensor:
+    """The symmetric matrix ``gram`` (``n x n``) with its eigenvalues clipped at ``floor``.
+
+    The nearest (Frobenius) positive semi-definite matrix to ``gram``, lifted to have its
+    smallest eigenvalue at least ``floor`` > 0 so that it can be factorised.
+    """
+    values, vectors = torch.linalg.eigh(gram)
+    return (vectors * values.clamp_min(floor)) @ vectors.transpose(-1, -2)
+
+
+def raise_diagonal(gram: Tensor, floor: float) -> Tensor:
+    """``gram`` + s·I with s the (detached) amount lifting its smallest eigenvalue to ``floor``.
+
+    The differentiable alternative to :func:`project_psd` while kernel hyper-parameters are
+    fitted: only the smallest eigenvalue is computed, outside the autograd graph, so the
+    gradient is that of ``gram`` itself.
+    """
+    lowest = torch.linalg.eigvalsh(gram.detach()).min()
+    shift = (floor - lowest).clamp_min(0.0)
+    return gram + shift * torch.eye(gram.shape[-1], dtype=gram.dtype)
+
+
+def cross_covariance_shrinkage(cross: Tensor, chol: Tensor, floor: float) -> Tensor:
+    """Per-candidate factors min(1, √((1 − f) / k*ᵀ(K + τI)⁻¹k*)) that make each joint
+    covariance of the data and one candidate valid.
+
+    Scaling a candidate's cross-covariances k* by its factor is the smallest uniform
+    shrinkage that leaves at least the fraction f = ``floor`` of its (unit) prior variance
+    unexplained by the data. It bounds the posterior mean by Cauchy–Schwarz,
+    |k*ᵀ(K + τI)⁻¹y| ≤ √(yᵀ(K + τI)⁻¹y), and keeps the predictive variance at least f.
+
+    Args:
+        cross: ``... x m x n`` cross-covariances k* of m candidates with the n data points.
+        chol: ``n x n`` lower Cholesky factor of K + τI (τ = noise / output scale).
+        floor: f in (0, 1).
+
+    Returns:
+        ``... x m`` factors in (0, 1].
+    """
+    whitened = torch.linalg.solve_triangular(chol, cross.transpose(-1, -2), upper=False)
+    explained = (whitened**2).sum(-2)
+    cap = 1.0 - floor
+    return torch.sqrt(cap / explained.clamp_min(cap))
+
+
 class ModelBasedMean(Mean):
     """MBOA's mean β·m(θ) (sec. 5.2.3), in the GP's standardised output space.
 
@@ -432,10 +477,10 @@ class ModelBasedMean(Mean):
 
 #: Gamma(concentration, rate) prior on the output scale of a ``ScaleKernel`` that has none:
 #: BoTorch's classic default (``get_matern_kernel_with_gamma_prior``). Without it, maximum
-#: likelihood can drive the output scale to ~1e-70 — every return explained by the mean and
+#: likelihood can drive the output scale to ≈ 0 — every return explained by the mean and
 #: i.i.d. noise — when a good model-based mean fits the returns (MBOA) or a fixed ρ is too
 #: wide for the return surface (BOA, ρ = 1 on cart-pole); the posterior σ(θ) is then ≈ 0
-#: everywhere and expected improvement stops exploring.
+#: everywhere and expected improvement stops exploring (docs/decisions.md).
 OUTPUTSCALE_PRIOR = (2.0, 0.15)
 
 

@@ -1,21 +1,2 @@
-"""Policy parameterisations, the roll-out engine and (later) the agents and baselines."""
-
-from bayesrl.policies.parametric import (
-    LinearGaussianPolicy,
-    Policy,
-    SoftmaxPolicy,
-    array_namespace,
-    policy_for,
-)
-from bayesrl.policies.rollout import Trajectories, rollout, simulate
-
-__all__ = [
-    "LinearGaussianPolicy",
-    "Policy",
-    "SoftmaxPolicy",
-    "Trajectories",
-    "array_namespace",
-    "policy_for",
-    "rollout",
-    "simulate",
-]
+"""The agents and loops that wire posteriors into action selection, the baselines, and the
+learner contract (:mod:`bayesrl.policies.learners`)."""

@@ -24,9 +24,11 @@ from gpytorch.constraints import Interval
 from gpytorch.kernels import Kernel, ScaleKernel
 
 from bayesrl.inference.acquisition import AcquisitionSettings, maximize_acquisition
-from bayesrl.inference.divergence import TrajectoryBank
-from bayesrl.inference.linear_dynamics import LinearDynamicsModel, model_returns
+from bayesrl.inference.linear_dynamics import fit_linear_dynamics, model_returns
 from bayesrl.inference.return_gp import fit_return_gp
+from bayesrl.models.divergence import TrajectoryBank
+from bayesrl.models.linear_dynamics import LinearDynamicsModel
+from bayesrl.models.policy import Policy
 from bayesrl.models.return_gp import (
     ARDLinearKernel,
     BehaviourKernel,
@@ -35,7 +37,7 @@ from bayesrl.models.return_gp import (
     squared_exponential_kernel,
 )
 from bayesrl.policies.learners import Checkpoint, Incumbent, PolicySearchProblem
-from bayesrl.policies.parametric import Policy
+from bayesrl.utils import check_positive_int
 
 KernelName = Literal["se", "se-ard", "bbk", "linear-ard"]
 
@@ -49,47 +51,45 @@ class BOSettings:
     rho: float = 1.0
     """ρ of the squared-exponential kernel, eq. 5.3 (fixed, tuned per domain in the thesis)."""
     alpha: float = 1.0
-    """α of the behaviour kernel exp(−αD) (the thesis uses 1); under alpha_mode median or
-    fitted, the constant c of α = c / median D̂ instead."""
+    """α of the behaviour kernel exp(−αD) (thesis: 1), or c of α = c / median D̂.
+
+    The second reading holds under ``alpha_mode`` median or fitted."""
     alpha_mode: Literal["fixed", "median", "fitted"] = "fitted"
-    """How the behaviour kernel's α is set at each refit: fixed (α = alpha, the thesis's
-    choice), median (α = alpha / median D̂ over the observed pairs, the median heuristic), or
-    fitted (maximum marginal likelihood with the output scale and noise, started at median;
-    ours, the default). D̂ grows with the horizon and the policy's determinism: on cart-pole
-    it is 25–67 between random policies, so α = 1 makes the kernel ≈ 0 off the diagonal
-    (measured at fig5.6 --quick scale: fixed balanced in 0 of 4 runs, fitted in 3 of 4
-    within 20 episodes)."""
+    """How the behaviour kernel's α is set at each refit: fixed, median or fitted (ours).
+
+    fixed: α = ``alpha``, the thesis's choice. median: α = ``alpha`` / median D̂ over the
+    observed pairs (the median heuristic). fitted (the default): maximum marginal likelihood
+    with the output scale and noise, started at median. D̂ grows with the horizon and the
+    policy's determinism, so a fixed α that suits one domain can make the kernel ≈ 0 off the
+    diagonal in another (docs/decisions.md)."""
     bbk_gram: Literal["importance", "own"] = "importance"
-    """Estimator of the behaviour kernel between two evaluated policies: importance (the
-    candidates' importance-sampled estimator, symmetrised; ours, the default) or own (each
-    KL from its own trajectories, the thesis's formula). With one episode per policy, own
-    made the predictive variance negative at nearly every candidate; see BehaviourKernel.
-    Held-out prediction (benchmarks/bench_bbk_model.py; arm, cart-pole, n = 60): importance
-    has correlation 0.87 / 0.82 against own's 0.78 / 0.77, and its cross-covariances needed
-    shrinking at 6% / 69% of candidates against 92% / 99%. In fig5.7 --quick (arm), paired
-    runs, own's BBK still ended better: final −113, −81, −99, −117 against −125, −104, −203,
-    −109."""
+    """Behaviour-kernel estimator between two evaluated policies: importance (ours) or own.
+
+    importance (the default): the candidates' importance-sampled estimator, symmetrised.
+    own: each KL from its own trajectories, the thesis's formula; with one episode per
+    policy it makes the predictive variance negative at most candidates. See
+    :class:`~bayesrl.models.return_gp.BehaviourKernel` and docs/decisions.md."""
     se_kernel: Literal["se", "se-ard", "linear-ard"] = "se"
     """Kernel of BOA/MBOA: se (fixed ρ), se-ard (fitted lengthscales), linear-ard (bicycle)."""
     acquisition: Literal["ei", "logei"] = "logei"
-    """Expected improvement (eq. 5.1), analytic (ei) or its logarithm (logei: the same
-    maximiser, without the vanishing gradients of ei far from the incumbent)."""
+    """Expected improvement (eq. 5.1), analytic (ei) or its logarithm (logei).
+
+    logei has the same maximiser, without the vanishing gradients of ei far from the
+    incumbent."""
     rollouts: int = 10
     """N, roll-outs of π_θ in the learned models per model-based mean value (eq. 5.2)."""
     model_features: Literal["poor", "hand"] = "poor"
     """Features of the learned linear models (eq. 5.4): generic, or hand-constructed."""
     max_policies: int = 150
-    """Policies evaluated before the search stops and keeps its incumbent (ours: a GP fit
-    costs O(n³) and the behaviour kernel O(n·E·T) per evaluation; the thesis's BO curves
-    settle within a few hundred episodes)."""
+    """Policies evaluated before the search stops and keeps its incumbent (ours).
+
+    A GP fit costs O(n³) and the behaviour kernel O(n·E·T) per evaluation; the thesis's BO
+    curves settle within a few hundred episodes."""
     acq: AcquisitionSettings = field(default_factory=AcquisitionSettings)
     """How expected improvement is maximised."""
 
     def __post_init__(self) -> None:
-        if not isinstance(self.initial_policies, int) or self.initial_policies <= 0:
-            raise ValueError(
-                f"initial_policies must be a positive integer, got {self.initial_policies!r}"
-            )
+        check_positive_int("initial_policies", self.initial_policies)
         if self.bbk_gram not in ("importance", "own"):
             raise ValueError(f"bbk_gram must be 'importance' or 'own', got {self.bbk_gram!r}")
         if self.alpha_mode not in ("fixed", "median", "fitted"):
@@ -100,9 +100,7 @@ class BOSettings:
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)!r}")
         for name in ("rollouts", "max_policies"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or value <= 0:
-                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+            check_positive_int(name, getattr(self, name))
 
 
 def _parameter_kernel(name: str, dim: int, rho: float) -> Kernel:
@@ -175,7 +173,7 @@ def bayesian_optimisation(
             kernel = _parameter_kernel(settings.se_kernel, dim, settings.rho)
         mean = None
         if model_based:
-            dynamics = LinearDynamicsModel.fit(
+            dynamics = fit_linear_dynamics(
                 trajectories,
                 problem.core,
                 settings.model_features,

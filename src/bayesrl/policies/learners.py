@@ -14,19 +14,16 @@ parameter vectors, network parameters — at the time the checkpoint is yielded.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
-from numpy.typing import NDArray
 
-from bayesrl.envs.core import BatchedCore, FloatArray, check_positive_int
-from bayesrl.policies.parametric import Policy
-from bayesrl.policies.rollout import Trajectories, rollout, simulate
-
-#: ``controller(obs, rng) -> actions``: ``n x obs_dim`` observations to ``n`` env actions.
-Controller = Callable[[FloatArray, np.random.Generator], NDArray[Any]]
+from bayesrl.envs.core import BatchedCore, Controller
+from bayesrl.envs.rollout import Trajectories, rollout
+from bayesrl.models.policy import Policy, parametric_controller
+from bayesrl.utils import FloatArray, check_positive_int
 
 
 @dataclass(frozen=True)
@@ -117,46 +114,3 @@ class Incumbent:
     def remaining(self) -> int:
         """Candidates that still fit in the episode budget."""
         return (self.problem.episodes - self.episodes) // self.problem.episodes_per_policy
-
-
-def parametric_controller(policy: Policy, theta: FloatArray, core: BatchedCore) -> Controller:
-    """The stochastic policy π_θ as a controller (actions sampled, as the policy defines)."""
-    theta = np.array(theta, dtype=np.float64)
-
-    def act(obs: FloatArray, rng: np.random.Generator) -> NDArray[Any]:
-        phi = core.features(obs)
-        return policy.env_action(
-            policy.sample(np.broadcast_to(theta, (len(obs), theta.size)), phi, rng)
-        )
-
-    return act
-
-
-def run_controller(
-    core: BatchedCore,
-    controller: Controller,
-    n_episodes: int,
-    rng: np.random.Generator,
-    horizon: int | None = None,
-) -> Trajectories:
-    """``n_episodes`` episodes of ``controller`` in one batch (log-probabilities recorded 0)."""
-
-    def act(
-        rows: NDArray[np.int64], obs: FloatArray, rng: np.random.Generator
-    ) -> tuple[NDArray[Any], NDArray[Any], FloatArray]:
-        a = controller(obs, rng)
-        return a, a, np.zeros(len(rows))
-
-    return simulate(core, act, n_episodes, rng, horizon)
-
-
-def evaluate(
-    core: BatchedCore,
-    controller: Controller,
-    n_episodes: int,
-    rng: np.random.Generator,
-    horizon: int | None = None,
-    gamma: float = 1.0,
-) -> float:
-    """Mean return of ``n_episodes`` fresh episodes of ``controller``, in one batch."""
-    return float(run_controller(core, controller, n_episodes, rng, horizon).returns(gamma).mean())

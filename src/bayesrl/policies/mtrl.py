@@ -5,7 +5,7 @@ Algorithm 3, top to bottom:
 1. Ψ̂ is fixed for the task (:class:`~bayesrl.inference.mdp_mixture.Hierarchy`).
 2. Until the task's episodes are spent: sample an MDP from Pr(M | O_i, Ψ̂) — a class from the
    exact class posterior, then w from that class's conjugate posterior and (domain 2) a goal
-   cell from its goal posterior (:class:`~bayesrl.inference.mdp_mixture.TaskPosterior`);
+   cell from its goal posterior (:class:`~bayesrl.inference.task_posterior.TaskPosterior`);
    solve it (:func:`plan`); act greedily for k steps; add the k observations.
 3. At the end of the task, M̂_i (w's posterior mean given the task's own observations under
    G0's predictive, and the goal cell found) joins the estimates and the hierarchy is refitted
@@ -21,105 +21,46 @@ least-cost path is then a shortest-path problem, solved exactly by Dijkstra's al
 w can be negative (a "reward" cell), which makes the undiscounted episodic problem unbounded;
 the planner floors every cost at ``min_cost`` (our convention). :func:`value_iteration` is the
 same Bellman backup, vectorised over the ``n_states x 4`` table, kept as the reference the
-shortest path is tested against and for discounted planning; on 30 × 30 it needs hundreds of
-sweeps where Dijkstra needs one pass (``benchmarks/bench_mtrl.py`` times both).
+shortest path is tested against and for discounted planning; it needs many sweeps where
+Dijkstra needs one pass (docs/decisions.md; ``benchmarks/bench_mtrl.py`` times both).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
 import arviz as az
 import numpy as np
 from numpy.typing import NDArray
-from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import dijkstra
 
-from bayesrl.envs.colored_maze import ColoredMazeCore, MazeTask, MTRLTaskDistribution, TabularMaze
+from bayesrl.envs.colored_maze import (
+    MazeTask,
+    MTRLTaskDistribution,
+    TabularMaze,
+    optimal_return,
+    reverse_graph,
+    shortest_path_values,
+)
 from bayesrl.inference.mdp_mixture import (
     Hierarchy,
     MixtureFitter,
-    TaskPosterior,
     assignment_probabilities,
     hpd_draw,
     occupied_classes,
     posterior_mode,
 )
+from bayesrl.inference.task_posterior import TaskPosterior
 from bayesrl.models.mdp_mixture import Assignments, ClassPrior
+from bayesrl.utils import FloatArray, check_integer, check_positive_int
 
-FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 AgentName = Literal["hb-mtrl", "uninformed", "pooled"]
 AGENTS: tuple[str, ...] = ("hb-mtrl", "uninformed", "pooled")
 
 
 # ------------------------------------------------------------------------------------ planning
-
-
-def value_iteration(
-    next_state: IntArray,
-    reward: FloatArray,
-    goal: int,
-    gamma: float = 1.0,
-    tol: float = 1e-9,
-    max_iter: int = 100_000,
-    values: FloatArray | None = None,
-) -> FloatArray:
-    """V(s) = max_a [R(s′) + γ V(s′)], s′ = next_state[s, a], V(goal) = 0 (terminal).
-
-    Vectorised Bellman sweeps over the ``n_states x n_actions`` table until the largest change
-    is below ``tol``. With γ = 1 every reward must be negative (else no fixed point exists).
-
-    >>> nxt = np.array([[1, 0], [2, 0], [2, 1]])  # a 3-cell corridor, actions right/left
-    >>> value_iteration(nxt, np.array([-1.0, -1.0, -1.0]), goal=2).tolist()
-    [-2.0, -1.0, 0.0]
-    """
-    reward = np.asarray(reward, dtype=float)
-    if gamma >= 1.0 and np.any(reward >= 0):
-        raise ValueError("undiscounted value iteration needs negative rewards everywhere")
-    v = np.zeros(len(reward)) if values is None else np.array(values, dtype=float)
-    v[goal] = 0.0
-    r_next = reward[next_state]
-    for _ in range(max_iter):
-        new = np.max(r_next + gamma * v[next_state], axis=1)
-        new[goal] = 0.0
-        if np.max(np.abs(new - v)) < tol:
-            return new
-        v = new
-    raise RuntimeError(f"value iteration did not converge in {max_iter} sweeps")
-
-
-def reverse_graph(next_state: IntArray) -> tuple[IntArray, IntArray]:
-    """(rows, cols) of the edges s′ → s of the reversed transition graph (self-loops dropped)."""
-    n, n_actions = next_state.shape
-    src = np.repeat(np.arange(n), n_actions)
-    dst = next_state.reshape(-1)
-    keep = src != dst
-    return dst[keep], src[keep]
-
-
-def shortest_path_values(
-    next_state: IntArray,
-    cost: FloatArray,
-    goal: int,
-    edges: tuple[IntArray, IntArray] | None = None,
-) -> FloatArray:
-    """V(s) = −(least total cost of the cells entered on the way from s to ``goal``).
-
-    Dijkstra from the goal over the reversed graph, edge s → s′ weighted by cost(s′) > 0: the
-    fixed point of :func:`value_iteration` with γ = 1 and R = −cost.
-    """
-    cost = np.asarray(cost, dtype=float)
-    if not np.all(cost > 0):
-        bad = cost[~(cost > 0)][:3].tolist()
-        raise ValueError(f"shortest paths need positive finite costs, got {bad}")
-    rows, cols = reverse_graph(next_state) if edges is None else edges
-    n = len(cost)
-    # Edge s′ → s in the reversed graph carries the cost of entering s′ (its row).
-    graph = csr_matrix((np.asarray(cost)[rows], (rows, cols)), shape=(n, n))
-    return -np.asarray(dijkstra(graph, directed=True, indices=goal), dtype=float)
 
 
 def plan(
@@ -138,32 +79,6 @@ def greedy_action(next_state: IntArray, reward: FloatArray, values: FloatArray, 
     """argmax_a R̂(s′) + V(s′) from ``cell`` (ties: the first action)."""
     nxt = next_state[cell]
     return int(np.argmax(reward[nxt] + values[nxt]))
-
-
-def shortest_path_controller(core: ColoredMazeCore) -> Callable[[FloatArray], IntArray]:
-    """The least-cost controller of a maze core (it knows the true w): obs → greedy actions.
-
-    The coloured maze's reference controller (:mod:`bayesrl.policies.reference`).
-    """
-    maze = core.maze
-    reward = np.minimum(maze.expected_reward(core.weights), -1e-3)
-    values = shortest_path_values(maze.next_state, -reward, maze.goal)
-    nxt = maze.next_state
-    best = np.argmax(reward[nxt] + values[nxt], axis=1)
-
-    def controller(obs: FloatArray) -> IntArray:
-        rc = np.asarray(obs).astype(np.int64)
-        return np.asarray(best[rc[:, 0] * maze.size + rc[:, 1]], dtype=np.int64)
-
-    return controller
-
-
-def optimal_return(task: MazeTask) -> float:
-    """The expected return of the least-cost path of the true task from its start."""
-    values = shortest_path_values(
-        task.maze.next_state, -task.maze.expected_reward(task.weights), task.maze.goal
-    )
-    return float(values[task.maze.start])
 
 
 # ------------------------------------------------------------------------------------- agent
@@ -218,17 +133,8 @@ class AgentSettings:
 
     def __post_init__(self) -> None:
         for name in ("k", "episodes", "max_steps"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
-                raise ValueError(f"{name} must be a positive integer, got {value!r}")
-        if (
-            isinstance(self.aux_classes, bool)
-            or not isinstance(self.aux_classes, int)
-            or (self.aux_classes < 0)
-        ):
-            raise ValueError(
-                f"aux_classes must be a non-negative integer, got {self.aux_classes!r}"
-            )
+            check_positive_int(name, getattr(self, name))
+        check_integer("aux_classes", self.aux_classes, 0)
         if self.class_rule not in ("sample", "map"):
             raise ValueError(f"class_rule must be 'sample' or 'map', got {self.class_rule!r}")
 

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from bayesrl.envs.core import FloatArray, check_choice, check_positive_int
+from bayesrl.utils import FloatArray, check_choice, check_positive_int
 
 OFFSET_MODES = ("asymmetric", "uniform")
 

@@ -11,6 +11,8 @@ import matplotlib
 matplotlib.use("Agg")  # files only; no display on the machines this runs on
 import matplotlib.pyplot as plt
 
+from bayesrl.utils import atomic_path
+
 
 def plot_learning_curves(summary: Mapping[str, Any], path: Path | str) -> Path:
     """Mean learning curve per algorithm with its 95% interval band (thesis figs. 5.4–5.8).
@@ -45,6 +47,7 @@ def plot_learning_curves(summary: Mapping[str, Any], path: Path | str) -> Path:
         ax.legend(frameon=False, fontsize=8)
     fig.tight_layout()
     path = Path(path)
-    fig.savefig(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format=path.suffix.lstrip(".") or "png")
     plt.close(fig)
     return path

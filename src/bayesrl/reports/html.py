@@ -24,7 +24,8 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 
-from bayesrl.experiments.base import ConfigError
+from bayesrl.errors import ConfigError
+from bayesrl.utils import atomic_write
 
 RHAT_MAX = 1.01
 ESS_BULK_MIN = 400
@@ -203,5 +204,5 @@ def write_report(root: Path | str) -> Path:
         f"<style>{STYLE}</style></head><body>{body}</body></html>"
     )
     out = root / "report.html"
-    out.write_text(page, encoding="utf-8")
+    atomic_write(out, page.encode("utf-8"))
     return out

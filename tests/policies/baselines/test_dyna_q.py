@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from bayesrl.envs import CartPoleCore, MountainCarCore, make_core
-from bayesrl.policies import policy_for
+from bayesrl.envs.rollout import evaluate
+from bayesrl.models.policy import policy_for
 from bayesrl.policies.baselines.dyna_q import DynaQSettings, dyna_q, planning_update
 from bayesrl.policies.baselines.q_cmac import (
     GreedyController,
@@ -16,7 +17,7 @@ from bayesrl.policies.baselines.q_cmac import (
     TileQFunction,
     q_cmac,
 )
-from bayesrl.policies.learners import Checkpoint, PolicySearchProblem, evaluate
+from bayesrl.policies.learners import Checkpoint, PolicySearchProblem
 from bayesrl.policies.tile_coding import TileCoder
 from tests.conftest import ENV_IDS
 

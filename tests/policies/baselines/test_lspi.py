@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from bayesrl.envs import AcrobotCore, CartPoleCore, MountainCarCore, PlanarArmCore
-from bayesrl.policies import policy_for
+from bayesrl.envs.rollout import evaluate, simulate
+from bayesrl.models.policy import policy_for
 from bayesrl.policies.baselines.lspi import LSPISettings as Settings
 from bayesrl.policies.baselines.lspi import (
     RBFBasis,
@@ -19,8 +20,7 @@ from bayesrl.policies.baselines.lspi import (
     lstdq,
     policy_iteration,
 )
-from bayesrl.policies.learners import Checkpoint, PolicySearchProblem, evaluate
-from bayesrl.policies.rollout import simulate
+from bayesrl.policies.learners import Checkpoint, PolicySearchProblem
 
 # A 3-state chain with a goal off its right end. Action 1 moves right, action 0 left (state 0
 # stays put); a move slips the other way with probability 1/4. Each step costs 1 and

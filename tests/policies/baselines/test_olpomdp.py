@@ -10,13 +10,19 @@ from gymnasium import spaces
 
 from bayesrl.envs import CartPoleCore, PlanarArmCore
 from bayesrl.envs.core import BatchedCore, StepResult
-from bayesrl.policies import LinearGaussianPolicy, SoftmaxPolicy, policy_for
+from bayesrl.envs.rollout import evaluate
+from bayesrl.models.policy import (
+    LinearGaussianPolicy,
+    SoftmaxPolicy,
+    parametric_controller,
+    policy_for,
+)
 from bayesrl.policies.baselines.olpomdp import (
     OLPOMDPSettings,
     olpomdp,
     olpomdp_episode,
 )
-from bayesrl.policies.learners import PolicySearchProblem, evaluate, parametric_controller
+from bayesrl.policies.learners import PolicySearchProblem
 
 
 class _LoggingCore(BatchedCore):

@@ -12,9 +12,10 @@ pytest.importorskip("stable_baselines3")
 import torch
 
 from bayesrl.envs import make_core
-from bayesrl.policies import policy_for
+from bayesrl.envs.rollout import evaluate
+from bayesrl.models.policy import policy_for
 from bayesrl.policies.baselines.ppo import PPOSettings, ppo
-from bayesrl.policies.learners import Checkpoint, PolicySearchProblem, evaluate
+from bayesrl.policies.learners import Checkpoint, PolicySearchProblem
 from tests.conftest import ENV_IDS
 
 

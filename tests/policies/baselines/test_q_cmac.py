@@ -10,16 +10,15 @@ from gymnasium import spaces
 
 from bayesrl.envs import MountainCarCore, make_core
 from bayesrl.envs.core import BatchedCore, StepResult
-from bayesrl.policies import policy_for
+from bayesrl.envs.rollout import simulate
+from bayesrl.models.policy import policy_for
 from bayesrl.policies.baselines.q_cmac import (
     QCMACSettings,
     TileQFunction,
     action_set,
-    observation_range,
     q_cmac,
 )
 from bayesrl.policies.learners import PolicySearchProblem
-from bayesrl.policies.rollout import simulate
 from bayesrl.policies.tile_coding import TileCoder
 from tests.conftest import ENV_IDS
 
@@ -43,7 +42,7 @@ def test_tile_indices_by_hand() -> None:
 
 
 def test_one_tile_per_tiling_and_batch_shapes(rng) -> None:
-    low, high = observation_range(MountainCarCore())
+    low, high = MountainCarCore().observation_box()
     coder = TileCoder(low, high, n_tilings=8, n_tiles=8)
     obs = rng.uniform(low - 0.1, high + 0.1, size=(500, 2))
     tiles = coder(obs)
@@ -197,7 +196,7 @@ def test_action_sets() -> None:
 @pytest.mark.parametrize("env_id", ENV_IDS)
 def test_every_domain_runs_and_the_greedy_controller_is_vectorised(env_id: str, rng) -> None:
     core = make_core(env_id, max_steps=30)
-    low, high = observation_range(core)
+    low, high = core.observation_box()
     assert low.shape == high.shape == core.observation_space.shape
     assert np.all(low < high) and np.all(np.isfinite(high))
     problem = PolicySearchProblem(core, policy_for(core), episodes=2)

@@ -8,7 +8,7 @@ Q-learning updates on transitions the model simulates from previously visited st
 Wilson (2012, sec. 5.3.1) makes two changes, both kept here:
 
 - The model is the one MBOA uses, the linear transition and reward models of eq. 5.4
-  (:class:`~bayesrl.inference.linear_dynamics.LinearDynamicsModel`), refitted on all real
+  (:class:`~bayesrl.models.linear_dynamics.LinearDynamicsModel`), refitted on all real
   data after every episode. Continuous states cannot be enumerated for planning, so the
   learner keeps a dictionary of past observations and samples the states to plan from it;
   the action values over these continuous states are the CMAC of Q-CMAC
@@ -32,12 +32,9 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from bayesrl.envs.core import FloatArray, check_choice, check_positive_int
-from bayesrl.inference.linear_dynamics import (
-    FEATURE_KINDS,
-    LinearDynamicsModel,
-    default_features,
-)
+from bayesrl.envs.rollout import Trajectories
+from bayesrl.inference.linear_dynamics import fit_linear_dynamics
+from bayesrl.models.linear_dynamics import FEATURE_KINDS, default_features
 from bayesrl.policies.baselines.q_cmac import (
     GreedyController,
     QCMACSettings,
@@ -47,7 +44,7 @@ from bayesrl.policies.baselines.q_cmac import (
     tile_coder,
 )
 from bayesrl.policies.learners import Checkpoint, PolicySearchProblem
-from bayesrl.policies.rollout import Trajectories
+from bayesrl.utils import FloatArray, check_choice, check_positive_int
 
 
 @dataclass(frozen=True)
@@ -59,18 +56,22 @@ class DynaQSettings:
     """
 
     q: QCMACSettings = field(default_factory=QCMACSettings)
-    """The action-value function, its learning rate, discount and ε-greedy exploration; used
-    alike by the real and the planning updates."""
+    """The action-value function, its learning rate, discount and ε-greedy exploration.
+
+    Used alike by the real and the planning updates."""
     planning_samples: int = 200_000
-    """Simulated one-step updates after each real episode (200,000 in sec. 5.3.1); 0 turns
-    planning off, leaving Q-CMAC."""
+    """Simulated one-step updates after each real episode (200,000 in sec. 5.3.1).
+
+    0 turns planning off, leaving Q-CMAC."""
     planning_batch: int = 1000
-    """Simulated transitions per vectorised planning update (see :func:`planning_update`);
-    the last batch of an episode takes the remainder of ``planning_samples``."""
+    """Simulated transitions per vectorised planning update (see :func:`planning_update`).
+
+    The last batch of an episode takes the remainder of ``planning_samples``."""
     model_features: Literal["poor", "hand"] = "poor"
-    """Feature maps of the linear model (sec. 5.3.2): ``"poor"`` generic linear features for
-    any domain, ``"hand"`` the hand-constructed ones (mountain car only); see
-    :func:`~bayesrl.inference.linear_dynamics.default_features`."""
+    """Features of the linear model (sec. 5.3.2): poor (generic) or hand (mountain car only).
+
+    ``"poor"`` is the generic linear set for any domain, ``"hand"`` the hand-constructed one;
+    see :func:`~bayesrl.models.linear_dynamics.default_features`."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.q, QCMACSettings):
@@ -106,9 +107,9 @@ def planning_update(
     A sequential update moves each of the ``n_tilings`` active weights of (s, a) by
     α δ_j / n_tilings (α = ``learning_rate``). Simply summing these moves over a batch
     overshoots: c samples sharing a weight act like one step of size c α, which diverges once
-    c α > 2, and a batch of 1000 samples from a few hundred visited tiles exceeds that (on
-    mountain car the summed updates take the weights to 1e67 within one episode's planning).
-    So a weight touched c_i times instead moves by
+    c α > 2, and a batch of 1000 samples from a few hundred visited tiles exceeds that (the
+    weights blow up within one episode's planning, docs/decisions.md). So a weight touched
+    c_i times instead moves by
 
         Δw_i = (1 − (1 − α)^c_i) / n_tilings · mean of δ_j over the c_i samples,
 
@@ -205,7 +206,7 @@ def dyna_q(
 
         mean_abs_delta = 0.0
         if settings.planning_samples > 0:
-            model = LinearDynamicsModel.fit(history, core, features)
+            model = fit_linear_dynamics(history, core, features)
             states = np.concatenate(visited)
             remaining = settings.planning_samples
             while remaining > 0:

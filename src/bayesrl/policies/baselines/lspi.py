@@ -14,7 +14,7 @@ transitions seen so far, warm-started at the previous weights.
 from __future__ import annotations
 
 import itertools
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -23,47 +23,15 @@ import scipy.linalg
 from gymnasium import spaces
 from numpy.typing import NDArray
 
-from bayesrl.envs.acrobot import MAX_VEL_1, MAX_VEL_2, AcrobotCore
-from bayesrl.envs.bicycle import FALL_ANGLE, MAX_HANDLEBAR, BicycleCore
-from bayesrl.envs.cartpole import X_THRESHOLD, CartPoleCore
-from bayesrl.envs.core import (
-    BatchedCore,
-    FloatArray,
-    check_nonnegative,
-    check_positive,
-    check_positive_int,
-)
-from bayesrl.policies.learners import Checkpoint, Controller, PolicySearchProblem
-from bayesrl.policies.rollout import ActFn, Trajectories, simulate
+from bayesrl.envs.core import BatchedCore, Controller
+from bayesrl.envs.rollout import ActFn, Trajectories, simulate
+from bayesrl.policies.learners import Checkpoint, PolicySearchProblem
+from bayesrl.utils import FloatArray, check_nonnegative, check_positive, check_positive_int
 
 IntArray = NDArray[np.int64]
 #: RBF activations below this (beyond ≈ 11.7 σ from the centre) are set to exactly 0.
 RBF_FLOOR = 1e-30
 Ranges = tuple[tuple[float, float], ...]
-
-#: Default observation ranges (low, high) per dimension that span the RBF grid, by core.
-#: Cart-pole: the region a balancing policy keeps to, half the track (±1.2 m), ±1 m/s,
-#: ±0.1 rad (about half the 12° failure angle) and ±0.5 rad/s; centres spread over the
-#: failure bounds resolve the pole too coarsely and LSPI's policies then drift off the track
-#: after about 150 steps. Acrobot: the angles' full turn and half the velocity bounds, which
-#: swings reach only rarely. Bicycle: the fall angle, the handlebar limit, ±2 and ±6 rad/s
-#: on the rates (random play reaches ±1.2 and ±5.9) and the goal angle's full turn.
-DEFAULT_OBSERVATION_RANGES: Mapping[type[BatchedCore], Ranges] = {
-    CartPoleCore: ((-X_THRESHOLD / 2, X_THRESHOLD / 2), (-1.0, 1.0), (-0.1, 0.1), (-0.5, 0.5)),
-    AcrobotCore: (
-        (-np.pi, np.pi),
-        (-np.pi, np.pi),
-        (-MAX_VEL_1 / 2, MAX_VEL_1 / 2),
-        (-MAX_VEL_2 / 2, MAX_VEL_2 / 2),
-    ),
-    BicycleCore: (
-        (-FALL_ANGLE, FALL_ANGLE),
-        (-2.0, 2.0),
-        (-MAX_HANDLEBAR, MAX_HANDLEBAR),
-        (-6.0, 6.0),
-        (-np.pi, np.pi),
-    ),
-}
 
 
 @dataclass(frozen=True)
@@ -71,24 +39,28 @@ class LSPISettings:
     """Settings of :func:`lspi`."""
 
     rbf_grid: int | tuple[int, ...] = 3
-    """RBF centres per observation dimension (one int for every dimension, or one per
-    dimension); the centres are the Cartesian product, so there are Π_d n_d of them."""
+    """RBF centres per observation dimension: one int for every dimension, or one per dimension.
+
+    The centres are the Cartesian product, so there are Π_d n_d of them."""
     rbf_width: float = 1.0
-    """σ of every Gaussian RBF exp(−‖z − c‖² / (2σ²)), in normalised units where each
-    observation range maps to [−1, 1] (so σ = 1 is the spacing of a 3-point grid)."""
+    """σ of every Gaussian RBF exp(−‖z − c‖² / (2σ²)), in normalised units.
+
+    Each observation range maps to [−1, 1], so σ = 1 is the spacing of a 3-point grid."""
     observation_ranges: Ranges | None = None
-    """(low, high) per observation dimension spanning the centres; ``None`` uses
-    :data:`DEFAULT_OBSERVATION_RANGES` for cart-pole, acrobot and bicycle, else the core's
-    observation-space bounds when their widths are finite (a ``ValueError`` otherwise)."""
+    """(low, high) per observation dimension spanning the centres; None: the typical box.
+
+    ``None`` uses the domain's :meth:`~bayesrl.envs.core.BatchedCore.typical_box`."""
     gamma: float = 0.99
-    """Discount of LSTDQ's Bellman equation, a learning parameter distinct from
-    ``problem.gamma`` (the discount of the return being maximised, often 1, for which the
-    LSTDQ system of a policy that never terminates is singular). L&P's pendulum used 0.95;
-    at cart-pole's 50 Hz that horizon of about 20 steps does not see the cart leave the track."""
+    """Discount of LSTDQ's Bellman equation, a learning parameter distinct from problem.gamma.
+
+    ``problem.gamma`` is the discount of the return being maximised, often 1, for which the
+    LSTDQ system of a policy that never terminates is singular. The default is ours, above
+    L&P's (docs/decisions.md)."""
     regularisation: float = 1.0
-    """Ridge λ added to the diagonal of the LSTDQ matrix A (L&P's initialisation A₀ = δI);
-    keeps A invertible for features no sample has touched and damps the weights of rarely
-    visited ones. With λ = 10⁻³ policy iteration on cart-pole mostly cycled to the cap."""
+    """Ridge λ added to the diagonal of the LSTDQ matrix A (L&P's initialisation A₀ = δI).
+
+    It keeps A invertible for features no sample has touched and damps the weights of
+    rarely visited ones; a much smaller λ lets policy iteration cycle (docs/decisions.md)."""
     max_iterations: int = 20
     """Cap on policy iterations per solve (LSPI may cycle between policies)."""
     tolerance: float = 1e-3
@@ -96,18 +68,21 @@ class LSPISettings:
     episodes_per_solve: int = 5
     """Episodes simulated together with one exploration policy before the next solve."""
     max_samples: int = 100_000
-    """Transitions kept for LSTDQ: the most recent ones once more were collected (ours; a
-    memory bound: on the bicycle each transition holds two 244-long feature vectors)."""
+    """Transitions kept for LSTDQ: the most recent ones once more were collected (ours).
+
+    A memory bound: on the bicycle each transition holds two 244-long feature vectors."""
     epsilon: float = 0.2
-    """Probability of a uniformly random action in exploration after the first batch, which
-    is fully random (1 gives fully random exploration throughout)."""
+    """Probability of a uniformly random action in exploration after the first batch.
+
+    The first batch is fully random; 1 gives fully random exploration throughout."""
     epsilon_decay: float = 1.0
     """Factor applied to ε after every solve beyond the first."""
     epsilon_min: float = 0.0
     """Floor of the decayed ε."""
     box_actions: tuple[float, ...] = (-1.0, 0.0, 1.0)
-    """Action levels for a :class:`~gymnasium.spaces.Box` action space, per component; a
-    k-dimensional box uses their Cartesian product (cart-pole: force −5, 0, +5 N)."""
+    """Action levels per component of a Box action space (cart-pole: force −5, 0, +5 N).
+
+    A k-dimensional :class:`~gymnasium.spaces.Box` uses their Cartesian product."""
 
     def __post_init__(self) -> None:
         grid = (self.rbf_grid,) if isinstance(self.rbf_grid, int) else self.rbf_grid
@@ -142,17 +117,11 @@ class LSPISettings:
         """The observation ranges used on ``core`` (see :attr:`observation_ranges`)."""
         if self.observation_ranges is not None:
             ranges = self.observation_ranges
-        elif type(core) in DEFAULT_OBSERVATION_RANGES:
-            ranges = DEFAULT_OBSERVATION_RANGES[type(core)]
         else:
-            low, high = core.observation_space.low, core.observation_space.high
-            with np.errstate(over="ignore"):
-                finite = np.all(np.isfinite(np.asarray(high, np.float64) - low))
-            if not finite:
-                raise ValueError(
-                    f"observation_ranges must be given for {type(core).__name__}: its "
-                    f"observation space is unbounded ({core.observation_space})"
-                )
+            try:
+                low, high = core.typical_box()
+            except ValueError as err:
+                raise ValueError(f"observation_ranges must be given: {err}") from None
             ranges = tuple(zip(low.tolist(), high.tolist(), strict=True))
         if len(ranges) != core.observation_space.shape[0]:
             raise ValueError(
@@ -224,7 +193,7 @@ class RBFBasis:
         sq = np.sum(np.square(z[..., None, :] - self.centres), axis=-1)
         rbf = np.exp(-sq / (2.0 * self.width**2))
         # Far-off centres would otherwise put subnormal floats into A, whose LU then runs
-        # about a hundred times slower.
+        # far slower (docs/decisions.md).
         rbf[rbf < RBF_FLOOR] = 0.0
         return np.concatenate([np.ones((*rbf.shape[:-1], 1)), rbf], axis=-1)
 

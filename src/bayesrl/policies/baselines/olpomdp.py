@@ -15,9 +15,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from bayesrl.envs.core import BatchedCore, FloatArray, check_positive
-from bayesrl.policies.learners import Checkpoint, PolicySearchProblem, parametric_controller
-from bayesrl.policies.parametric import Policy
+from bayesrl.envs.core import BatchedCore
+from bayesrl.models.policy import Policy, parametric_controller
+from bayesrl.policies.learners import Checkpoint, PolicySearchProblem
+from bayesrl.utils import FloatArray, check_positive
 
 #: Half-width of the thesis's policy search box [−1, 1]^d.
 BOX = 1.0
@@ -28,11 +29,13 @@ class OLPOMDPSettings:
     """Settings of :func:`olpomdp`. Defaults are ours (the thesis gives none)."""
 
     step_size: float = 1e-3
-    """α, the step size of θ ← θ + α r_{t+1} z_{t+1}; constant, as in Baxter et al.'s
-    experiments."""
+    """α, the step size of θ ← θ + α r_{t+1} z_{t+1}.
+
+    Constant, as in Baxter et al.'s experiments."""
     trace_decay: float = 0.95
-    """β ∈ [0, 1), the decay of the eligibility trace z ← β z + ∇_θ log π(a_t | s_t, θ);
-    larger β lowers the bias of the gradient estimate and raises its variance."""
+    """β ∈ [0, 1), the decay of the eligibility trace z ← β z + ∇_θ log π(a_t | s_t, θ).
+
+    Larger β lowers the bias of the gradient estimate and raises its variance."""
 
     def __post_init__(self) -> None:
         check_positive("step_size", self.step_size)

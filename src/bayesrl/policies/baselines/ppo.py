@@ -22,14 +22,9 @@ import gymnasium as gym
 import numpy as np
 from numpy.typing import NDArray
 
-from bayesrl.envs.core import (
-    CoreEnv,
-    FloatArray,
-    check_nonnegative,
-    check_positive,
-    check_positive_int,
-)
-from bayesrl.policies.learners import Checkpoint, Controller, PolicySearchProblem
+from bayesrl.envs.core import Controller, CoreEnv
+from bayesrl.policies.learners import Checkpoint, PolicySearchProblem
+from bayesrl.utils import FloatArray, check_nonnegative, check_positive, check_positive_int
 
 if TYPE_CHECKING:
     from stable_baselines3 import PPO
@@ -87,19 +82,23 @@ class PPOSettings:
     max_grad_norm: float = 0.5
     """Global gradient-norm clipping threshold."""
     target_kl: float | None = None
-    """Stop a rollout's epochs early once the approximate KL to the old policy exceeds
-    1.5 × this; ``None`` never stops early."""
+    """Stop a rollout's epochs once the approximate KL to the old policy exceeds 1.5 × this.
+
+    ``None`` never stops early."""
     net_arch: tuple[int, ...] = (64, 64)
-    """Hidden-layer widths of the policy and of the (separate) value network, tanh units;
+    """Hidden-layer widths of the policy and of the (separate) value network, tanh units.
+
     ``()`` gives linear heads on the raw observation."""
     deterministic: bool = True
-    """Checkpoint controllers act with the policy's mode (argmax, or the Gaussian mean)
-    rather than sampling; sampled actions draw from the controller's ``rng``."""
+    """Checkpoint controllers act with the policy's mode (argmax, or the Gaussian mean).
+
+    With ``False`` they sample, drawing from the controller's ``rng``."""
     torch_threads: int = 1
-    """Torch intra-op threads while training and in the controllers. Results depend on the
-    thread count (float reductions split differently), and the networks are too small to
-    gain from more: extra threads only contend (on a busy two-core machine, two threads made
-    a batched prediction 100 times slower)."""
+    """Torch intra-op threads while training and in the controllers.
+
+    Results depend on the thread count (float reductions split differently), and the
+    networks are too small to gain from more: extra threads only contend
+    (docs/decisions.md)."""
 
     def __post_init__(self) -> None:
         check_positive_int("n_steps", self.n_steps)
@@ -139,7 +138,7 @@ class _EpisodeEnv(gym.Wrapper[FloatArray, Any, FloatArray, Any]):
     """The roll-out engine's episode on a :class:`CoreEnv`, counting the episodes run.
 
     Truncates at ``horizon`` in place of the core's own cap, as
-    :func:`~bayesrl.policies.rollout.simulate` does, so training episodes are the episodes the
+    :func:`~bayesrl.envs.rollout.simulate` does, so training episodes are the episodes the
     experiment scores even when ``horizon`` exceeds ``core.max_steps``.
     """
 

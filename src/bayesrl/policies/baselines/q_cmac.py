@@ -9,9 +9,10 @@ Action sets: ``Discrete(n)`` uses its n actions, ``MultiDiscrete`` every joint a
 the planar arm's three binary joints) and a ``Box`` a grid of levels per component
 (:attr:`QCMACSettings.box_actions`, default {−1, 0, +1} for cart-pole's force).
 
-The tile coder covers a box of observations per domain, :func:`observation_range`. The thesis
-says only that the discretisation "was chosen to give robust convergence to good solutions";
-the ranges and the default resolution are ours.
+The tile coder covers a box of observations per domain, the core's
+:meth:`~bayesrl.envs.core.BatchedCore.observation_box`. The thesis says only that the
+discretisation "was chosen to give robust convergence to good solutions"; the ranges and the
+default resolution are ours.
 """
 
 from __future__ import annotations
@@ -24,30 +25,23 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
-from bayesrl.envs.acrobot import MAX_VEL_1, MAX_VEL_2, AcrobotCore
-from bayesrl.envs.bicycle import FALL_ANGLE, MAX_HANDLEBAR, BicycleCore
-from bayesrl.envs.cartpole import X_THRESHOLD, CartPoleCore
-from bayesrl.envs.core import (
-    BatchedCore,
+from bayesrl.policies.learners import Checkpoint, PolicySearchProblem
+from bayesrl.policies.tile_coding import OFFSET_MODES, TileCoder
+from bayesrl.utils import (
     FloatArray,
     check_choice,
     check_nonnegative,
     check_positive,
     check_positive_int,
 )
-from bayesrl.envs.mountain_car import MAX_POSITION, MAX_SPEED, MIN_POSITION, MountainCarCore
-from bayesrl.envs.planar_arm import N_LINKS, PlanarArmCore
-from bayesrl.policies.learners import Checkpoint, PolicySearchProblem
-from bayesrl.policies.tile_coding import OFFSET_MODES, TileCoder
 
 
 @dataclass(frozen=True)
 class QCMACSettings:
     """Settings of :func:`q_cmac`.
 
-    Defaults are ours, chosen on mountain car (the greedy policy reaches the goal from every
-    start within 100 episodes) and checked on cart-pole (balancing for most of the 1000
-    steps after 1000-2000 episodes, as the thesis reports for its Q-learning).
+    Defaults are ours, chosen on mountain car and checked on cart-pole against the thesis's
+    report of its Q-learning (docs/decisions.md).
     """
 
     n_tilings: int = 8
@@ -57,12 +51,15 @@ class QCMACSettings:
     offsets: Literal["asymmetric", "uniform"] = "asymmetric"
     """Tiling displacement, ``"asymmetric"`` or ``"uniform"`` (see :class:`TileCoder`)."""
     memory_size: int = 2**18
-    """Weights per action when the full tile grid is larger: tiles are then hashed into
-    this many (with the defaults, the planar arm's 8-D and the bicycle's 5-D grids); smaller
-    grids are stored in full."""
+    """Weights per action when the full tile grid is larger (its tiles are then hashed).
+
+    With the defaults the planar arm's 8-D and the bicycle's 5-D grids are hashed into this
+    many weights; smaller grids are stored in full."""
     learning_rate: float = 0.5
-    """Fraction of the TD error removed at the visited (s, a) per update; each of its
-    ``n_tilings`` active weights moves by ``learning_rate / n_tilings`` times the TD error."""
+    """Fraction of the TD error removed at the visited (s, a) per update.
+
+    Each of its ``n_tilings`` active weights moves by ``learning_rate / n_tilings`` times the
+    TD error."""
     discount: float = 1.0
     """γ of the Q-learning target r + γ max_a′ Q(s′, a′), in [0, 1]."""
     epsilon: float = 0.1
@@ -72,13 +69,16 @@ class QCMACSettings:
     epsilon_min: float = 0.0
     """Final exploration rate, the floor of the annealed ε."""
     initial_value: float = 0.0
-    """Initial Q(s, a) everywhere; optimistic when above the achievable returns (0 for the
-    −1-per-step tasks), which drives systematic exploration of unvisited states."""
+    """Initial Q(s, a) everywhere; optimistic when above the achievable returns.
+
+    0 is optimistic for the −1-per-step tasks, which drives systematic exploration of
+    unvisited states."""
     box_actions: tuple[float, ...] = (-1.0, 0.0, 1.0)
     """Levels per component of a ``Box`` action space (cart-pole's force F·a with a ∈ these)."""
     low: tuple[float, ...] | None = None
-    """Lower bounds of the tile coder per observation component; ``None`` uses
-    :func:`observation_range` of the core."""
+    """Lower bounds of the tile coder per observation component; None: the observation box.
+
+    ``None`` uses the core's :meth:`~bayesrl.envs.core.BatchedCore.observation_box`."""
     high: tuple[float, ...] | None = None
     """Upper bounds, as ``low``."""
 
@@ -106,48 +106,6 @@ class QCMACSettings:
             raise ValueError(f"box_actions must be non-empty and finite, got {self.box_actions!r}")
         if (self.low is None) != (self.high is None):
             raise ValueError("low and high must be given together")
-
-
-def observation_range(core: BatchedCore) -> tuple[FloatArray, FloatArray]:
-    """The box of observations the tile coder covers by default, per domain (ours).
-
-    - Mountain car: x ∈ [−1.2, 0.6], v ∈ [−0.07, 0.07] (the state bounds).
-    - Cart-pole: x ∈ ±2.4, ẋ ∈ ±3, ω ∈ ±0.21 (the 12° failure angle), ω̇ ∈ ±3.5.
-    - Acrobot: θ1, θ2 ∈ ±π, θ̇1 ∈ ±4π, θ̇2 ∈ ±9π (the state bounds).
-    - Planar arm: angles ±π, velocities within the core's bound ±dt / (1 − damping), and
-      (dx, dy) within the arm's reach, [−3 − target, 3 − target].
-    - Bicycle: ω ∈ ±π/15 (the fall angle), ω̇ ∈ ±1 rad/s, θ ∈ ±80°, θ̇ ∈ ±4 rad/s, ψ ∈ ±π.
-
-    Any other core with a finite observation box uses that box.
-
-    Returns:
-        ``(low, high)``, each ``obs_dim``.
-
-    Raises:
-        ValueError: for a core without a default whose observation box is unbounded.
-    """
-    if isinstance(core, MountainCarCore):
-        return np.array([MIN_POSITION, -MAX_SPEED]), np.array([MAX_POSITION, MAX_SPEED])
-    if isinstance(core, CartPoleCore):
-        high = np.array([X_THRESHOLD, 3.0, 0.21, 3.5])
-        return -high, high
-    if isinstance(core, AcrobotCore):
-        high = np.array([np.pi, np.pi, MAX_VEL_1, MAX_VEL_2])
-        return -high, high
-    if isinstance(core, PlanarArmCore):
-        velocity = core.observation_space.high[3:6]
-        low = np.concatenate([np.full(3, -np.pi), -velocity, -N_LINKS - core.target])
-        high = np.concatenate([np.full(3, np.pi), velocity, N_LINKS - core.target])
-        return low, high
-    if isinstance(core, BicycleCore):
-        high = np.array([FALL_ANGLE, 1.0, MAX_HANDLEBAR, 4.0, np.pi])
-        return -high, high
-    low, high = core.observation_space.low, core.observation_space.high
-    if np.all(np.isfinite(low)) and np.all(np.isfinite(high)):
-        return low.astype(np.float64), high.astype(np.float64)
-    raise ValueError(
-        f"no default observation range for {type(core).__name__}; set QCMACSettings.low/high"
-    )
 
 
 def action_set(space: spaces.Space[Any], box_actions: tuple[float, ...]) -> NDArray[Any]:
@@ -260,7 +218,7 @@ class GreedyController:
 def tile_coder(problem: PolicySearchProblem, settings: QCMACSettings) -> TileCoder:
     """The CMAC of ``settings`` on ``problem``'s observations (hashed past ``memory_size``)."""
     if settings.low is None or settings.high is None:
-        low, high = observation_range(problem.core)
+        low, high = problem.core.observation_box()
     else:
         low, high = np.asarray(settings.low), np.asarray(settings.high)
     obs_dim = problem.core.observation_space.shape[0]

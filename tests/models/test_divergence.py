@@ -4,7 +4,7 @@ The reference is a tiny episodic MDP (two live states, one absorbing terminal st
 actions, horizon 3) whose every trajectory can be listed with its exact probability
 P(ξ | θ) = P_0(s_0) Π_t π(a_t | s_t, θ) P(s_{t+1} | s_t, a_t), so KL(P(ξ|θ_i) ‖ P(ξ|θ_j)) and
 D are exact sums. Trajectories are drawn from that exact distribution and turned into
-:class:`~bayesrl.policies.rollout.Trajectories` records, so the bank is built by the public
+:class:`~bayesrl.envs.rollout.Trajectories` records, so the bank is built by the public
 builder; the log-probabilities are computed here with an independent numpy softmax.
 """
 
@@ -18,7 +18,8 @@ import pytest
 import torch
 
 from bayesrl.envs import make_core
-from bayesrl.inference.divergence import (
+from bayesrl.envs.rollout import Trajectories, rollout
+from bayesrl.models.divergence import (
     TrajectoryBank,
     new_policy_divergence,
     new_policy_kl,
@@ -26,7 +27,7 @@ from bayesrl.inference.divergence import (
     observed_kl,
     trajectory_log_likelihood,
 )
-from bayesrl.policies import SoftmaxPolicy, Trajectories, policy_for, rollout
+from bayesrl.models.policy import SoftmaxPolicy, policy_for
 
 N_LIVE, TERMINAL, N_ACTIONS, HORIZON = 2, 2, 3, 3
 N_FEATURES = N_LIVE + 1  # one-hot of the live state and a bias
@@ -351,7 +352,7 @@ def test_bad_input_raises_value_error_naming_the_argument(rng) -> None:
 def test_fast_paths_equal_the_step_by_step_log_likelihood(env_id: str, horizon: int) -> None:
     """The linear-Gaussian and softmax fast paths are identities: same values and gradients
     as ``policy.log_prob`` step by step, and each episode's recorded log-likelihood."""
-    from bayesrl.inference.divergence import _log_likelihood_chunk
+    from bayesrl.models.divergence import _log_likelihood_chunk
 
     core = make_core(env_id, max_steps=horizon)
     policy = policy_for(core)
@@ -370,7 +371,7 @@ def test_fast_paths_equal_the_step_by_step_log_likelihood(env_id: str, horizon: 
         own[bank.owner, torch.arange(bank.n_trajectories)], bank.log_likelihood
     )
     if isinstance(policy, SoftmaxPolicy):
-        from bayesrl.inference.divergence import _softmax_statistics
+        from bayesrl.models.divergence import _softmax_statistics
 
         _, steps, _ = _softmax_statistics(policy, bank)
         assert steps.shape[0] == int(bank.mask.sum())  # padded steps are skipped

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from bayesrl.envs import CartPoleCore, MountainCarCore, make_core
-from bayesrl.policies import SoftmaxPolicy, Trajectories, policy_for, rollout
+from bayesrl.envs.rollout import Trajectories, rollout
+from bayesrl.models.policy import SoftmaxPolicy, policy_for
 from tests.conftest import ENV_IDS
 
 

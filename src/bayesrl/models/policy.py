@@ -24,7 +24,8 @@ import array_api_compat
 import numpy as np
 from numpy.typing import NDArray
 
-FloatArray = NDArray[np.float64]
+from bayesrl.envs.core import BatchedCore, Controller
+from bayesrl.utils import FloatArray, check_positive_int
 
 
 def array_namespace(*arrays: Any) -> Any:
@@ -89,9 +90,7 @@ class SoftmaxPolicy:
 
     def __post_init__(self) -> None:
         for name in ("n_features", "n_actions", "n_factors"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or value <= 0:
-                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+            check_positive_int(name, getattr(self, name))
         if self.n_actions < 2:
             raise ValueError(f"n_actions must be at least 2, got {self.n_actions}")
 
@@ -187,9 +186,7 @@ class LinearGaussianPolicy:
 
     def __post_init__(self) -> None:
         for name in ("n_features", "action_dim"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or value <= 0:
-                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+            check_positive_int(name, getattr(self, name))
         if not (math.isfinite(self.noise_std) and self.noise_std > 0):
             raise ValueError(f"noise_std must be a positive finite number, got {self.noise_std!r}")
         if not self.low < self.high:
@@ -233,6 +230,19 @@ class LinearGaussianPolicy:
 
 
 Policy = SoftmaxPolicy | LinearGaussianPolicy
+
+
+def parametric_controller(policy: Policy, theta: FloatArray, core: BatchedCore) -> Controller:
+    """The stochastic policy π_θ as a controller (actions sampled, as the policy defines)."""
+    theta = np.array(theta, dtype=np.float64)
+
+    def act(obs: FloatArray, rng: np.random.Generator) -> NDArray[Any]:
+        phi = core.features(obs)
+        return policy.env_action(
+            policy.sample(np.broadcast_to(theta, (len(obs), theta.size)), phi, rng)
+        )
+
+    return act
 
 
 def policy_for(core: Any, noise_std: float = 0.1) -> Policy:

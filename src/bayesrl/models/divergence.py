@@ -63,8 +63,9 @@ import torch
 from numpy.typing import ArrayLike, NDArray
 from torch.utils.checkpoint import checkpoint
 
-from bayesrl.policies.parametric import LinearGaussianPolicy, Policy, SoftmaxPolicy
-from bayesrl.policies.rollout import Trajectories
+from bayesrl.envs.rollout import Trajectories
+from bayesrl.models.policy import LinearGaussianPolicy, Policy, SoftmaxPolicy
+from bayesrl.utils import check_positive_int
 
 #: ``features(observations ... x obs_dim) -> ... x n_features``: φ(s), e.g. ``core.features``.
 FeatureFn = Callable[[NDArray[np.float64]], NDArray[np.float64]]
@@ -170,7 +171,7 @@ class TrajectoryBank:
         """Build a bank from roll-outs; every row of each record's ``theta`` is a policy.
 
         Args:
-            trajectories: one :class:`~bayesrl.policies.rollout.Trajectories` (its
+            trajectories: one :class:`~bayesrl.envs.rollout.Trajectories` (its
                 ``theta_index`` says which of its P policies generated each episode) or a
                 sequence of them (e.g. one per observed policy); policies are numbered in
                 order, record by record.
@@ -439,9 +440,9 @@ def trajectory_log_likelihood(
     Thesis sec. 5.2.2: the start-state and transition terms of log P(ξ | θ) do not depend on
     θ and cancel in every ratio the estimators use, so they are left out.
 
-    For a :class:`~bayesrl.policies.parametric.LinearGaussianPolicy` the sum is computed
+    For a :class:`~bayesrl.models.policy.LinearGaussianPolicy` the sum is computed
     exactly from per-trajectory sufficient statistics (a quadratic form in θ), without
-    touching the T steps again. For a :class:`~bayesrl.policies.parametric.SoftmaxPolicy`
+    touching the T steps again. For a :class:`~bayesrl.models.policy.SoftmaxPolicy`
     the linear part is a per-trajectory statistic and the normaliser is one matrix product
     over the M real (unpadded) steps. Any other policy class goes through
     ``policy.log_prob`` on the padded steps.
@@ -469,8 +470,7 @@ def trajectory_log_likelihood(
     """
     theta = _as_theta(policy, theta)
     _check_bank(policy, bank)
-    if isinstance(max_elements, bool) or not isinstance(max_elements, int) or max_elements <= 0:
-        raise ValueError(f"max_elements must be a positive integer, got {max_elements!r}")
+    check_positive_int("max_elements", max_elements)
     flat = theta.reshape(-1, policy.dim)
     if isinstance(policy, LinearGaussianPolicy):
         return _gaussian_log_likelihood(policy, bank, flat).reshape(
@@ -618,7 +618,8 @@ def new_policy_divergence(
 
     >>> import numpy as np
     >>> from bayesrl.envs import MountainCarCore
-    >>> from bayesrl.policies import policy_for, rollout
+    >>> from bayesrl.envs.rollout import rollout
+    >>> from bayesrl.models.policy import policy_for
     >>> core = MountainCarCore(max_steps=20)
     >>> policy = policy_for(core)
     >>> rng = np.random.default_rng(0)

@@ -10,7 +10,7 @@ import torch
 from scipy.stats import chisquare
 
 from bayesrl.envs import make_core
-from bayesrl.policies import LinearGaussianPolicy, SoftmaxPolicy, policy_for
+from bayesrl.models.policy import LinearGaussianPolicy, SoftmaxPolicy, policy_for
 
 POLICIES = [
     SoftmaxPolicy(n_features=8, n_actions=2),

@@ -1,23 +1,59 @@
-"""Batched roll-outs of parametric policies on a :class:`~bayesrl.envs.core.BatchedCore`.
+"""The roll-out engine: batched episodes of policies and controllers on a batched core.
 
 :func:`rollout` simulates ``n_episodes`` trajectories for each of P parameter vectors in one
 batch of P·n systems and returns a :class:`Trajectories` record: the data every model family
 of the library consumes (returns for the return GP, action log-probabilities for the
 behaviour-based kernel and importance sampling, transitions for learned linear models,
-trajectory pairs for preference queries).
+trajectory pairs for preference queries). :func:`simulate` is the engine behind it and runs
+any controller; :func:`run_controller` and :func:`evaluate` run a :data:`Controller`;
+:class:`FixedStartCore` with :func:`rollout_from` / :func:`controller_from` start episodes
+from chosen states (the K-step trajectories of preference queries, ch. 6).
+
+The engine needs of a policy class only what :class:`ParametricPolicy` names; the thesis's
+classes (:mod:`bayesrl.models.policy`) provide it.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
-from bayesrl.envs.core import BatchedCore, FloatArray, check_positive_int
-from bayesrl.policies.parametric import Policy
+from bayesrl.envs.core import BatchedCore, Controller, StepResult
+from bayesrl.utils import FloatArray, check_positive_int
+
+
+class ParametricPolicy(Protocol):
+    """What the engine needs of a parametric policy class π_θ (``d`` parameters).
+
+    Satisfied by :class:`~bayesrl.models.policy.SoftmaxPolicy` and
+    :class:`~bayesrl.models.policy.LinearGaussianPolicy`.
+    """
+
+    @property
+    def dim(self) -> int:
+        """The number of parameters d."""
+        ...
+
+    @property
+    def n_features(self) -> int:
+        """The length of φ(s) the policy acts on."""
+        ...
+
+    def sample(self, theta: FloatArray, phi: FloatArray, rng: np.random.Generator) -> Any:
+        """Actions for parameters ``... x d`` and features ``... x n_features``."""
+        ...
+
+    def env_action(self, actions: Any) -> Any:
+        """The actions passed to the environment."""
+        ...
+
+    def log_prob(self, theta: Any, phi: Any, actions: Any) -> Any:
+        """log π(a | s, θ)."""
+        ...
 
 
 @dataclass(frozen=True)
@@ -100,7 +136,7 @@ ActFn = Callable[
 
 def rollout(
     core: BatchedCore,
-    policy: Policy,
+    policy: ParametricPolicy,
     theta: FloatArray,
     n_episodes: int,
     rng: np.random.Generator,
@@ -110,8 +146,8 @@ def rollout(
 
     Args:
         core: the environment's batched core.
-        policy: a :class:`~bayesrl.policies.parametric.SoftmaxPolicy` or
-            :class:`~bayesrl.policies.parametric.LinearGaussianPolicy` on ``core.features``.
+        policy: a policy class on ``core.features``, e.g.
+            :class:`~bayesrl.models.policy.SoftmaxPolicy`.
         theta: ``d`` or ``P x d`` parameter vectors.
         n_episodes: episodes per parameter vector.
         rng: the only source of randomness (start states, actions, dynamics noise).
@@ -123,7 +159,7 @@ def rollout(
 
     >>> import numpy as np
     >>> from bayesrl.envs import MountainCarCore
-    >>> from bayesrl.policies import SoftmaxPolicy
+    >>> from bayesrl.models.policy import SoftmaxPolicy
     >>> core = MountainCarCore()
     >>> policy = SoftmaxPolicy(n_features=core.n_features, n_actions=2)
     >>> traj = rollout(core, policy, np.zeros((3, policy.dim)), 4, np.random.default_rng(0))
@@ -219,3 +255,136 @@ def simulate(
         theta=theta,
         theta_index=theta_index,
     )
+
+
+def run_controller(
+    core: BatchedCore,
+    controller: Controller,
+    n_episodes: int,
+    rng: np.random.Generator,
+    horizon: int | None = None,
+) -> Trajectories:
+    """``n_episodes`` episodes of ``controller`` in one batch (log-probabilities recorded 0)."""
+
+    def act(
+        rows: NDArray[np.int64], obs: FloatArray, rng: np.random.Generator
+    ) -> tuple[NDArray[Any], NDArray[Any], FloatArray]:
+        a = controller(obs, rng)
+        return a, a, np.zeros(len(rows))
+
+    return simulate(core, act, n_episodes, rng, horizon)
+
+
+def evaluate(
+    core: BatchedCore,
+    controller: Controller,
+    n_episodes: int,
+    rng: np.random.Generator,
+    horizon: int | None = None,
+    gamma: float = 1.0,
+) -> float:
+    """Mean return of ``n_episodes`` fresh episodes of ``controller``, in one batch."""
+    return float(run_controller(core, controller, n_episodes, rng, horizon).returns(gamma).mean())
+
+
+class FixedStartCore(BatchedCore):
+    """A core whose ``reset`` returns given start states: roll-outs from chosen states.
+
+    The roll-out engine draws start states from ``core.reset``; queries start from states of
+    P̂0 (sec. 6.3), so this wrapper hands ``starts`` (``B x state_dim``, one per system) to
+    it and delegates everything else to ``core``.
+    """
+
+    def __init__(self, core: BatchedCore, starts: FloatArray, max_steps: int) -> None:
+        self.core = core
+        self.starts = np.asarray(starts, dtype=np.float64)
+        self.observation_space = core.observation_space
+        self.action_space = core.action_space
+        self.n_features = core.n_features
+        self.max_steps = max_steps
+        self.observation_names = core.observation_names  # type: ignore[misc]
+
+    def reset(self, n: int, rng: np.random.Generator) -> FloatArray:
+        if n != len(self.starts):
+            raise ValueError(f"FixedStartCore holds {len(self.starts)} start states, asked {n}")
+        return self.starts.copy()
+
+    def step(self, state: FloatArray, action: NDArray[Any], rng: np.random.Generator) -> StepResult:
+        return self.core.step(state, action, rng)
+
+    def observe(self, state: FloatArray) -> FloatArray:
+        return self.core.observe(state)
+
+    def features(self, obs: FloatArray) -> FloatArray:
+        return self.core.features(obs)
+
+    def terminal(self, obs: FloatArray) -> NDArray[np.bool_]:
+        return self.core.terminal(obs)
+
+    def validate_action(self, action: Any, n: int) -> NDArray[Any]:
+        return self.core.validate_action(action, n)
+
+
+def pad_trajectories(traj: Trajectories, K: int) -> Trajectories:
+    """``traj`` with its time axis padded to exactly K steps (episodes that all ended early).
+
+    Padding repeats the final observation and adds masked, zero actions and log-probs, the
+    engine's own filler convention.
+    """
+    t = traj.rewards.shape[1]
+    if t == K:
+        return traj
+    extra = K - t
+    obs = np.concatenate([traj.observations, np.repeat(traj.observations[:, -1:], extra, 1)], 1)
+    act = np.concatenate(
+        [
+            traj.actions,
+            np.zeros((len(traj.actions), extra, *traj.actions.shape[2:]), traj.actions.dtype),
+        ],
+        1,
+    )
+    zeros = np.zeros((traj.n_episodes, extra))
+    return Trajectories(
+        observations=obs,
+        actions=act,
+        rewards=np.concatenate([traj.rewards, zeros], 1),
+        log_probs=np.concatenate([traj.log_probs, zeros], 1),
+        mask=np.concatenate([traj.mask, zeros.astype(bool)], 1),
+        terminated=traj.terminated,
+        theta=traj.theta,
+        theta_index=traj.theta_index,
+    )
+
+
+def rollout_from(
+    core: BatchedCore,
+    policy: ParametricPolicy,
+    thetas: FloatArray,
+    starts: FloatArray,
+    K: int,
+    rng: np.random.Generator,
+) -> Trajectories:
+    """One K-step trajectory of π_θb from start state b, for every row b, in one batch.
+
+    The learner's strong simulator of sec. 6.1: ``thetas`` ``B x d`` and ``starts``
+    ``B x state_dim``; the result has exactly K steps (padded where episodes ended).
+    """
+    K = check_positive_int("K", K)
+    thetas = np.atleast_2d(thetas)
+    if len(thetas) != len(starts):
+        raise ValueError(f"need one start state per policy, got {len(thetas)} and {len(starts)}")
+    traj = rollout(FixedStartCore(core, starts, K), policy, thetas, 1, rng, K)
+    return pad_trajectories(traj, K)
+
+
+def controller_from(
+    core: BatchedCore,
+    controller: Controller,
+    starts: FloatArray,
+    K: int,
+    rng: np.random.Generator,
+) -> Trajectories:
+    """One K-step trajectory of a controller ``(obs, rng) -> actions`` from each start state."""
+    K = check_positive_int("K", K)
+    traj = run_controller(FixedStartCore(core, starts, K), controller, len(starts), rng, K)
+    return pad_trajectories(traj, K)

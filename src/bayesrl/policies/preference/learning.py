@@ -1,0 +1,169 @@
+"""The active preference learners of ch. 6: select a query, ask the expert, update; repeat.
+
+:func:`preference_learning` runs Random, QBD or EBC (:mod:`~bayesrl.policies.preference.queries`)
+against the PyMC posterior of :mod:`bayesrl.inference.preference`;
+:func:`pairwise_gp_learning` is the peer a user might reach for, BoTorch's ``PairwiseGP``
+(probit preference likelihood, Chu & Ghahramani 2005) over policy parameters with the
+analytic EUBO acquisition (Lin et al. 2022), asking the same expert about the same kind of
+queries.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from bayesrl.inference.preference import PreferencePosterior, UpdateDiagnostics
+from bayesrl.models.preference import TrajectoryPreferenceQuery
+from bayesrl.policies.preference.domains import PreferenceDomain
+from bayesrl.policies.preference.expert import AutomatedExpert
+from bayesrl.policies.preference.queries import SELECTORS, QuerySettings, paired_queries
+from bayesrl.utils import FloatArray, check_positive_int
+
+
+@dataclass(frozen=True)
+class PreferenceCheckpoint:
+    """The learner after ``n_queries`` answered queries.
+
+    Attributes:
+        n_queries: queries answered so far.
+        theta_map: the MAP policy (highest-energy posterior draw, sec. 6.4.1).
+        theta_mean: the posterior-mean policy (None for ``pairwise-gp``).
+        select_seconds, update_seconds: wall time of the last selection and update.
+        diagnostics: the last posterior update's R-hat/ESS (None before the first).
+        info: strategy-specific scalars of the last selection.
+    """
+
+    n_queries: int
+    theta_map: FloatArray
+    theta_mean: FloatArray | None
+    select_seconds: float = 0.0
+    update_seconds: float = 0.0
+    diagnostics: UpdateDiagnostics | None = None
+    info: dict[str, float] = field(default_factory=dict)
+
+
+def preference_learning(
+    domain: PreferenceDomain,
+    strategy: Literal["random", "qbd", "ebc"],
+    settings: QuerySettings,
+    n_queries: int,
+    rng: np.random.Generator,
+    progress: bool = False,
+) -> Iterator[PreferenceCheckpoint]:
+    """Active policy learning from TPQs: select, ask the expert, update; repeat.
+
+    Yields a checkpoint before the first query (the prior) and after each answer.
+    """
+    if strategy not in SELECTORS:
+        raise ValueError(f"strategy must be one of {', '.join(SELECTORS)}, got {strategy!r}")
+    settings.validate()
+    n_queries = check_positive_int("n_queries", n_queries)
+    select = SELECTORS[strategy]
+    posterior = PreferencePosterior(
+        domain.bank_spec,
+        settings.prior_mu,
+        settings.prior_sigma,
+        settings.sigma_r,
+        settings.sampler,
+        rng,
+    )
+    expert = AutomatedExpert(domain, settings.sigma_r, settings.expert_sims)
+    queries: list[TrajectoryPreferenceQuery] = []
+    responses: list[int] = []
+    yield PreferenceCheckpoint(0, posterior.map_theta, posterior.mean_theta)
+    for n in tqdm(range(1, n_queries + 1), desc=strategy, leave=False, disable=not progress):
+        t0 = time.perf_counter()
+        query, info = select(domain, posterior, settings, rng)  # 1. choose the TPQ
+        t1 = time.perf_counter()
+        queries.append(query)
+        responses.append(expert.answer(query, rng))  # 2. ask the expert
+        diag = posterior.update(queries, np.asarray(responses))  # 3. refit P(θ* | D)
+        yield PreferenceCheckpoint(
+            n,
+            posterior.map_theta,
+            posterior.mean_theta,
+            t1 - t0,
+            time.perf_counter() - t1,
+            diag,
+            info,
+        )
+
+
+def pairwise_gp_learning(
+    domain: PreferenceDomain,
+    settings: QuerySettings,
+    n_queries: int,
+    rng: np.random.Generator,
+    progress: bool = False,
+) -> Iterator[PreferenceCheckpoint]:
+    """The BoTorch peer: ``PairwiseGP`` utility over θ, next pair by analytic EUBO.
+
+    Each query shows the expert K-step trajectories of two policies from a start state of
+    P̂0 (as Random/QBD/EBC do); the answer is a comparison of the two θ. The GP (probit
+    likelihood, Laplace approximation, inputs normalised to the prior's ±3σ box) is refitted
+    by ``fit_gpytorch_mll`` on ``PairwiseLaplaceMarginalLogLikelihood``; the next pair is the
+    best of ``n_candidates`` pairs (prior draws and the current best θ) under
+    ``AnalyticExpectedUtilityOfBestOption``. The recommended policy is the compared θ of
+    highest posterior-mean utility.
+    """
+    import torch
+    from botorch.acquisition.preference import AnalyticExpectedUtilityOfBestOption
+    from botorch.fit import fit_gpytorch_mll
+    from botorch.models.pairwise_gp import PairwiseGP, PairwiseLaplaceMarginalLogLikelihood
+    from botorch.models.transforms.input import Normalize
+    from linear_operator.utils.warnings import NumericalWarning
+
+    settings.validate()
+    n_queries = check_positive_int("n_queries", n_queries)
+    d = domain.policy.dim
+    box = 3.0 * settings.prior_sigma
+    bounds = torch.tensor([[settings.prior_mu - box] * d, [settings.prior_mu + box] * d])
+    expert = AutomatedExpert(domain, settings.sigma_r, settings.expert_sims)
+
+    def prior(n: int) -> FloatArray:
+        return settings.prior_mu + settings.prior_sigma * rng.standard_normal((n, d))
+
+    xs: list[FloatArray] = []
+    comparisons: list[list[int]] = []
+    best = prior(1)[0]
+    yield PreferenceCheckpoint(0, best.copy(), None)
+    pair = prior(2)
+    for n in tqdm(range(1, n_queries + 1), desc="pairwise-gp", leave=False, disable=not progress):
+        t0 = time.perf_counter()
+        start = domain.start_sampler(1, rng)
+        query = paired_queries(domain, start, pair[:1], pair[1:], rng)[0]
+        y = expert.answer(query, rng)
+        xs.extend(pair)
+        i, j = len(xs) - 2, len(xs) - 1
+        comparisons.append([i, j] if y == 1 else [j, i])
+        train_x = torch.tensor(np.stack(xs), dtype=torch.float64)
+        model = PairwiseGP(
+            train_x,
+            torch.tensor(comparisons, dtype=torch.long),
+            input_transform=Normalize(d, bounds=bounds.double()),
+        )
+        # Near-singular Laplace Hessians get jitter: expected, silenced for this block only.
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", NumericalWarning)
+            fit_gpytorch_mll(PairwiseLaplaceMarginalLogLikelihood(model.likelihood, model))
+            with torch.no_grad():
+                utility = model.posterior(train_x).mean.squeeze(-1).numpy()  # type: ignore[attr-defined]
+            best = xs[int(np.argmax(utility))]
+            t1 = time.perf_counter()
+            # Next pair: the incumbent against fresh prior draws, and random prior pairs.
+            cand = prior(2 * settings.n_candidates).reshape(settings.n_candidates, 2, d)
+            cand[: settings.n_candidates // 2, 0] = best
+            acq = AnalyticExpectedUtilityOfBestOption(pref_model=model)
+            with torch.no_grad():
+                values = acq(torch.tensor(cand, dtype=torch.float64)).numpy()
+        pair = cand[int(np.argmax(values))]
+        yield PreferenceCheckpoint(
+            n, np.array(best), None, time.perf_counter() - t1, t1 - t0, None, {}
+        )
