@@ -186,3 +186,40 @@ def test_unknown_environment_id() -> None:
 def test_step_before_reset() -> None:
     with pytest.raises(RuntimeError, match="reset"):
         gym.make("bayesrl/MountainCar-v0").unwrapped.step(0)
+
+
+@pytest.mark.parametrize("env_id", ENV_IDS)
+def test_each_core_carries_its_domain_knowledge(env_id: str) -> None:
+    """The boxes, the reference controller and (ch. 6 domains) the query starts live on the
+    core and fit its own spaces: what the baselines, the demo and the preference learners
+    read from it instead of tables of their own."""
+    core = make_core(env_id)
+    rng = np.random.default_rng(4)
+    obs = core.observe(core.reset(32, rng))
+    for low, high in (core.observation_box(), core.typical_box()):
+        assert low.shape == high.shape == core.observation_space.shape
+        assert np.all(np.isfinite(low)) and np.all(low < high)
+    low, high = core.observation_box()
+    assert np.all((obs >= low) & (obs <= high))  # start observations lie inside the box
+    actions = core.reference_controller()(obs, rng)
+    core.validate_action(actions, 32)
+    if core.preference_task is None:
+        with pytest.raises(ValueError, match="start states"):
+            core.query_starts(2, rng)
+        return
+    task_core = make_core(env_id, **core.preference_task.kwargs)
+    starts = task_core.query_starts(16, rng)
+    assert starts.shape == task_core.reset(16, rng).shape
+    result = task_core.step(
+        starts, task_core.reference_controller()(task_core.observe(starts), rng), rng
+    )
+    assert np.all(np.isfinite(result.state))
+    assert task_core.kernel_actions is not None
+    assert len(task_core.kernel_actions) == task_core.action_space.n
+
+
+def test_hand_model_features_exist_only_where_a_domain_defines_them() -> None:
+    have = {env_id for env_id in ENV_IDS if make_core(env_id).hand_model_features() is not None}
+    assert have == {"bayesrl/MountainCar-v0"}
+    features = make_core("bayesrl/MountainCar-v0").hand_model_features()
+    assert features(np.array([[-0.5, 0.01]]), np.array([1])).shape == (1, 5)

@@ -6,6 +6,7 @@ batched core of the same environment for vectorised roll-outs.
 
 from __future__ import annotations
 
+import importlib
 from typing import Any
 
 import gymnasium as gym
@@ -23,14 +24,26 @@ from bayesrl.envs.core import BatchedCore, CoreEnv, StepResult
 from bayesrl.envs.mountain_car import MountainCarCore, MountainCarEnv, mountain_car_features
 from bayesrl.envs.planar_arm import PlanarArmCore, PlanarArmEnv, planar_arm_features
 
-#: Registered id -> (Gymnasium env class, batched core class).
+#: The registry, one line per domain: id -> (module, Gymnasium env class, batched core class).
+#: A domain is its module; registering it here is the only other change it needs.
+REGISTRY: dict[str, tuple[str, str, str]] = {
+    "bayesrl/MountainCar-v0": ("bayesrl.envs.mountain_car", "MountainCarEnv", "MountainCarCore"),
+    "bayesrl/Acrobot-v0": ("bayesrl.envs.acrobot", "AcrobotEnv", "AcrobotCore"),
+    "bayesrl/CartPole-v0": ("bayesrl.envs.cartpole", "CartPoleEnv", "CartPoleCore"),
+    "bayesrl/PlanarArm-v0": ("bayesrl.envs.planar_arm", "PlanarArmEnv", "PlanarArmCore"),
+    "bayesrl/Bicycle-v0": ("bayesrl.envs.bicycle", "BicycleEnv", "BicycleCore"),
+    "bayesrl/ColoredMaze-v0": ("bayesrl.envs.colored_maze", "ColoredMazeEnv", "ColoredMazeCore"),
+}
+
+
+def _resolve(module: str, env: str, core: str) -> tuple[type[CoreEnv], type[BatchedCore]]:
+    loaded = importlib.import_module(module)
+    return getattr(loaded, env), getattr(loaded, core)
+
+
+#: Registered id -> (Gymnasium env class, batched core class), resolved from :data:`REGISTRY`.
 ENVIRONMENTS: dict[str, tuple[type[CoreEnv], type[BatchedCore]]] = {
-    "bayesrl/MountainCar-v0": (MountainCarEnv, MountainCarCore),
-    "bayesrl/Acrobot-v0": (AcrobotEnv, AcrobotCore),
-    "bayesrl/CartPole-v0": (CartPoleEnv, CartPoleCore),
-    "bayesrl/PlanarArm-v0": (PlanarArmEnv, PlanarArmCore),
-    "bayesrl/Bicycle-v0": (BicycleEnv, BicycleCore),
-    "bayesrl/ColoredMaze-v0": (ColoredMazeEnv, ColoredMazeCore),
+    env_id: _resolve(*entry) for env_id, entry in REGISTRY.items()
 }
 
 
@@ -55,6 +68,7 @@ def register_envs() -> None:
 
 __all__ = [
     "ENVIRONMENTS",
+    "REGISTRY",
     "AcrobotCore",
     "AcrobotEnv",
     "BatchedCore",

@@ -86,8 +86,9 @@ class BatchedCore(abc.ABC):
     n_features: int
     #: Names of the observation components, for plots and feature documentation.
     observation_names: ClassVar[tuple[str, ...]]
-    #: The short name experiments use for the domain (``"mountain-car"``, ``"arm"``, …).
-    name: ClassVar[str]
+    #: The short name experiments use for the domain (``"mountain-car"``, ``"arm"``, …);
+    #: empty for cores that no experiment names (wrappers take their core's).
+    name: ClassVar[str] = ""
     #: ``n_actions x act_dim``: the real vector of each discrete action in the state-action
     #: kernel of ch. 6 (sec. 6.4.1); ``None`` where the domain is not a preference benchmark.
     kernel_actions: ClassVar[FloatArray | None] = None
@@ -196,6 +197,60 @@ class BatchedCore(abc.ABC):
         if np.any(bad):
             raise ValueError(f"action out of range: expected {what}, got {arr[bad][:5].tolist()}")
         return arr
+
+
+class CoreWrapper(BatchedCore):
+    """A core that delegates everything to ``core``; subclasses override what they change.
+
+    The batched analogue of :class:`gymnasium.Wrapper`: spaces, features, the terminal set,
+    action validation, the episode cap and the domain's own knowledge (boxes, reference
+    controller, query starts, model features) are ``core``'s unless overridden.
+    """
+
+    def __init__(self, core: BatchedCore, max_steps: int | None = None) -> None:
+        self.core = core
+        self.observation_space = core.observation_space
+        self.action_space = core.action_space
+        self.n_features = core.n_features
+        self.max_steps = core.max_steps if max_steps is None else max_steps
+        self.observation_names = core.observation_names  # type: ignore[misc]
+        self.name = core.name  # type: ignore[misc]
+
+    def reset(self, n: int, rng: np.random.Generator) -> FloatArray:
+        return self.core.reset(n, rng)
+
+    def step(self, state: FloatArray, action: NDArray[Any], rng: np.random.Generator) -> StepResult:
+        return self.core.step(state, action, rng)
+
+    def observe(self, state: FloatArray) -> FloatArray:
+        return self.core.observe(state)
+
+    def features(self, obs: FloatArray) -> FloatArray:
+        return self.core.features(obs)
+
+    def terminal(self, obs: FloatArray) -> NDArray[np.bool_]:
+        return self.core.terminal(obs)
+
+    def info(self, state: FloatArray) -> dict[str, FloatArray]:
+        return self.core.info(state)
+
+    def validate_action(self, action: Any, n: int) -> NDArray[Any]:
+        return self.core.validate_action(action, n)
+
+    def observation_box(self) -> tuple[FloatArray, FloatArray]:
+        return self.core.observation_box()
+
+    def typical_box(self) -> tuple[FloatArray, FloatArray]:
+        return self.core.typical_box()
+
+    def reference_controller(self) -> Controller:
+        return self.core.reference_controller()
+
+    def query_starts(self, n: int, rng: np.random.Generator) -> FloatArray:
+        return self.core.query_starts(n, rng)
+
+    def hand_model_features(self) -> Callable[[FloatArray, NDArray[Any]], FloatArray] | None:
+        return self.core.hand_model_features()
 
 
 def _finite_box(core: BatchedCore, what: str) -> tuple[FloatArray, FloatArray]:

@@ -22,7 +22,7 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from bayesrl.envs.core import BatchedCore, Controller, StepResult
+from bayesrl.envs.core import BatchedCore, Controller, CoreWrapper
 from bayesrl.utils import FloatArray, check_positive_int
 
 
@@ -287,7 +287,7 @@ def evaluate(
     return float(run_controller(core, controller, n_episodes, rng, horizon).returns(gamma).mean())
 
 
-class FixedStartCore(BatchedCore):
+class FixedStartCore(CoreWrapper):
     """A core whose ``reset`` returns given start states: roll-outs from chosen states.
 
     The roll-out engine draws start states from ``core.reset``; queries start from states of
@@ -296,33 +296,13 @@ class FixedStartCore(BatchedCore):
     """
 
     def __init__(self, core: BatchedCore, starts: FloatArray, max_steps: int) -> None:
-        self.core = core
+        super().__init__(core, max_steps)
         self.starts = np.asarray(starts, dtype=np.float64)
-        self.observation_space = core.observation_space
-        self.action_space = core.action_space
-        self.n_features = core.n_features
-        self.max_steps = max_steps
-        self.observation_names = core.observation_names  # type: ignore[misc]
 
     def reset(self, n: int, rng: np.random.Generator) -> FloatArray:
         if n != len(self.starts):
             raise ValueError(f"FixedStartCore holds {len(self.starts)} start states, asked {n}")
         return self.starts.copy()
-
-    def step(self, state: FloatArray, action: NDArray[Any], rng: np.random.Generator) -> StepResult:
-        return self.core.step(state, action, rng)
-
-    def observe(self, state: FloatArray) -> FloatArray:
-        return self.core.observe(state)
-
-    def features(self, obs: FloatArray) -> FloatArray:
-        return self.core.features(obs)
-
-    def terminal(self, obs: FloatArray) -> NDArray[np.bool_]:
-        return self.core.terminal(obs)
-
-    def validate_action(self, action: Any, n: int) -> NDArray[Any]:
-        return self.core.validate_action(action, n)
 
 
 def pad_trajectories(traj: Trajectories, K: int) -> Trajectories:

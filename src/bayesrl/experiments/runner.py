@@ -29,6 +29,7 @@ from tqdm.auto import tqdm
 from bayesrl.errors import ConfigError
 from bayesrl.experiments.base import CellResult, Experiment, config_from_dict, config_to_dict
 from bayesrl.experiments.store import ResultsStore
+from bayesrl.utils import check_positive_int
 
 BACKENDS = ("local", "ray")
 
@@ -104,10 +105,8 @@ def run_experiment(
             results of another config — before anything is written.
     """
     experiment.check_algorithms(algorithms)
-    if runs <= 0:
-        raise ConfigError(f"--runs must be a positive integer, got {runs}")
-    if workers <= 0:
-        raise ConfigError(f"--workers must be a positive integer, got {workers}")
+    check_positive_int("--runs", runs, ConfigError)
+    check_positive_int("--workers", workers, ConfigError)
     if backend not in BACKENDS:
         raise ConfigError(f"--backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
     store = ResultsStore(out)

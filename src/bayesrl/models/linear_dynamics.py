@@ -24,7 +24,7 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
-from bayesrl.envs.core import BatchedCore, StepResult
+from bayesrl.envs.core import BatchedCore, CoreWrapper, StepResult
 from bayesrl.utils import FloatArray, check_choice
 
 FEATURE_KINDS = ("poor", "hand")
@@ -247,7 +247,7 @@ class LinearDynamicsModel:
         return next_obs, psi @ self.reward_weights
 
 
-class LearnedCore(BatchedCore):
+class LearnedCore(CoreWrapper):
     """A fitted :class:`LinearDynamicsModel` as a batched core: the MBOA simulator.
 
     Transitions and rewards are the model's (eq. 5.4); the features φ(s), the terminal set
@@ -264,13 +264,8 @@ class LearnedCore(BatchedCore):
                 f"model predicts {model.obs_dim}-dimensional observations, "
                 f"the core has {task.observation_space.shape[0]}"
             )
+        super().__init__(task)
         self.model = model
-        self.task = task
-        self.observation_space = task.observation_space
-        self.action_space = task.action_space
-        self.max_steps = task.max_steps
-        self.n_features = task.n_features
-        self.observation_names = task.observation_names  # type: ignore[misc]
 
     def reset(self, n: int, rng: np.random.Generator) -> FloatArray:
         starts = self.model.start_observations
@@ -278,16 +273,10 @@ class LearnedCore(BatchedCore):
 
     def step(self, state: FloatArray, action: NDArray[Any], rng: np.random.Generator) -> StepResult:
         next_obs, reward = self.model.predict(state, action)
-        return StepResult(next_obs, reward, np.asarray(self.task.terminal(next_obs)))
+        return StepResult(next_obs, reward, np.asarray(self.core.terminal(next_obs)))
 
     def observe(self, state: FloatArray) -> FloatArray:
         return state
 
-    def features(self, obs: FloatArray) -> FloatArray:
-        return self.task.features(obs)
-
-    def terminal(self, obs: FloatArray) -> NDArray[np.bool_]:
-        return self.task.terminal(obs)
-
-    def validate_action(self, action: Any, n: int) -> NDArray[Any]:
-        return self.task.validate_action(action, n)
+    def info(self, state: FloatArray) -> dict[str, FloatArray]:
+        return {}

@@ -44,7 +44,7 @@ from bayesrl.policies.baselines.q_cmac import (
     tile_coder,
 )
 from bayesrl.policies.learners import Checkpoint, PolicySearchProblem
-from bayesrl.utils import FloatArray, check_choice, check_positive_int
+from bayesrl.utils import FloatArray, check_choice, check_integer, check_positive_int
 
 
 @dataclass(frozen=True)
@@ -76,14 +76,7 @@ class DynaQSettings:
     def __post_init__(self) -> None:
         if not isinstance(self.q, QCMACSettings):
             raise ValueError(f"q must be a QCMACSettings, got {self.q!r}")
-        if (
-            isinstance(self.planning_samples, bool)
-            or not isinstance(self.planning_samples, int | np.integer)
-            or self.planning_samples < 0
-        ):
-            raise ValueError(
-                f"planning_samples must be a non-negative integer, got {self.planning_samples!r}"
-            )
+        check_integer("planning_samples", self.planning_samples, 0)
         check_positive_int("planning_batch", self.planning_batch)
         check_choice("model_features", self.model_features, FEATURE_KINDS)
 

@@ -72,8 +72,11 @@ def make_domain(name: str, K: int = 0, horizon: int = 0) -> PreferenceDomain:
     h = task.horizon if horizon == 0 else check_positive_int("horizon", horizon)
     core = make_core(env_id, **task.kwargs)
     policy = policy_for(core)
-    assert isinstance(policy, SoftmaxPolicy)
-    assert core.kernel_actions is not None
+    if not isinstance(policy, SoftmaxPolicy) or core.kernel_actions is None:
+        raise ValueError(
+            f"{type(core).__name__} declares a preference_task but needs discrete actions "
+            f"(a softmax policy) and kernel_actions to be a preference benchmark"
+        )
     return PreferenceDomain(
         name=name,
         core=core,
