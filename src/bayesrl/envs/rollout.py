@@ -190,6 +190,52 @@ def rollout(
     return simulate(core, act, len(theta_index), rng, horizon, thetas, theta_index)
 
 
+#: ``on_step(t, rows, actions, rewards, log_probs, obs, terminated)``, called by
+#: :func:`step_episodes` after step t of the live systems ``rows``: their recorded actions,
+#: rewards, log-probabilities and terminal flags, and the observations of *every* system
+#: (``batch x obs_dim``; finished systems keep their last observation).
+StepFn = Callable[
+    [int, NDArray[np.int64], NDArray[Any], FloatArray, FloatArray, FloatArray, NDArray[np.bool_]],
+    None,
+]
+
+
+def step_episodes(
+    core: BatchedCore,
+    act: ActFn,
+    batch: int,
+    rng: np.random.Generator,
+    horizon: int,
+    on_step: StepFn,
+) -> FloatArray:
+    """The engine's loop: step ``batch`` episodes of ``act`` on ``core`` until all end.
+
+    Draws from ``rng`` in a fixed order: ``core.reset`` for all systems, then at every step
+    the controller's draws and the core's noise for the systems still running. Systems that
+    finish are no longer stepped; ``on_step`` sees each step's outcome (what to keep is its
+    business: :func:`simulate` keeps everything, a model roll-out only the returns).
+
+    Returns:
+        ``batch x obs_dim`` the first observations.
+    """
+    state = core.reset(batch, rng)
+    obs = core.observe(state).copy()
+    first = obs.copy()
+    done = np.zeros(batch, dtype=bool)
+    for t in range(horizon):
+        rows = np.flatnonzero(~done)
+        if rows.size == 0:
+            break
+        a, env_a, logp = act(rows, obs[rows], rng)
+        env_a = core.validate_action(env_a, rows.size)
+        result = core.step(state[rows], env_a, rng)
+        state[rows] = result.state
+        obs[rows] = core.observe(result.state)
+        on_step(t, rows, a, result.reward, logp, obs, result.terminated)
+        done[rows] = result.terminated
+    return first
+
+
 def simulate(
     core: BatchedCore,
     act: ActFn,
@@ -204,57 +250,69 @@ def simulate(
     ``act(rows, obs, rng)`` receives the indices of the systems still running and their
     observations and returns the recorded actions, the actions passed to the core and their
     log-probabilities (zeros for a deterministic controller). Systems that finish are no
-    longer stepped. ``theta``/``theta_index`` label the episodes (default: one empty
-    parameter vector for all).
+    longer stepped (:func:`step_episodes`). ``theta``/``theta_index`` label the episodes
+    (default: one empty parameter vector for all).
     """
     batch = check_positive_int("batch", batch)
     horizon = core.max_steps if horizon is None else check_positive_int("horizon", horizon)
     theta = np.zeros((1, 0)) if theta is None else theta
     theta_index = np.zeros(batch, dtype=np.int64) if theta_index is None else theta_index
 
-    state = core.reset(batch, rng)
-    obs = core.observe(state).copy()
-    observations = np.empty((batch, horizon + 1, obs.shape[1]))
-    observations[:, 0] = obs
-    actions: NDArray[Any] | None = None
-    rewards = np.zeros((batch, horizon))
-    log_probs = np.zeros((batch, horizon))
-    mask = np.zeros((batch, horizon), dtype=bool)
-    done = np.zeros(batch, dtype=bool)
-    terminated = np.zeros(batch, dtype=bool)
+    recorder = _Recorder(batch, horizon)
+    first = step_episodes(core, act, batch, rng, horizon, recorder)
+    return recorder.trajectories(first, theta, theta_index)
 
-    steps = 0
-    for t in range(horizon):
-        rows = np.flatnonzero(~done)
-        if rows.size == 0:
-            break
-        steps = t + 1
-        a, env_a, logp = act(rows, obs[rows], rng)
-        if actions is None:
-            actions = np.zeros((batch, horizon, *a.shape[1:]), dtype=a.dtype)
-        env_a = core.validate_action(env_a, rows.size)
-        result = core.step(state[rows], env_a, rng)
-        state[rows] = result.state
-        obs[rows] = core.observe(result.state)
-        observations[:, t + 1] = obs
-        actions[rows, t] = a
-        rewards[rows, t] = result.reward
-        log_probs[rows, t] = logp
-        mask[rows, t] = True
-        terminated[rows] = result.terminated
-        done[rows] = result.terminated
 
-    assert actions is not None
-    return Trajectories(
-        observations=observations[:, : steps + 1],
-        actions=actions[:, :steps],
-        rewards=rewards[:, :steps],
-        log_probs=log_probs[:, :steps],
-        mask=mask[:, :steps],
-        terminated=terminated,
-        theta=theta,
-        theta_index=theta_index,
-    )
+class _Recorder:
+    """:func:`simulate`'s ``on_step``: every step into ``batch x horizon`` arrays."""
+
+    def __init__(self, batch: int, horizon: int) -> None:
+        self.batch, self.horizon, self.steps = batch, horizon, 0
+        self.rewards = np.zeros((batch, horizon))
+        self.log_probs = np.zeros((batch, horizon))
+        self.mask = np.zeros((batch, horizon), dtype=bool)
+        self.terminated = np.zeros(batch, dtype=bool)
+        self.actions: NDArray[Any] | None = None
+        self.observations: FloatArray | None = None
+
+    def __call__(
+        self,
+        t: int,
+        rows: NDArray[np.int64],
+        actions: NDArray[Any],
+        rewards: FloatArray,
+        log_probs: FloatArray,
+        obs: FloatArray,
+        terminated: NDArray[np.bool_],
+    ) -> None:
+        if self.actions is None or self.observations is None:
+            shape = (self.batch, self.horizon)
+            self.actions = np.zeros((*shape, *actions.shape[1:]), dtype=actions.dtype)
+            self.observations = np.empty((self.batch, self.horizon + 1, obs.shape[1]))
+        self.steps = t + 1
+        self.observations[:, t + 1] = obs
+        self.actions[rows, t] = actions
+        self.rewards[rows, t] = rewards
+        self.log_probs[rows, t] = log_probs
+        self.mask[rows, t] = True
+        self.terminated[rows] = terminated
+
+    def trajectories(
+        self, first: FloatArray, theta: FloatArray, theta_index: NDArray[np.int64]
+    ) -> Trajectories:
+        assert self.actions is not None and self.observations is not None
+        self.observations[:, 0] = first
+        steps = self.steps
+        return Trajectories(
+            observations=self.observations[:, : steps + 1],
+            actions=self.actions[:, :steps],
+            rewards=self.rewards[:, :steps],
+            log_probs=self.log_probs[:, :steps],
+            mask=self.mask[:, :steps],
+            terminated=self.terminated,
+            theta=theta,
+            theta_index=theta_index,
+        )
 
 
 def run_controller(

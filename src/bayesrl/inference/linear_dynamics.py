@@ -23,7 +23,7 @@ from gymnasium import spaces
 from numpy.typing import ArrayLike, NDArray
 
 from bayesrl.envs.core import BatchedCore
-from bayesrl.envs.rollout import FixedStartCore, ParametricPolicy, Trajectories, simulate
+from bayesrl.envs.rollout import FixedStartCore, ParametricPolicy, Trajectories, step_episodes
 from bayesrl.models.linear_dynamics import (
     LearnedCore,
     LinearDynamicsModel,
@@ -216,7 +216,8 @@ def model_rollouts(
 ) -> ModelRollouts:
     """Simulate N episodes of π_θ in the learned model for every θ (sec. 5.2.3).
 
-    All P·N systems step together through :func:`~bayesrl.envs.rollout.simulate` on a
+    All P·N systems step together through the roll-out engine
+    (:func:`~bayesrl.envs.rollout.step_episodes`) on a
     :class:`~bayesrl.models.linear_dynamics.LearnedCore`: each step draws actions with
     ``policy.sample`` on ``core.features(obs)``, feeds ``policy.env_action`` of them to
     :meth:`~bayesrl.models.linear_dynamics.LinearDynamicsModel.predict`, and ends the
@@ -296,13 +297,32 @@ def model_rollouts(
         actions = policy.sample(theta[theta_index[rows]], core.features(obs), noise)
         return actions, policy.env_action(actions), np.zeros(len(rows))
 
-    traj = simulate(learned, act, batch, noise, horizon, theta, theta_index)
+    returns = np.zeros(batch)
+    lengths = np.zeros(batch, dtype=np.int64)
+    ended = np.zeros(batch, dtype=bool)
+    final = np.empty((batch, model.obs_dim))
+
+    def accumulate(
+        t: int,
+        rows: NDArray[np.int64],
+        _actions: NDArray[Any],
+        rewards: FloatArray,
+        _log_probs: FloatArray,
+        obs: FloatArray,
+        terminated: NDArray[np.bool_],
+    ) -> None:
+        returns[rows] += gamma**t * rewards
+        lengths[rows] += 1
+        ended[rows] = terminated
+        final[:] = obs
+
+    step_episodes(learned, act, batch, noise, horizon, accumulate)
     shape = (n_theta, n_rollouts)
     return ModelRollouts(
-        returns=traj.returns(gamma).reshape(shape),
-        lengths=traj.lengths.reshape(shape),
-        terminated=traj.terminated.reshape(shape),
-        final_observations=traj.observations[:, -1].reshape((*shape, model.obs_dim)),
+        returns=returns.reshape(shape),
+        lengths=lengths.reshape(shape),
+        terminated=ended.reshape(shape),
+        final_observations=final.reshape((*shape, model.obs_dim)),
     )
 
 
