@@ -9,7 +9,6 @@ settings, with margin.
 from __future__ import annotations
 
 import json
-import math
 import os
 import sys
 from pathlib import Path
@@ -70,25 +69,36 @@ def run_notebook(path: Path) -> dict[str, Any]:
 
 
 def check_ch5(results: dict[str, Any]) -> None:
-    """Numbers measured at the smoke settings (cap 200 steps, 10 episodes), with margin.
+    """Numbers measured at the smoke settings (cap 200 steps, 10 episodes, SEED 2012).
 
     A balancing policy earns about 1200 (200 steps and the 1000 bonus), a dropped pole a few
     tens. Measured (with the return GP's output-scale prior): MBOA's incumbent 1199.5 on its
     one episode, 786 on five fresh ones (it drops the pole from some start states; BOA's
-    incumbent: 992); BOA's GP at its incumbent 1202 ± 46 against 1199.6 observed; fitted β
-    0.21.
+    incumbent: 992); BOA's GP at its incumbent 1202.1 ± 45.7 against 1199.6 observed; fitted
+    β 0.207, MBOA's last β 0.980.
+
+    Bounds are the measured value ± 3 Monte Carlo standard deviations, measured by rerunning
+    the notebook with SEED 2013-2021 (sd and mean − observed: over the 4 of them whose BOA
+    incumbent also balances, as here) and, for β, with the model roll-outs' seed
+    (``SEED + 4``) changed to 100-109 and the data kept:
+
+    - posterior sd at the incumbent: 45.6, 47.4, 38.5, 38.7 (sd 4.2 with 45.7) → 45.7 ± 12.7;
+    - posterior mean − observed: −0.09, 6.81, −0.45, 0.31 (sd 3.0 with 2.52) → 2.5 ± 9;
+    - fitted β over the roll-out seeds: 0.21-0.96, sd 0.24 → 0.207 ± 0.72 (0.24 is also the
+      Monte Carlo sd taken for MBOA's last β: 0.980 ± 0.72);
+    - MBOA's incumbent estimate over the seeds: 1199.5-1199.9, sd 0.16 → above 1199.0.
     """
     assert results["smoke_test"] is True
-    assert results["mboa_final_estimate"] > 1000.0
+    assert 1199.0 < results["mboa_final_estimate"] <= 1200.0
     assert results["mboa_final_evaluated"] > 600.0
     assert results["boa_final_evaluated"] > 600.0
     # The GP follows its data up to the fitted noise: the slice at t = 0 is the incumbent.
     observed = results["boa_observed_best"]
     assert observed > 1000.0
-    assert results["slice_posterior_mean_at_incumbent"] == pytest.approx(observed, abs=200.0)
-    assert results["slice_posterior_sd_at_incumbent"] < 400.0
-    for key in ("beta_fitted", "mboa_beta_last_iteration"):
-        assert math.isfinite(results[key])
+    assert results["slice_posterior_mean_at_incumbent"] - observed == pytest.approx(2.5, abs=9.0)
+    assert results["slice_posterior_sd_at_incumbent"] == pytest.approx(45.7, abs=12.7)
+    assert results["beta_fitted"] == pytest.approx(0.207, abs=0.72)
+    assert results["mboa_beta_last_iteration"] == pytest.approx(0.980, abs=0.72)
 
 
 CHECKS = {"ch5_bayesian_optimisation.ipynb": check_ch5}

@@ -58,11 +58,54 @@ def test_optimizers_find_a_known_maximiser_in_2d(optimizer: str) -> None:
     assert np.all(np.abs(theta) <= 1.0)
 
 
-def test_auto_picks_gradients_when_differentiable_else_cma() -> None:
+@pytest.mark.parametrize("dim", [1, 2, 15, 16, 100])
+def test_auto_is_lbfgs_for_a_differentiable_model_else_cma_es_at_every_dimension(
+    dim: int,
+) -> None:
+    """The rule of ``optimizer="auto"``: L-BFGS-B if the model is differentiable, else
+    CMA-ES, whatever the dimension (no DIRECT below 15 dimensions); an explicit choice is
+    kept as it is."""
     auto = AcquisitionSettings()
-    assert resolve_optimizer(auto, 16, differentiable=True) == "lbfgs"
-    assert resolve_optimizer(auto, 15, differentiable=False) == "cma-es"
-    assert resolve_optimizer(AcquisitionSettings(optimizer="direct"), 100, True) == "direct"
+    assert resolve_optimizer(auto, dim, differentiable=True) == "lbfgs"
+    assert resolve_optimizer(auto, dim, differentiable=False) == "cma-es"
+    for explicit in ("lbfgs", "direct", "cma-es"):
+        for differentiable in (True, False):
+            chosen = resolve_optimizer(AcquisitionSettings(optimizer=explicit), dim, differentiable)
+            assert chosen == explicit
+
+
+@pytest.mark.parametrize("differentiable", [True, False])
+def test_maximize_acquisition_runs_the_optimiser_auto_picks(
+    differentiable: bool, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``maximize_acquisition`` with "auto" runs only the optimiser of the rule: BoTorch's
+    ``optimize_acqf`` for a differentiable model, pycma for the others."""
+    import bayesrl.inference.acquisition as acquisition
+
+    called: list[str] = []
+    real_acqf, real_cma = acquisition.optimize_acqf, acquisition.cma.CMAEvolutionStrategy
+
+    def spy_acqf(*args: object, **kwargs: object) -> object:
+        called.append("lbfgs")
+        return real_acqf(*args, **kwargs)
+
+    def spy_cma(*args: object, **kwargs: object) -> object:
+        called.append("cma-es")
+        return real_cma(*args, **kwargs)
+
+    monkeypatch.setattr(acquisition, "optimize_acqf", spy_acqf)
+    monkeypatch.setattr(acquisition.cma, "CMAEvolutionStrategy", spy_cma)
+    monkeypatch.setattr(acquisition, "direct", lambda *a, **k: called.append("direct"))
+    target = torch.tensor([0.3, -0.55], dtype=torch.float64)
+    theta, _ = maximize_acquisition(
+        NegativeDistance(target),
+        2,
+        AcquisitionSettings(),
+        np.random.default_rng(0),
+        differentiable=differentiable,
+    )
+    assert called == ["lbfgs" if differentiable else "cma-es"]
+    np.testing.assert_allclose(theta, target.numpy(), atol=2e-3)
 
 
 def test_bad_acquisition_settings() -> None:

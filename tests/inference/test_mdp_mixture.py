@@ -6,7 +6,9 @@ import arviz as az
 import numpy as np
 import pytest
 from scipy import stats
+from scipy.sparse.csgraph import connected_components
 
+from bayesrl.inference import mdp_mixture
 from bayesrl.inference.mdp_mixture import (
     Hierarchy,
     MixtureFitter,
@@ -163,25 +165,67 @@ def test_hpd_draw_and_summaries_on_a_hand_made_posterior() -> None:
     assert h.n_classes == 2 and h.counts.tolist() == [1.0, 1.0]
 
 
-@pytest.mark.parametrize("assignments", ["marginal", "explicit"])
-def test_well_separated_classes_are_recovered(assignments: str) -> None:
-    """Class recovery at a fixed seed: 3 classes, 24 tasks, 3 dimensions, both samplers."""
+def _three_classes(per_class: int) -> tuple[np.ndarray, np.ndarray, ClassPrior]:
+    """3 well-separated classes in 3 dimensions, ``per_class`` tasks each (seed 11)."""
     rng = np.random.default_rng(11)
     centres = np.array([[-1.0, -1.0, -1.0], [0.0, -1.0, 0.0], [-1.0, 0.0, 0.0]])
-    truth = np.repeat([0, 1, 2], 8)
-    y = centres[truth] + 0.1 * rng.standard_normal((24, 3))
+    truth = np.repeat([0, 1, 2], per_class)
+    y = centres[truth] + 0.1 * rng.standard_normal((len(truth), 3))
     prior = ClassPrior.from_niw(3, mean_loc=-0.5, kappa=0.02, iw_scale=0.02, iw_dof=3.0)
+    return truth, y, prior
+
+
+def _majority_partition(co: np.ndarray) -> np.ndarray:
+    """Tasks linked where the posterior puts them together more often than not."""
+    return connected_components(co > 0.5, directed=False)[1]
+
+
+def test_initial_partition_cuts_well_separated_classes_at_the_truth() -> None:
+    truth, y, prior = _three_classes(8)
     assert adjusted_rand_index(truth, initial_partition(y, prior, 6)) == 1.0
-    fitter = MixtureFitter(prior, truncation=6, assignments=assignments, draws=200, tune=200)  # type: ignore[arg-type]
+
+
+#: The wrong starts: every task in one class, and every task in its own class.
+WRONG_STARTS = {
+    "all_in_one": lambda estimates, prior, truncation: np.zeros(len(estimates), np.int64),
+    "all_apart": lambda estimates, prior, truncation: np.arange(len(estimates)),
+}
+
+
+@pytest.mark.parametrize(
+    ("assignments", "start"),
+    [("marginal", "all_in_one"), ("marginal", "all_apart"), ("explicit", "all_apart")],
+)
+def test_well_separated_classes_are_recovered_from_a_wrong_start(
+    assignments: str, start: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """3 classes of 4 tasks, the chain started from a wrong partition (the fitter's start,
+    ``initial_partition``, replaced): the sampler must find the true partition.
+
+    Measured over seeds 1-5 (200 + 200 iterations, 12 tasks, K = 12): the majority
+    co-assignment partition was the truth in all 15 runs, with Pr(same class) at least
+    0.90 (marginal) and 0.77 (explicit) within classes and below 0.001 across them, and
+    3 occupied classes the posterior mode. (The HPD draw's argmax split one class in 4 of
+    the 15 runs, ARI 0.76-0.88, so it is not the summary tested here.) The explicit
+    sampler does not reliably leave an all-in-one start (seeds 3, 4: still one class after
+    1300 iterations), so that start is tested with the marginal sampler only.
+    """
+    monkeypatch.setattr(mdp_mixture, "initial_partition", WRONG_STARTS[start])
+    truth, y, prior = _three_classes(4)
+    start_labels = WRONG_STARTS[start](y, prior, 12)
+    assert adjusted_rand_index(truth, start_labels) == 0.0  # the start is wrong
+    fitter = MixtureFitter(prior, truncation=12, assignments=assignments, draws=200, tune=200)  # type: ignore[arg-type]
     idata = fitter.fit(y, seed=5)
     p = assignment_probabilities(idata, y)
-    assert adjusted_rand_index(truth, p[hpd_draw(idata)].argmax(-1)) == 1.0
-    assert posterior_mode(occupied_classes(p, np.random.default_rng(0))) == 3
     co = coassignment_matrix(p)
     same = truth[:, None] == truth[None, :]
-    assert co[same].min() > 0.95 and co[~same].max() < 0.05
-    # Refit on a subset through set_data: no rebuild, same classes.
+    assert adjusted_rand_index(truth, _majority_partition(co)) == 1.0
+    assert co[same].min() > 0.6 and co[~same].max() < 0.05
+    assert posterior_mode(occupied_classes(p, np.random.default_rng(0))) == 3
+    # Refit on a subset through set_data (no rebuild), from the same wrong start.
+    model = fitter.model
     idata = fitter.fit(y[::2], seed=6)
+    assert fitter.model is model
     assert idata.posterior.sizes["draw"] == 200
-    p = assignment_probabilities(idata, y[::2])
-    assert adjusted_rand_index(truth[::2], p[hpd_draw(idata)].argmax(-1)) == 1.0
+    co = coassignment_matrix(assignment_probabilities(idata, y[::2]))
+    assert adjusted_rand_index(truth[::2], _majority_partition(co)) == 1.0

@@ -17,7 +17,7 @@ from bayesrl.inference.preference import PreferencePosterior, SamplerSettings
 from bayesrl.inference.preference_bank import BankSpec, build_bank
 from bayesrl.inference.preference_reference import compare_with_reference, reference_posterior
 from bayesrl.models.policy import SoftmaxPolicy, parametric_controller
-from bayesrl.models.preference import bank_log_density
+from bayesrl.models.preference import bank_log_density, preference_model
 from bayesrl.policies.preference.domains import PreferenceDomain, policy_distance
 from bayesrl.policies.preference.expert import AutomatedExpert
 from bayesrl.policies.preference.queries import QuerySettings, random_query
@@ -157,13 +157,25 @@ def test_every_update_reports_converged_chains(learned: dict[str, Any]) -> None:
 
 
 def test_map_is_the_highest_energy_draw(learned: dict[str, Any]) -> None:
+    """Energies against the compiled PyMC log-density of the model on the last bank (the
+    graph NUTS and SMC sample, not the numpy code that computes ``energy``)."""
     posterior = learned["posterior"]
-    energy = posterior.log_prior(posterior.samples) + posterior.log_likelihood(
-        posterior.samples
-    ).sum(axis=1)
-    np.testing.assert_allclose(posterior.energy, energy)
-    assert np.all(energy <= energy[np.argmax(energy)])
-    np.testing.assert_array_equal(posterior.map_theta, posterior.samples[np.argmax(energy)])
+    model = preference_model(
+        posterior.bank,
+        learned["domain"].policy,
+        posterior.prior_mu,
+        posterior.prior_sigma,
+        posterior.sigma_r,
+    )
+    assert [v.name for v in model.value_vars] == ["theta"]  # no transform, no Jacobian
+    logp = model.compile_logp()
+    reference = np.array([logp({"theta": theta}) for theta in posterior.samples])
+    assert np.isfinite(reference).all() and np.ptp(reference) > 1.0  # the draws differ
+    # Measured: agreement to 3.3e-9 relative (PyMC's log Φ is not scipy's log_ndtr).
+    np.testing.assert_allclose(posterior.energy, reference, rtol=1e-7, atol=0.0)
+    best = int(np.argmax(reference))
+    assert reference[best] > np.delete(reference, best).max() + 1e-5  # an unambiguous MAP
+    np.testing.assert_array_equal(posterior.map_theta, posterior.samples[best])
     np.testing.assert_allclose(posterior.mean_theta, posterior.samples.mean(axis=0))
 
 

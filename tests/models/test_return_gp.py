@@ -112,17 +112,31 @@ def _observed_d(policy, bank, gram_estimator: str) -> torch.Tensor:
     return (0.5 * (one_sided + one_sided.T)).fill_diagonal_(0.0)
 
 
-@pytest.mark.parametrize("gram_estimator", ["importance", "own"])
+@pytest.mark.parametrize(
+    ("gram_estimator", "episodes", "indefinite"),
+    # Measured smallest eigenvalue of exp(−0.5 D̂): 0.10 (importance, 3 episodes),
+    # 0.18 (own, 3 episodes), −0.0019 (own, 1 episode: exp(−αD̂) is not a kernel there).
+    [("importance", 3, False), ("own", 3, False), ("own", 1, True)],
+)
 def test_behaviour_kernel_on_observed_policies_is_the_projected_exp_minus_alpha_d(
-    gram_estimator: str,
+    gram_estimator: str, episodes: int, indefinite: bool
 ) -> None:
-    policy, bank, kernel, x = _bank_and_kernel(alpha=0.5, gram_estimator=gram_estimator)
-    gram = kernel(x, x).to_dense().detach()
-    raw = torch.exp(-0.5 * _observed_d(policy, bank, gram_estimator))
-    assert torch.linalg.eigvalsh(gram).min() >= kernel.psd_floor * (1 - 1e-9)
-    if torch.linalg.eigvalsh(raw).min() > kernel.psd_floor:  # already PSD: unchanged
-        torch.testing.assert_close(gram, raw)
-    np.testing.assert_allclose(np.diag(gram.numpy()), 1.0, atol=1e-6)
+    policy, bank, kernel, x = _bank_and_kernel(
+        alpha=0.5, episodes=episodes, gram_estimator=gram_estimator
+    )
+    gram = kernel(x, x).to_dense().detach().numpy()
+    raw = np.exp(-0.5 * _observed_d(policy, bank, gram_estimator).numpy())
+    values, vectors = np.linalg.eigh(raw)
+    assert (values.min() < kernel.psd_floor) == indefinite  # the case this parameter is for
+    assert np.linalg.eigvalsh(gram).min() >= kernel.psd_floor * (1 - 1e-9)
+    if indefinite:  # the nearest PSD matrix: eigenvalues clipped at the floor
+        clipped = np.maximum(values, kernel.psd_floor)
+        np.testing.assert_allclose(gram, (vectors * clipped) @ vectors.T, rtol=0, atol=1e-12)
+        assert np.linalg.norm(gram - raw) == pytest.approx(np.linalg.norm(clipped - values))
+        assert np.abs(gram - raw).max() > 1e-4  # the projection did change the matrix
+    else:  # already PSD: unchanged
+        np.testing.assert_allclose(gram, raw, rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(np.diag(gram), 1.0, atol=1e-12)
 
 
 def test_behaviour_kernel_for_new_policies_uses_the_importance_sampled_divergence() -> None:

@@ -6,6 +6,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 import pytest
+import torch
 from gymnasium import spaces
 
 from bayesrl.envs import CartPoleCore
@@ -69,15 +70,83 @@ def test_boa_finds_the_maximum_of_a_smooth_2d_return() -> None:
     assert smooth_return(rng.uniform(-1, 1, size=(25, 2))).max() < best[-1]
 
 
-def test_bbk_and_mboa_run_on_cartpole_and_report_beta() -> None:
+def _recorded_fits(monkeypatch: pytest.MonkeyPatch) -> list[Any]:
+    """Every return GP the BO loop fits, in order (the real fit, recorded)."""
+    import bayesrl.policies.bo as bo_module
+
+    fitted: list[Any] = []
+    real_fit = bo_module.fit_return_gp
+
+    def recording_fit(model: Any) -> Any:
+        fitted.append(real_fit(model))
+        return fitted[-1]
+
+    monkeypatch.setattr(bo_module, "fit_return_gp", recording_fit)
+    return fitted
+
+
+def _observed_returns(model: Any) -> torch.Tensor:
+    """The GP's training returns in raw units (its targets are standardised)."""
+    return model.outcome_transform.untransform(model.train_targets[:, None])[0].squeeze(-1)
+
+
+def test_bbk_and_mboa_run_on_cartpole_and_report_beta(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Cart-pole, 6 episodes, seed 0. The behaviour kernel's GP follows its data (posterior
+    mean at the evaluated policies within 0.5% of the return range, measured; a constant
+    kernel gives one mean for all) and correlates most the two policies that both balance
+    the pole (0.78, measured, against at most 0.35 for any other pair; a constant kernel
+    makes every pair 1). MBOA's β is the maximum of the GP's marginal likelihood in β
+    (measured 0.99, -0.09, 0.01, -0.25 over its four fits)."""
+    from gpytorch.mlls import ExactMarginalLogLikelihood
+
+    from bayesrl.models.return_gp import BehaviourKernel, ModelBasedMean
+
+    fitted = _recorded_fits(monkeypatch)
     core = CartPoleCore(max_steps=200)
     problem = PolicySearchProblem(core, policy_for(core), episodes=6)
     settings = BOSettings(initial_policies=2, rollouts=4)
     bbk = list(boa_bbk(problem, settings, np.random.default_rng(0)))
     assert [c.episodes for c in bbk] == list(range(1, 7))
+    assert len(fitted) == 4  # one fit per policy after the two random ones
+    for model in fitted:
+        assert isinstance(model.covar_module.base_kernel, BehaviourKernel)
+        with torch.no_grad():
+            mean = model.posterior(model.train_inputs[0]).mean.squeeze(-1)
+        y = _observed_returns(model)
+        assert (mean - y).abs().max() < 0.05 * (y.max() - y.min())
+    last = fitted[-1]
+    x, y = last.train_inputs[0], _observed_returns(last)
+    with torch.no_grad():
+        gram = last.covar_module.base_kernel(x, x).to_dense()
+    off = gram.masked_fill(torch.eye(len(x), dtype=torch.bool), -1.0)
+    balancing = torch.nonzero(y > 1000.0).squeeze(-1).tolist()
+    assert len(balancing) == 2  # two evaluated policies balance for all 200 steps
+    assert divmod(int(off.argmax()), len(x)) in (tuple(balancing), tuple(balancing[::-1]))
+    assert 0.5 < off.max() < 0.95
+    assert off[off >= 0].min() < 0.5 * off.max()
+
+    fitted.clear()
     model_based = list(mboa(problem, settings, np.random.default_rng(0)))
-    assert all("beta" in (c.info or {}) for c in model_based[2:])
-    assert all(np.isfinite(c.info["beta"]) for c in model_based[2:])
+    assert len(fitted) == 4
+    for checkpoint, model in zip(model_based[2:], fitted, strict=True):
+        prior_mean = model.mean_module
+        assert isinstance(prior_mean, ModelBasedMean)
+        beta = prior_mean.beta
+        assert checkpoint.info["beta"] == beta
+        # The marginal likelihood is quadratic in β: its vertex from three evaluations.
+        mll = ExactMarginalLogLikelihood(model.likelihood, model)
+        values = []
+        for b in (beta - 0.1, beta, beta + 0.1):
+            model.train()  # drop GPyTorch's caches, which depend on the prior mean
+            prior_mean.beta = b
+            with torch.no_grad():
+                values.append(float(mll(model(*model.train_inputs), model.train_targets)))
+        prior_mean.beta = beta
+        model.eval()
+        low, mid, high = values
+        vertex = beta + 0.1 * (low - high) / (2.0 * (low - 2.0 * mid + high))
+        assert mid > max(low, high)
+        assert vertex == pytest.approx(beta, abs=1e-8)
     # Same initial policies (same seed) before the searches diverge.
     assert bbk[1].info["incumbent_estimate"] == model_based[1].info["incumbent_estimate"]
 
