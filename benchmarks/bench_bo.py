@@ -55,13 +55,13 @@ from bayesrl.envs.rollout import Trajectories, rollout
 from bayesrl.inference.acquisition import AcquisitionSettings, maximize_acquisition
 from bayesrl.inference.linear_dynamics import fit_linear_dynamics, model_returns
 from bayesrl.inference.return_gp import fit_return_gp
-from bayesrl.models.divergence import TrajectoryBank
 from bayesrl.models.policy import Policy, policy_for
 from bayesrl.models.return_gp import (
     ModelBasedMean,
     return_gp,
     squared_exponential_kernel,
 )
+from bayesrl.models.trajectory_bank import TrajectoryBank
 from bayesrl.policies.bo import BOSettings, behaviour_kernel_for
 
 HORIZON = 100

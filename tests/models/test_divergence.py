@@ -20,7 +20,6 @@ import torch
 from bayesrl.envs import make_core
 from bayesrl.envs.rollout import Trajectories, rollout
 from bayesrl.models.divergence import (
-    TrajectoryBank,
     new_policy_divergence,
     new_policy_kl,
     observed_divergence,
@@ -28,6 +27,7 @@ from bayesrl.models.divergence import (
     trajectory_log_likelihood,
 )
 from bayesrl.models.policy import SoftmaxPolicy, policy_for
+from bayesrl.models.trajectory_bank import TrajectoryBank
 
 N_LIVE, TERMINAL, N_ACTIONS, HORIZON = 2, 2, 3, 3
 N_FEATURES = N_LIVE + 1  # one-hot of the live state and a bias

@@ -88,9 +88,9 @@ def test_builder_checks_shapes() -> None:
 def _bank_and_kernel(alpha: float = 1.0, episodes: int = 3, gram_estimator: str = "importance"):
     from bayesrl.envs import MountainCarCore
     from bayesrl.envs.rollout import rollout
-    from bayesrl.models.divergence import TrajectoryBank
     from bayesrl.models.policy import policy_for
     from bayesrl.models.return_gp import BehaviourKernel
+    from bayesrl.models.trajectory_bank import TrajectoryBank
 
     core = MountainCarCore(max_steps=30)
     policy = policy_for(core)
@@ -294,9 +294,9 @@ def test_candidates_cross_covariances_are_shrunk_to_a_valid_joint_covariance() -
     from bayesrl.envs import PlanarArmCore
     from bayesrl.envs.rollout import rollout
     from bayesrl.inference.return_gp import fit_return_gp
-    from bayesrl.models.divergence import TrajectoryBank
     from bayesrl.models.policy import policy_for
     from bayesrl.models.return_gp import BehaviourKernel
+    from bayesrl.models.trajectory_bank import TrajectoryBank
 
     core = PlanarArmCore()
     policy = policy_for(core)

@@ -155,7 +155,7 @@ def test_bbk_and_mboa_run_on_cartpole_and_report_beta(monkeypatch: pytest.Monkey
 def test_alpha_modes_of_the_behaviour_kernel(mode: str) -> None:
     """fixed: α = alpha; median and fitted (its starting point): α·median D̂ = alpha."""
     from bayesrl.envs.rollout import rollout
-    from bayesrl.models.divergence import TrajectoryBank
+    from bayesrl.models.trajectory_bank import TrajectoryBank
     from bayesrl.policies.bo import behaviour_kernel_for
 
     core = CartPoleCore(max_steps=50)

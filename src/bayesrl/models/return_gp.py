@@ -38,8 +38,9 @@ from gpytorch.priors import GammaPrior
 from torch import Tensor
 from torch.nn import Module
 
-from bayesrl.models.divergence import TrajectoryBank, new_policy_divergence, observed_divergence
+from bayesrl.models.divergence import new_policy_divergence, observed_divergence
 from bayesrl.models.policy import Policy
+from bayesrl.models.trajectory_bank import TrajectoryBank
 
 
 def squared_exponential_kernel(dim: int, rho: float | None = None) -> ScaleKernel:

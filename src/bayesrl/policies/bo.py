@@ -26,7 +26,6 @@ from gpytorch.kernels import Kernel, ScaleKernel
 from bayesrl.inference.acquisition import AcquisitionSettings, maximize_acquisition
 from bayesrl.inference.linear_dynamics import fit_linear_dynamics, model_returns
 from bayesrl.inference.return_gp import fit_return_gp
-from bayesrl.models.divergence import TrajectoryBank
 from bayesrl.models.linear_dynamics import LinearDynamicsModel
 from bayesrl.models.policy import Policy
 from bayesrl.models.return_gp import (
@@ -36,6 +35,7 @@ from bayesrl.models.return_gp import (
     return_gp,
     squared_exponential_kernel,
 )
+from bayesrl.models.trajectory_bank import TrajectoryBank
 from bayesrl.policies.learners import Checkpoint, Incumbent, PolicySearchProblem
 from bayesrl.utils import check_positive_int
 
