@@ -170,32 +170,29 @@ class BatchedCore(abc.ABC):
         if isinstance(space, spaces.Discrete):
             expected_shape: tuple[int, ...] = (n,)
             ok_kind = arr.dtype.kind in "iu"
-            low, high = int(space.start), int(space.start + space.n - 1)
-            what = f"integers in [{low}, {high}]"
         elif isinstance(space, spaces.MultiDiscrete):
             expected_shape = (n, *space.shape)
             ok_kind = arr.dtype.kind in "iu"
-            low, high = 0, int(np.max(space.nvec)) - 1
-            what = f"integers in [0, nvec-1] with nvec={space.nvec.tolist()}"
         elif isinstance(space, spaces.Box):
             expected_shape = (n, *space.shape)
             ok_kind = arr.dtype.kind in "iuf"
-            what = f"finite floats in [{space.low.tolist()}, {space.high.tolist()}]"
         else:  # pragma: no cover - every core uses one of the three spaces above
             raise TypeError(f"unsupported action space {space!r}")
         if arr.shape != expected_shape or not ok_kind:
             raise ValueError(
-                f"action must be an array of shape {expected_shape} of {what}, "
+                f"action must be an array of shape {expected_shape} of {_expected(space)}, "
                 f"got shape {arr.shape} and dtype {arr.dtype}"
             )
         if isinstance(space, spaces.Discrete):
-            bad = (arr < low) | (arr > high)
+            bad = (arr < space.start) | (arr >= space.start + space.n)
         elif isinstance(space, spaces.MultiDiscrete):
             bad = (arr < 0) | (arr >= space.nvec)
         else:
             bad = ~np.isfinite(arr) | (arr < space.low) | (arr > space.high)
-        if np.any(bad):
-            raise ValueError(f"action out of range: expected {what}, got {arr[bad][:5].tolist()}")
+        if bad.any():
+            raise ValueError(
+                f"action out of range: expected {_expected(space)}, got {arr[bad][:5].tolist()}"
+            )
         return arr
 
 
@@ -251,6 +248,16 @@ class CoreWrapper(BatchedCore):
 
     def hand_model_features(self) -> Callable[[FloatArray, NDArray[Any]], FloatArray] | None:
         return self.core.hand_model_features()
+
+
+def _expected(space: spaces.Space[Any]) -> str:
+    """What :meth:`BatchedCore.validate_action` expects of an action, for its messages."""
+    if isinstance(space, spaces.Discrete):
+        return f"integers in [{int(space.start)}, {int(space.start + space.n - 1)}]"
+    if isinstance(space, spaces.MultiDiscrete):
+        return f"integers in [0, nvec-1] with nvec={space.nvec.tolist()}"
+    assert isinstance(space, spaces.Box)
+    return f"finite floats in [{space.low.tolist()}, {space.high.tolist()}]"
 
 
 def _finite_box(core: BatchedCore, what: str) -> tuple[FloatArray, FloatArray]:

@@ -207,33 +207,43 @@ def step_episodes(
     rng: np.random.Generator,
     horizon: int,
     on_step: StepFn,
-) -> FloatArray:
+    validate: bool = True,
+) -> tuple[FloatArray, FloatArray]:
     """The engine's loop: step ``batch`` episodes of ``act`` on ``core`` until all end.
 
     Draws from ``rng`` in a fixed order: ``core.reset`` for all systems, then at every step
     the controller's draws and the core's noise for the systems still running. Systems that
     finish are no longer stepped; ``on_step`` sees each step's outcome (what to keep is its
     business: :func:`simulate` keeps everything, a model roll-out only the returns).
+    ``validate=False`` skips :meth:`~bayesrl.envs.core.BatchedCore.validate_action`, for
+    controllers whose actions are valid by construction (a policy class's ``env_action``).
 
     Returns:
-        ``batch x obs_dim`` the first observations.
+        The first and the last observations of every system, each ``batch x obs_dim``.
     """
     state = core.reset(batch, rng)
-    obs = core.observe(state).copy()
+    obs = np.array(core.observe(state), dtype=np.float64)
     first = obs.copy()
-    done = np.zeros(batch, dtype=bool)
+    rows = np.arange(batch)
     for t in range(horizon):
-        rows = np.flatnonzero(~done)
         if rows.size == 0:
             break
-        a, env_a, logp = act(rows, obs[rows], rng)
-        env_a = core.validate_action(env_a, rows.size)
-        result = core.step(state[rows], env_a, rng)
-        state[rows] = result.state
-        obs[rows] = core.observe(result.state)
+        # While every system runs, whole arrays stand in for their row selections.
+        full = rows.size == batch
+        a, env_a, logp = act(rows, obs if full else obs[rows], rng)
+        if validate:
+            env_a = core.validate_action(env_a, rows.size)
+        result = core.step(state if full else state[rows], env_a, rng)
+        if full:
+            state = result.state
+            obs = np.array(core.observe(state), dtype=np.float64)
+        else:
+            state[rows] = result.state
+            obs[rows] = core.observe(result.state)
         on_step(t, rows, a, result.reward, logp, obs, result.terminated)
-        done[rows] = result.terminated
-    return first
+        if result.terminated.any():
+            rows = rows[~result.terminated]
+    return first, obs
 
 
 def simulate(
@@ -259,7 +269,7 @@ def simulate(
     theta_index = np.zeros(batch, dtype=np.int64) if theta_index is None else theta_index
 
     recorder = _Recorder(batch, horizon)
-    first = step_episodes(core, act, batch, rng, horizon, recorder)
+    first, _ = step_episodes(core, act, batch, rng, horizon, recorder)
     return recorder.trajectories(first, theta, theta_index)
 
 

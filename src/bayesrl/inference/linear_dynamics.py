@@ -300,7 +300,6 @@ def model_rollouts(
     returns = np.zeros(batch)
     lengths = np.zeros(batch, dtype=np.int64)
     ended = np.zeros(batch, dtype=bool)
-    final = np.empty((batch, model.obs_dim))
 
     def accumulate(
         t: int,
@@ -308,15 +307,15 @@ def model_rollouts(
         _actions: NDArray[Any],
         rewards: FloatArray,
         _log_probs: FloatArray,
-        obs: FloatArray,
+        _obs: FloatArray,
         terminated: NDArray[np.bool_],
     ) -> None:
         returns[rows] += gamma**t * rewards
         lengths[rows] += 1
         ended[rows] = terminated
-        final[:] = obs
 
-    step_episodes(learned, act, batch, noise, horizon, accumulate)
+    # The actions are policy.env_action of the policy's own samples: valid by construction.
+    _, final = step_episodes(learned, act, batch, noise, horizon, accumulate, validate=False)
     shape = (n_theta, n_rollouts)
     return ModelRollouts(
         returns=returns.reshape(shape),
