@@ -1,4 +1,4 @@
-"""Small helpers every layer shares: the float-array alias, argument checks, atomic writes.
+"""Small helpers every layer shares: the array aliases, argument checks, atomic writes.
 
 The checks return the value converted (``int`` or ``float``) or raise ``ValueError`` naming
 the argument, the bad value and what was expected. Booleans are rejected everywhere a number
@@ -18,6 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
 
 
 def check_integer(
@@ -108,6 +109,7 @@ def atomic_write(path: Path, data: bytes) -> None:
 
 __all__ = [
     "FloatArray",
+    "IntArray",
     "atomic_path",
     "atomic_write",
     "check_choice",

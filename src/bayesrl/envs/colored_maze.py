@@ -59,9 +59,13 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from bayesrl.envs.core import BatchedCore, Controller, CoreEnv, StepResult
-from bayesrl.utils import FloatArray, check_nonnegative, check_positive, check_positive_int
-
-IntArray = NDArray[np.int64]
+from bayesrl.utils import (
+    FloatArray,
+    IntArray,
+    check_nonnegative,
+    check_positive,
+    check_positive_int,
+)
 
 #: (d_row, d_col) of actions up, down, left, right.
 MOVES: NDArray[np.int64] = np.array([[-1, 0], [1, 0], [0, -1], [0, 1]], dtype=np.int64)

@@ -1,16 +1,14 @@
 """Fitting the MDP class mixture of ch. 3 between tasks (alg. 3, line 10; sec. 3.4).
 
-Between tasks (alg. 3, line 10; sec. 3.4): :class:`MixtureFitter` samples
-Pr(Ψ | M̂_1..M̂_i) with ``pm.sample`` on the model of :mod:`bayesrl.models.mdp_mixture`,
-built once and refitted on a growing set of tasks through ``pm.set_data``. The chain starts
-from a partition of the tasks cut from an average-linkage dendrogram where G0 finds two
-tasks equally likely to share a class or not (:func:`initial_partition`): NUTS cannot merge
-or split classes once the chain sits in a mode, so the start fixes which mode is explored
-(docs/decisions.md); the explicit sampler's Gibbs moves of single assignments can still
-move tasks between classes. The
-returned Ψ̂ is the draw of highest posterior density (sec. 3.4, :func:`hpd_draw`), reduced
-to its occupied classes (:class:`Hierarchy`). Summaries are label-invariant
-(:func:`coassignment_matrix`, :func:`occupied_classes`).
+:class:`MixtureFitter` samples Pr(Ψ | M̂_1..M̂_i) with ``pm.sample`` on the model of
+:mod:`bayesrl.models.mdp_mixture`, built once and refitted on a growing set of tasks through
+``pm.set_data``. The chain starts from a partition of the tasks cut from an average-linkage
+dendrogram where G0 finds two tasks equally likely to share a class or not
+(:func:`initial_partition`): a chain can stay in the mode it starts in (moving a class's
+members at once is a rare event for either sampler), so the start decides which mode is
+explored first (docs/decisions.md). The returned Ψ̂ is the draw of highest posterior
+density (sec. 3.4, :func:`hpd_draw`), reduced to its occupied classes (:class:`Hierarchy`).
+Summaries are label-invariant (:func:`coassignment_matrix`, :func:`occupied_classes`).
 
 The exact within-task posteriors given the fitted hierarchy are in
 :mod:`bayesrl.inference.task_posterior`.
@@ -26,14 +24,10 @@ from typing import Any
 import arviz as az
 import numpy as np
 import pymc as pm
-from numpy.typing import NDArray
 from scipy.cluster.hierarchy import fcluster, linkage
 
 from bayesrl.models.mdp_mixture import Assignments, ClassPrior, build_mdp_mixture
-from bayesrl.utils import FloatArray
-
-IntArray = NDArray[np.int64]
-
+from bayesrl.utils import FloatArray, IntArray
 
 # ------------------------------------------------------------------------------ between tasks
 

@@ -15,14 +15,11 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 from scipy.linalg import solve_triangular
 
 from bayesrl.envs.colored_maze import discretised_goal_pmf
 from bayesrl.inference.mdp_mixture import Hierarchy
 from bayesrl.utils import FloatArray
-
-IntArray = NDArray[np.int64]
 
 
 @dataclass

@@ -33,7 +33,6 @@ from typing import Literal
 
 import arviz as az
 import numpy as np
-from numpy.typing import NDArray
 
 from bayesrl.envs.colored_maze import (
     MazeTask,
@@ -53,9 +52,8 @@ from bayesrl.inference.mdp_mixture import (
 )
 from bayesrl.inference.task_posterior import TaskPosterior
 from bayesrl.models.mdp_mixture import Assignments, ClassPrior
-from bayesrl.utils import FloatArray, check_integer, check_positive_int
+from bayesrl.utils import FloatArray, IntArray, check_integer, check_positive_int
 
-IntArray = NDArray[np.int64]
 AgentName = Literal["hb-mtrl", "uninformed", "pooled"]
 AGENTS: tuple[str, ...] = ("hb-mtrl", "uninformed", "pooled")
 

@@ -26,9 +26,14 @@ from numpy.typing import NDArray
 from bayesrl.envs.core import BatchedCore, Controller
 from bayesrl.envs.rollout import ActFn, Trajectories, simulate
 from bayesrl.policies.learners import Checkpoint, PolicySearchProblem
-from bayesrl.utils import FloatArray, check_nonnegative, check_positive, check_positive_int
+from bayesrl.utils import (
+    FloatArray,
+    IntArray,
+    check_nonnegative,
+    check_positive,
+    check_positive_int,
+)
 
-IntArray = NDArray[np.int64]
 #: RBF activations below this (beyond ≈ 11.7 σ from the centre) are set to exactly 0.
 RBF_FLOOR = 1e-30
 Ranges = tuple[tuple[float, float], ...]
