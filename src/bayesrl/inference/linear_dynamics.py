@@ -258,11 +258,7 @@ def model_rollouts(
         raise ValueError(f"gamma must lie in [0, 1], got {gamma!r}")
     if policy.n_features != core.n_features:
         raise ValueError(f"policy has {policy.n_features} features, the core {core.n_features}")
-    if model.obs_dim != core.observation_space.shape[0]:
-        raise ValueError(
-            f"model predicts {model.obs_dim}-dimensional observations, "
-            f"the core has {core.observation_space.shape[0]}"
-        )
+    learned: BatchedCore = LearnedCore(model, core)  # raises if the dimensions disagree
     theta = np.asarray(thetas, dtype=np.float64)
     theta = theta[None] if theta.ndim == 1 else theta
     if theta.ndim != 2 or theta.shape[1] != policy.dim or theta.shape[0] == 0:
@@ -274,7 +270,6 @@ def model_rollouts(
     batch = n_theta * n_rollouts
     theta_index = np.repeat(np.arange(n_theta), n_rollouts)
     rollout_index = np.tile(np.arange(n_rollouts), n_theta)
-    learned: BatchedCore = LearnedCore(model, core)
     shared: _SharedNoise | None = None
     if isinstance(rng, np.random.Generator):
         noise = rng
