@@ -33,11 +33,8 @@ is also offered.
 
 from __future__ import annotations
 
-import logging
 import math
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -47,6 +44,7 @@ import pymc as pm
 from numpy.typing import NDArray
 
 from bayesrl.inference.preference_bank import BankSpec, build_bank
+from bayesrl.inference.sampling import quiet_pymc
 from bayesrl.models.preference import (
     PRIOR_MU,
     PRIOR_SIGMA,
@@ -58,21 +56,6 @@ from bayesrl.models.preference import (
     response_probability,
 )
 from bayesrl.utils import FloatArray, check_positive_int
-
-
-@contextmanager
-def _quiet_pymc() -> Iterator[None]:
-    """Silence PyMC's per-call INFO/WARNING lines (one update per query would flood logs).
-
-    The convergence facts they report are kept in :class:`UpdateDiagnostics` instead.
-    """
-    logger = logging.getLogger("pymc")
-    level = logger.level
-    logger.setLevel(logging.ERROR)
-    try:
-        yield
-    finally:
-        logger.setLevel(level)
 
 
 @dataclass(frozen=True)
@@ -223,7 +206,7 @@ class PreferencePosterior:
                 bank, self.spec.policy, self.prior_mu, self.prior_sigma, self.sigma_r
             )
             try:
-                with model, _quiet_pymc():
+                with model, quiet_pymc():
                     idata = pm.sample_smc(
                         draws=self.settings.draws,
                         chains=self.settings.chains,
@@ -243,7 +226,7 @@ class PreferencePosterior:
                 ) from err
         else:
             model = self._compiled(bank)
-            with model, _quiet_pymc():
+            with model, quiet_pymc():
                 idata = pm.sample(
                     draws=self.settings.draws,
                     tune=self.settings.tune,
@@ -259,7 +242,7 @@ class PreferencePosterior:
         self.samples = theta.reshape(-1, self.dim)
         self.bank, self.idata = bank, idata
         self.energy = self.log_prior(self.samples) + self.log_likelihood(self.samples).sum(axis=1)
-        with _quiet_pymc():
+        with quiet_pymc():
             summary = az.summary(idata, var_names=["theta"], kind="diagnostics")
         divergences = (
             int(idata.sample_stats["diverging"].sum()) if "diverging" in idata.sample_stats else 0

@@ -1,0 +1,289 @@
+"""Bayesian Policy Search over role-based team policies (thesis ch. 4, algorithms 6–7).
+
+The loop of algorithm 6, with the role DP prior of :mod:`bayesrl.models.role_prior`:
+
+1. act ``episodes_per_iteration`` battles with the current policy (line 2) and store them
+   with that behaviour policy (line 3);
+2. sample q(θ, c, φ) ∝ Û(θ) ∏ G0(θ_j) P(c | φ) for ``draws`` steps (lines 5–8, algorithm 7,
+   :func:`bayesrl.inference.role_prior.fit_role_posterior`);
+3. execute the draw maximising Û (line 9, eq. 4.11), and repeat.
+
+:class:`BayesianPolicySearch` also learns from expert play (:meth:`~BayesianPolicySearch.
+observe` the expert's battles, then :meth:`~BayesianPolicySearch.infer`), and starts a new
+task from roles learned on earlier ones (sec. 4.4, :func:`transferred_roles`). The
+fixed-structure baselines BPS-Independent and BPS-Single are the same loop with
+``structure="independent"`` or ``"single"``.
+
+Choices where the thesis is silent: the first policy is θ = 0 (uniform over valid actions)
+without transfer, and each new unit playing the role of its most similar transferred unit
+with transfer; every sampling run starts from "every unit in its own slot", each slot's
+parameters at the unit's current θ_{c_u}, so that merging roles (which Gibbs moves do
+easily) rather than splitting them (which they rarely do: a fresh slot's parameters come
+from G0) is what the chain must find.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import arviz as az
+import numpy as np
+from tqdm.auto import tqdm
+
+from bayesrl.inference.role_prior import (
+    Battles,
+    RoleExperience,
+    SelectedPolicy,
+    fit_role_posterior,
+    nearest_transferred_roles,
+    select_policy,
+)
+from bayesrl.models.role_prior import (
+    Estimator,
+    Structure,
+    TransferredRoles,
+    build_role_prior,
+    fixed_assignments,
+)
+from bayesrl.utils import FloatArray, check_choice, check_integer, check_positive
+
+
+class TeamBattle(Protocol):
+    """What BPS needs from a battle domain (:class:`bayesrl.envs.battle.BattleCore`)."""
+
+    n_friendly: int
+
+    def unit_features(self) -> FloatArray: ...
+
+    def return_bounds(self) -> tuple[float, float]: ...
+
+
+class PlayFn(Protocol):
+    def __call__(
+        self, core: Any, theta_units: FloatArray, n: int, rng: np.random.Generator
+    ) -> Any: ...
+
+
+@dataclass(frozen=True)
+class BPSSettings:
+    """Settings of Bayesian Policy Search. Defaults are ours (the thesis gives none)."""
+
+    structure: Structure = "dp"
+    """Role structure: dp (sampled), independent (one role per unit), single (one role)."""
+    episodes_per_iteration: int = 10
+    """n, battles acted with each selected policy (alg. 6, line 2)."""
+    draws: int = 100
+    """T, MCMC draws per iteration from which the policy is selected (alg. 6, line 5)."""
+    tune: int = 100
+    """Tuning steps before the draws (NUTS step size and mass matrix)."""
+    max_roles: int | None = None
+    """Role slots of the task (the DP truncation); None: one per unit."""
+    sigma: float = 3.0
+    """Standard deviation of G0 = N(0, σ²I) over role parameters."""
+    alpha: float = 1.0
+    """DP concentration α of eq. 4.7."""
+    estimator: Estimator = "ordinary"
+    """Importance-sampling estimate of Û: ordinary (unnormalised) or weighted (Shelton)."""
+    eval_episodes: int = 20
+    """Fresh battles that score each selected policy (not experience)."""
+
+    def __post_init__(self) -> None:
+        check_choice("structure", self.structure, ("dp", "independent", "single"))
+        check_choice("estimator", self.estimator, ("ordinary", "weighted"))
+        check_integer("episodes_per_iteration", self.episodes_per_iteration, minimum=1)
+        check_integer("draws", self.draws, minimum=1)
+        check_integer("tune", self.tune, minimum=0)
+        check_integer("eval_episodes", self.eval_episodes, minimum=1)
+        if self.max_roles is not None:
+            check_integer("max_roles", self.max_roles, minimum=1)
+        check_positive("sigma", self.sigma)
+        check_positive("alpha", self.alpha)
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """A policy's score on fresh battles: mean total reward and fraction won."""
+
+    mean_return: float
+    win_rate: float
+    episodes: int
+
+
+@dataclass
+class BPSIteration:
+    """One pass of algorithm 6: experience so far, the selected policy and its score."""
+
+    episodes: int
+    policy: SelectedPolicy
+    evaluation: Evaluation
+    idata: az.InferenceData | None = field(default=None, repr=False)
+
+
+def transferred_roles(
+    policy: SelectedPolicy, unit_features: FloatArray, frozen: bool = True
+) -> TransferredRoles:
+    """The roles a selected policy uses, as the prior of a new task (sec. 4.4).
+
+    Only occupied roles travel, renumbered in order of first use; the source units'
+    features and assignments come along so the kernel-weighted CRP (eq. 4.8) can map new
+    units to the roles of similar old ones.
+    """
+    used = list(dict.fromkeys(policy.assignment.tolist()))
+    relabel = {old: new for new, old in enumerate(used)}
+    return TransferredRoles(
+        theta=np.asarray(policy.theta[used]),
+        unit_features=np.asarray(unit_features, dtype=float),
+        assignments=np.array([relabel[c] for c in policy.assignment.tolist()]),
+        frozen=frozen,
+    )
+
+
+class BayesianPolicySearch:
+    """Algorithm 6 with the role-based prior of algorithm 7 on one battle task.
+
+    Args:
+        core: the battle (:class:`bayesrl.envs.battle.BattleCore`).
+        play: ``play(core, theta_units, n, rng) -> battles`` (:func:`bayesrl.envs.battle.play`).
+        settings: :class:`BPSSettings`.
+        transferred: roles from earlier tasks (sec. 4.4); dp structure only.
+        seed: seeds the battles and the sampler.
+    """
+
+    def __init__(
+        self,
+        core: TeamBattle,
+        play: PlayFn,
+        settings: BPSSettings | None = None,
+        transferred: TransferredRoles | None = None,
+        seed: int = 0,
+    ) -> None:
+        self.core = core
+        self._play = play
+        self.settings = settings or BPSSettings()
+        if transferred is not None and self.settings.structure != "dp":
+            raise ValueError(
+                f"transferred roles need structure='dp', got {self.settings.structure!r}"
+            )
+        self.transferred = transferred
+        self.rng = np.random.default_rng(seed)
+        self.unit_features = np.asarray(core.unit_features(), dtype=float)
+        self.experience = RoleExperience(self.unit_features, core.return_bounds())
+        self.policy = self._initial_policy()
+        self.history: list[BPSIteration] = []
+
+    @property
+    def n_units(self) -> int:
+        return int(self.unit_features.shape[0])
+
+    def _initial_policy(self) -> SelectedPolicy:
+        n_feat = self._n_action_features()
+        if self.transferred is None:
+            theta = np.zeros((1, n_feat))
+            return SelectedPolicy(theta, np.zeros(self.n_units, dtype=int), np.zeros(0), np.nan)
+        assignment = nearest_transferred_roles(self.unit_features, self.transferred)
+        return SelectedPolicy(self.transferred.theta, assignment, np.zeros(0), np.nan)
+
+    def _n_action_features(self) -> int:
+        if self.transferred is not None:
+            return int(self.transferred.theta.shape[1])
+        n = getattr(self.core, "n_action_features", None)
+        if n is None:
+            raise ValueError("the core must expose n_action_features")
+        return int(n)
+
+    # -- acting ------------------------------------------------------------------------
+
+    def act(self, n: int) -> Battles:
+        """Play ``n`` battles with the current policy and store them (alg. 6, lines 2–3)."""
+        theta_units = self.policy.theta_units
+        battles = self._play(self.core, theta_units, n, self.rng)
+        self.experience.add(battles, theta_units)
+        return battles
+
+    def observe(self, battles: Battles, theta_units: FloatArray) -> None:
+        """Store battles played by another log-linear policy (e.g. an expert's)."""
+        self.experience.add(battles, theta_units)
+
+    def evaluate(self, n: int | None = None, policy: SelectedPolicy | None = None) -> Evaluation:
+        """Score ``policy`` (default: the current one) on ``n`` fresh battles."""
+        n = self.settings.eval_episodes if n is None else check_integer("n", n, minimum=1)
+        chosen = self.policy if policy is None else policy
+        battles = self._play(self.core, chosen.theta_units, n, self.rng)
+        return Evaluation(float(np.mean(battles.returns)), float(np.mean(battles.won)), n)
+
+    # -- inference ---------------------------------------------------------------------
+
+    def _n_new_slots(self) -> int:
+        s = self.settings
+        return {"dp": s.max_roles or self.n_units, "independent": self.n_units, "single": 1}[
+            s.structure
+        ]
+
+    def _initvals(self) -> dict[str, Any]:
+        """Every unit in its own slot at its current parameters (see the module docstring)."""
+        s = self.settings
+        current = self.policy.theta_units
+        n_old = self.transferred.n_roles if self.transferred is not None else 0
+        slots = self._n_new_slots()
+        theta_new = np.zeros((slots, current.shape[1]))
+        if s.structure == "single":
+            theta_new[0] = current.mean(axis=0)
+            return {"theta": theta_new}
+        k = min(slots, self.n_units)
+        theta_new[:k] = current[:k]
+        if s.structure == "independent":
+            return {"theta": theta_new}
+        assignment = n_old + np.minimum(np.arange(self.n_units), slots - 1)
+        if self.transferred is not None and self.transferred.frozen:
+            return {"theta_new": theta_new, "assignment": assignment}
+        theta = np.concatenate([self.transferred.theta, theta_new]) if n_old else theta_new
+        return {"theta": theta, "assignment": assignment}
+
+    def infer(self, progressbar: bool = False) -> BPSIteration:
+        """Sample q (alg. 7) from all stored battles and select by eq. 4.11."""
+        s = self.settings
+        names = getattr(self.core, "action_feature_names", None)
+        model = build_role_prior(
+            self.experience.data(),
+            max_roles=self._n_new_slots(),
+            sigma=s.sigma,
+            alpha=s.alpha,
+            structure=s.structure,
+            estimator=s.estimator,
+            transferred=self.transferred,
+            action_feature_names=names,
+            unit_feature_names=getattr(self.core, "unit_feature_names", None),
+        )
+        idata = fit_role_posterior(
+            model,
+            draws=s.draws,
+            tune=s.tune,
+            seed=int(self.rng.integers(2**31)),
+            initvals=self._initvals(),
+            progressbar=progressbar,
+        )
+        fixed = None if s.structure == "dp" else fixed_assignments(s.structure, self.n_units)
+        self.policy = select_policy(idata, fixed)
+        iteration = BPSIteration(self.experience.n_episodes, self.policy, self.evaluate(), idata)
+        self.history.append(iteration)
+        return iteration
+
+    def run(self, episodes: int, progress: bool = False) -> list[BPSIteration]:
+        """Algorithm 6 until ``episodes`` battles of experience have been gathered.
+
+        Returns the iterations, the first scoring the starting policy at the experience
+        already stored (0 without expert data).
+        """
+        check_integer("episodes", episodes, minimum=0)
+        start = BPSIteration(self.experience.n_episodes, self.policy, self.evaluate())
+        iterations = [start]
+        n = self.settings.episodes_per_iteration
+        target = self.experience.n_episodes + episodes
+        with tqdm(total=episodes, disable=not progress, desc="BPS", unit="episode") as bar:
+            while self.experience.n_episodes < target:
+                batch = min(n, target - self.experience.n_episodes)
+                self.act(batch)
+                iterations.append(self.infer())
+                bar.update(batch)
+        return iterations
