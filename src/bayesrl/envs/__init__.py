@@ -12,6 +12,7 @@ from typing import Any
 import gymnasium as gym
 
 from bayesrl.envs.acrobot import AcrobotCore, AcrobotEnv, acrobot_features
+from bayesrl.envs.battle import BattleCore, BattleEnv, BattleMap, BattleTrajectories
 from bayesrl.envs.bicycle import BicycleCore, BicycleEnv, bicycle_features
 from bayesrl.envs.cartpole import CartPoleCore, CartPoleEnv, cartpole_features
 from bayesrl.envs.colored_maze import (
@@ -33,6 +34,7 @@ REGISTRY: dict[str, tuple[str, str, str]] = {
     "bayesrl/PlanarArm-v0": ("bayesrl.envs.planar_arm", "PlanarArmEnv", "PlanarArmCore"),
     "bayesrl/Bicycle-v0": ("bayesrl.envs.bicycle", "BicycleEnv", "BicycleCore"),
     "bayesrl/ColoredMaze-v0": ("bayesrl.envs.colored_maze", "ColoredMazeEnv", "ColoredMazeCore"),
+    "bayesrl/TacticalBattle-v0": ("bayesrl.envs.battle", "BattleEnv", "BattleCore"),
 }
 
 
@@ -72,6 +74,10 @@ __all__ = [
     "AcrobotCore",
     "AcrobotEnv",
     "BatchedCore",
+    "BattleCore",
+    "BattleEnv",
+    "BattleMap",
+    "BattleTrajectories",
     "BicycleCore",
     "BicycleEnv",
     "CartPoleCore",
