@@ -918,7 +918,7 @@ def expert_theta(map: int | BattleMap | BattleCore = 1) -> FloatArray:
 # ----------------------------------------------------------------------------- roll-outs
 
 
-@dataclass(frozen=True)
+@dataclass
 class Decisions:
     """The active decisions of a batch of battles, flattened to R rows.
 
