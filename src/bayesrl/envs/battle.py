@@ -10,14 +10,12 @@ game cycles, a decision epoch every ``cycles_per_epoch`` cycles (default 50).
 
 Unit statistics are Wargus's (:data:`STATS`):
 
-    ========  ===  ======  =====  ========  =====  =====================  =============
-    unit      HP   armour  basic  piercing  range  speed (tiles/100 cyc)  attack cycle
-    ========  ===  ======  =====  ========  =====  =====================  =============
-    archer    40   0       3      6         4      6.2                    65
-    ballista  110  5       80     0         2–8    3.1                    200
-    knight    90   4       8      4         1      8.3                    25
-    tower     130  20      4      12        6      0 (does not move)      60
-    ========  ===  ======  =====  ========  =====  =====================  =============
+| unit     | HP  | armour | basic | piercing | range | speed (tiles/100 cycles) | attack cycle |
+|----------|-----|--------|-------|----------|-------|--------------------------|--------------|
+| archer   | 40  | 0      | 3     | 6        | 4     | 6.2                      | 65           |
+| ballista | 110 | 5      | 80    | 0        | 2–8   | 3.1                      | 200          |
+| knight   | 90  | 4      | 8     | 4        | 1     | 8.3                      | 25           |
+| tower    | 130 | 20     | 4     | 12       | 6     | 0 (does not move)        | 60           |
 
 **Damage.** A hit of attacker i on defender j removes dmg − R HP, where
 dmg = max(basic_i − armour_j, 1) + piercing_i and R is a uniform integer in
@@ -85,7 +83,8 @@ per coordinate, full HP, cooldowns 0, no targets.
 
 ## Episode End
 
-Terminated when all friendly or all enemy units are dead (:meth:`BattleCore.won` tells which);
+Terminated when all friendly or all enemy units are dead (:meth:`BattleCore.won` tells which;
+when the last units of both sides fall in the same sub-step the battle counts as won);
 truncated after ``max_epochs`` epochs (default 100).
 
 ## Randomness
@@ -395,6 +394,14 @@ class BattleCore(BatchedCore):
         jitter: half-width of the uniform start-position jitter (tiles).
         substep_cycles: the physics sub-step (cycles; rounded so it divides K).
         max_steps: synonym of ``max_epochs`` (the library-wide name of the cap).
+
+    >>> core = BattleCore(1)
+    >>> core.n_friendly, core.n_enemy, core.n_actions, core.state_dim
+    (6, 3, 10, 47)
+    >>> float(core.hit_damage[0, 6])  # archer on tower before the roll: max(3 − 20, 1) + 6
+    7.0
+    >>> core.return_bounds()
+    (-9.1, 16.5)
     """
 
     name: ClassVar[str] = "battle"
