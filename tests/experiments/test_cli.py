@@ -31,7 +31,8 @@ def test_list_names_experiments_envs_and_figures(capsys) -> None:
         assert word in out
     assert "bayesrl/Bicycle-v0" in out
     assert "fig5.6" in out
-    assert "fig4.5   not yet: experiment 'roles'" in out
+    assert "fig4.5" in out and "not yet" not in out
+    assert "roles" in out and "bayesrl/TacticalBattle-v0" in out
 
 
 def test_show_prints_keys_types_defaults_and_meaning(capsys) -> None:
@@ -81,8 +82,8 @@ BAD = [
         "--backend must be one of local, ray, got 'dask'",
     ),
     (["reproduce", "fig9.9"], "unknown figure 'fig9.9'"),
-    (["reproduce", "fig4.5"], "figure 'fig4.5' cannot be reproduced yet: experiment 'roles'"),
-    (["show", "roles"], "unknown experiment 'roles'"),
+    (["run", "roles", "--set", "prior=expert:9"], "prior='expert:9' is not understood"),
+    (["run", "roles", "--set", "map=7"], "map must be one of [1, 2, 3, 4, 5], got 7"),
 ]
 
 

@@ -35,13 +35,13 @@ class CellResult:
 
     Attributes:
         rows: the learning curve, ``(x, value)`` pairs in increasing x.
-        metrics: per-run scalars for the summary (e.g. episodes to the threshold); NaN or
-            None where undefined.
+        metrics: per-run values for the summary (numbers such as episodes to the threshold,
+            NaN or None where undefined; short strings such as a role partition).
         posteriors: named ArviZ ``InferenceData`` to store as NetCDF and diagnose.
     """
 
     rows: list[tuple[float, float]]
-    metrics: dict[str, float | None] = field(default_factory=dict)
+    metrics: dict[str, Any] = field(default_factory=dict)
     posteriors: dict[str, Any] = field(default_factory=dict)
 
 

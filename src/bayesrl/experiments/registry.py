@@ -15,17 +15,8 @@ from functools import cache
 from bayesrl.errors import ConfigError
 from bayesrl.experiments.base import Experiment, Figure
 
-ROLES_MISSING = (
-    "experiment 'roles' (policy search with a role DP prior, ch. 4) is not implemented yet"
-)
-
 #: Thesis figures still waiting for their experiment: id -> what is missing.
-PLANNED_FIGURES: dict[str, str] = {
-    "fig4.5": ROLES_MISSING,
-    "fig4.6": ROLES_MISSING,
-    "fig4.7": ROLES_MISSING,
-    "fig4.8": ROLES_MISSING,
-}
+PLANNED_FIGURES: dict[str, str] = {}
 
 
 @cache

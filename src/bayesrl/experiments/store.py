@@ -67,7 +67,7 @@ class StoredCell:
     algorithm: str
     run: int
     rows: list[tuple[float, float]]
-    metrics: dict[str, float | None]
+    metrics: dict[str, Any]
     wall_time: float
     posteriors: list[str]
 

@@ -197,6 +197,7 @@ def fit_role_posterior(
     seed: int = 0,
     initvals: dict[str, Any] | None = None,
     progressbar: bool = False,
+    max_treedepth: int = 10,
 ) -> az.InferenceData:
     """Sample q(θ, c, φ) (algorithm 7) with PyMC's compound step.
 
@@ -204,7 +205,8 @@ def fit_role_posterior(
     eq. 4.10 (each c_u proposed from all role slots in proportion to q), NUTS moves the free
     role parameters, and a random-walk ``Metropolis`` moves log φ (the thesis's Gaussian
     proposal on the kernel parameters). Models without assignments (the fixed-structure
-    baselines) get NUTS alone.
+    baselines) get NUTS alone. ``max_treedepth`` caps NUTS's trajectories at
+    2^max_treedepth − 1 leapfrog steps per draw.
 
     Returns:
         ArviZ ``InferenceData`` with the model's coords and dims (unit, role,
@@ -220,7 +222,9 @@ def fit_role_posterior(
         if "assignment" in names:
             steps.append(pm.CategoricalGibbsMetropolis([model["assignment"]]))
         continuous = [model[n] for n in ("theta", "theta_new") if n in names]
-        steps.append(pm.NUTS(continuous))
+        steps.append(
+            pm.NUTS(continuous, max_treedepth=max_treedepth, early_max_treedepth=max_treedepth)
+        )
         if "log_kernel_width" in names:
             steps.append(pm.Metropolis([model["log_kernel_width"]]))
         return pm.sample(

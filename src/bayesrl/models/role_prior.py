@@ -51,6 +51,7 @@ from typing import Any, Literal
 import numpy as np
 import pymc as pm
 import pytensor.tensor as pt
+from pytensor.gradient import disconnected_grad
 from numpy.typing import NDArray
 from scipy.special import logsumexp
 
@@ -347,12 +348,36 @@ def kernel_crp_log_prob(
 
 
 def _pt_episode_log_probs(theta_units: Any, data: RoleData) -> Any:
-    features = pt.as_tensor_variable(data.features)
-    chosen = pt.as_tensor_variable(data.features[np.arange(len(data.actions)), data.actions])
-    theta_rows = theta_units[data.unit]
-    logits = _masked_logits(features, data.mask, theta_rows, pt)
-    per_row = pt.sum(chosen * theta_rows, axis=1) - pt.logsumexp(logits, axis=1)
-    return pt.zeros(data.n_episodes)[data.episode].inc(per_row)
+    """``E`` log P(ξ_i | θ) as a PyTensor graph of the ``U x F`` unit parameters.
+
+    Written for speed of the logp and its gradient, the inner loop of NUTS and of the Gibbs
+    sweeps: the chosen-action term is Σ_u θ_u · S_iu with S_iu the constant sum of unit u's
+    chosen features in episode i, and the normaliser is one matrix-vector product per unit
+    over that unit's rows (memory-bound, so each feature is read once per evaluation). The
+    running max of the log-sum-exp is a constant of the gradient (it cancels exactly).
+    """
+    rows, n_actions, n_feat = data.features.shape
+    chosen = data.features[np.arange(rows), data.actions].astype(np.float64)
+    sums = np.zeros((data.n_episodes, data.n_units, n_feat))
+    np.add.at(sums, (data.episode, data.unit), chosen)
+    log_norms, episodes = [], []
+    for u in range(data.n_units):
+        idx = np.flatnonzero(data.unit == u)
+        if idx.size == 0:
+            continue
+        flat = data.features[idx].astype(np.float64).reshape(-1, n_feat)
+        logits = pt.dot(pt.as_tensor_variable(flat), theta_units[u]).reshape((idx.size, n_actions))
+        top = disconnected_grad(pt.max(logits, axis=1, keepdims=True))
+        total = pt.sum(pt.exp(logits - top) * data.mask[idx], axis=1)
+        log_norms.append(pt.log(total) + top[:, 0])
+        episodes.append(data.episode[idx])
+    chosen_term = pt.sum(pt.as_tensor_variable(sums) * theta_units[None], axis=(1, 2))
+    if not log_norms:
+        return chosen_term
+    per_episode = pt.zeros(data.n_episodes)[np.concatenate(episodes)].inc(
+        pt.concatenate(log_norms)
+    )
+    return chosen_term - per_episode
 
 
 def fixed_assignments(structure: Structure, n_units: int) -> IntArray:

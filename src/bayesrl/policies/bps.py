@@ -25,12 +25,20 @@ from G0) is what the chain must find.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any
 
 import arviz as az
 import numpy as np
 from tqdm.auto import tqdm
 
+from bayesrl.envs.battle import (
+    ACTION_FEATURE_NAMES,
+    N_ACTION_FEATURES,
+    UNIT_FEATURE_NAMES,
+    BattleCore,
+    evaluate,
+    play,
+)
 from bayesrl.inference.role_prior import (
     Battles,
     RoleExperience,
@@ -49,22 +57,6 @@ from bayesrl.models.role_prior import (
 from bayesrl.utils import FloatArray, check_choice, check_integer, check_positive
 
 
-class TeamBattle(Protocol):
-    """What BPS needs from a battle domain (:class:`bayesrl.envs.battle.BattleCore`)."""
-
-    n_friendly: int
-
-    def unit_features(self) -> FloatArray: ...
-
-    def return_bounds(self) -> tuple[float, float]: ...
-
-
-class PlayFn(Protocol):
-    def __call__(
-        self, core: Any, theta_units: FloatArray, n: int, rng: np.random.Generator
-    ) -> Any: ...
-
-
 @dataclass(frozen=True)
 class BPSSettings:
     """Settings of Bayesian Policy Search. Defaults are ours (the thesis gives none)."""
@@ -77,6 +69,8 @@ class BPSSettings:
     """T, MCMC draws per iteration from which the policy is selected (alg. 6, line 5)."""
     tune: int = 100
     """Tuning steps before the draws (NUTS step size and mass matrix)."""
+    max_treedepth: int = 4
+    """NUTS tree-depth cap: at most 2^max_treedepth − 1 leapfrog steps per draw."""
     max_roles: int | None = None
     """Role slots of the task (the DP truncation); None: one per unit."""
     sigma: float = 3.0
@@ -94,6 +88,7 @@ class BPSSettings:
         check_integer("episodes_per_iteration", self.episodes_per_iteration, minimum=1)
         check_integer("draws", self.draws, minimum=1)
         check_integer("tune", self.tune, minimum=0)
+        check_integer("max_treedepth", self.max_treedepth, minimum=1)
         check_integer("eval_episodes", self.eval_episodes, minimum=1)
         if self.max_roles is not None:
             check_integer("max_roles", self.max_roles, minimum=1)
@@ -143,8 +138,7 @@ class BayesianPolicySearch:
     """Algorithm 6 with the role-based prior of algorithm 7 on one battle task.
 
     Args:
-        core: the battle (:class:`bayesrl.envs.battle.BattleCore`).
-        play: ``play(core, theta_units, n, rng) -> battles`` (:func:`bayesrl.envs.battle.play`).
+        core: the battle.
         settings: :class:`BPSSettings`.
         transferred: roles from earlier tasks (sec. 4.4); dp structure only.
         seed: seeds the battles and the sampler.
@@ -152,14 +146,12 @@ class BayesianPolicySearch:
 
     def __init__(
         self,
-        core: TeamBattle,
-        play: PlayFn,
+        core: BattleCore,
         settings: BPSSettings | None = None,
         transferred: TransferredRoles | None = None,
         seed: int = 0,
     ) -> None:
         self.core = core
-        self._play = play
         self.settings = settings or BPSSettings()
         if transferred is not None and self.settings.structure != "dp":
             raise ValueError(
@@ -177,27 +169,18 @@ class BayesianPolicySearch:
         return int(self.unit_features.shape[0])
 
     def _initial_policy(self) -> SelectedPolicy:
-        n_feat = self._n_action_features()
         if self.transferred is None:
-            theta = np.zeros((1, n_feat))
+            theta = np.zeros((1, N_ACTION_FEATURES))
             return SelectedPolicy(theta, np.zeros(self.n_units, dtype=int), np.zeros(0), np.nan)
         assignment = nearest_transferred_roles(self.unit_features, self.transferred)
         return SelectedPolicy(self.transferred.theta, assignment, np.zeros(0), np.nan)
-
-    def _n_action_features(self) -> int:
-        if self.transferred is not None:
-            return int(self.transferred.theta.shape[1])
-        n = getattr(self.core, "n_action_features", None)
-        if n is None:
-            raise ValueError("the core must expose n_action_features")
-        return int(n)
 
     # -- acting ------------------------------------------------------------------------
 
     def act(self, n: int) -> Battles:
         """Play ``n`` battles with the current policy and store them (alg. 6, lines 2–3)."""
         theta_units = self.policy.theta_units
-        battles = self._play(self.core, theta_units, n, self.rng)
+        battles = play(self.core, theta_units, n, self.rng)
         self.experience.add(battles, theta_units)
         return battles
 
@@ -209,8 +192,8 @@ class BayesianPolicySearch:
         """Score ``policy`` (default: the current one) on ``n`` fresh battles."""
         n = self.settings.eval_episodes if n is None else check_integer("n", n, minimum=1)
         chosen = self.policy if policy is None else policy
-        battles = self._play(self.core, chosen.theta_units, n, self.rng)
-        return Evaluation(float(np.mean(battles.returns)), float(np.mean(battles.won)), n)
+        outcome = evaluate(self.core, chosen.theta_units, n, self.rng)
+        return Evaluation(float(np.mean(outcome.returns)), float(np.mean(outcome.won)), n)
 
     # -- inference ---------------------------------------------------------------------
 
@@ -243,7 +226,6 @@ class BayesianPolicySearch:
     def infer(self, progressbar: bool = False) -> BPSIteration:
         """Sample q (alg. 7) from all stored battles and select by eq. 4.11."""
         s = self.settings
-        names = getattr(self.core, "action_feature_names", None)
         model = build_role_prior(
             self.experience.data(),
             max_roles=self._n_new_slots(),
@@ -252,8 +234,9 @@ class BayesianPolicySearch:
             structure=s.structure,
             estimator=s.estimator,
             transferred=self.transferred,
-            action_feature_names=names,
-            unit_feature_names=getattr(self.core, "unit_feature_names", None),
+            action_feature_names=ACTION_FEATURE_NAMES,
+            unit_feature_names=UNIT_FEATURE_NAMES,
+            unit_names=[f"{kind}{u}" for u, kind in enumerate(self.core.unit_types[: self.n_units])],
         )
         idata = fit_role_posterior(
             model,
@@ -262,6 +245,7 @@ class BayesianPolicySearch:
             seed=int(self.rng.integers(2**31)),
             initvals=self._initvals(),
             progressbar=progressbar,
+            max_treedepth=s.max_treedepth,
         )
         fixed = None if s.structure == "dp" else fixed_assignments(s.structure, self.n_units)
         self.policy = select_policy(idata, fixed)

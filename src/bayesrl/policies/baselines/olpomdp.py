@@ -5,7 +5,8 @@ estimation" (JAIR 15), Algorithm OLPOMDP: a stochastic-gradient ascent on the pa
 of a stochastic policy that updates θ after every step from an eligibility trace of
 log-likelihood gradients. As in the thesis, it searches the same policy class as the BO
 algorithms, ``problem.policy`` (softmax or linear-Gaussian on the thesis's features φ(s)),
-in the same box [−1, 1]^d.
+in the same box [−1, 1]^d. :func:`team_olpomdp_episode` is the chapter-4 baseline: one
+independent log-linear policy per unit of a battle team.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from bayesrl.envs.battle import N_ACTION_FEATURES, BattleCore
 from bayesrl.envs.core import BatchedCore
 from bayesrl.models.policy import Policy, parametric_controller
 from bayesrl.policies.learners import Checkpoint, PolicySearchProblem
@@ -147,3 +149,64 @@ def olpomdp(
         theta = result.theta
         controller = parametric_controller(problem.policy, theta, problem.core)
         yield Checkpoint(episode, controller, {"return": result.ret, "steps": float(result.steps)})
+
+
+@dataclass(frozen=True)
+class TeamEpisode:
+    """One OLPOMDP episode of a team: parameters after it, its return, whether it was won."""
+
+    theta: FloatArray
+    ret: float
+    won: bool
+    epochs: int
+
+
+def team_olpomdp_episode(
+    core: BattleCore, theta: FloatArray, settings: OLPOMDPSettings, rng: np.random.Generator
+) -> TeamEpisode:
+    """OLPOMDP with an independent log-linear policy per unit (thesis sec. 4.5's baseline).
+
+    Each friendly unit u keeps its own parameters θ_u and trace z_u over the action features
+    g(s, a, A_{1..u−1}) of eq. 4.2. Every epoch the units choose in order,
+    a_u ~ softmax(θ_u · g), then for every living unit
+
+        z_u ← β z_u + g(a_u) − Σ_a π_u(a) g(a),    θ_u ← θ_u + α r z_u,
+
+    with r the team's reward of the epoch (Baxter et al. 2001's update applied to each
+    agent, as in their multi-agent experiments; no search box here). θ is not clipped.
+
+    Args:
+        core: the battle (a batch of one is played).
+        theta: ``U x F`` parameters at the start of the episode (not modified).
+        settings: α and β.
+        rng: the battle's key and the action draws.
+    """
+    theta = np.array(theta, dtype=np.float64)
+    n_units = core.n_friendly
+    if theta.shape != (n_units, N_ACTION_FEATURES):
+        raise ValueError(f"theta must be {(n_units, N_ACTION_FEATURES)}, got {theta.shape}")
+    alpha, beta = settings.step_size, settings.trace_decay
+    trace = np.zeros_like(theta)
+    state = core.reset(1, rng)
+    ret, epochs, terminated = 0.0, 0, False
+    while epochs < core.max_epochs and not terminated:
+        epochs += 1
+        actions = np.zeros((1, n_units), dtype=np.int64)
+        alive = core.alive(state)[0, :n_units]
+        grads = np.zeros_like(theta)
+        for u in range(n_units):
+            g = core.action_features(state, u, actions[:, :u])[0].astype(np.float64)
+            logits = np.where(core.action_mask(state, u)[0], g @ theta[u], -np.inf)
+            p = np.exp(logits - logits.max())
+            p /= p.sum()
+            actions[0, u] = rng.choice(len(p), p=p)
+            if alive[u]:
+                grads[u] = g[actions[0, u]] - p @ g
+        trace = beta * trace + grads
+        result = core.step(state, actions, rng)
+        state = result.state
+        reward = float(result.reward[0])
+        theta = theta + alpha * reward * trace
+        ret += reward
+        terminated = bool(result.terminated[0])
+    return TeamEpisode(theta, ret, bool(core.won(state)[0]), epochs)

@@ -1,0 +1,382 @@
+"""Role discovery and transfer in tactical battles (thesis ch. 4, figs. 4.5–4.8).
+
+A run plays one target map (``map``) with one algorithm:
+
+- ``bps``: Bayesian Policy Search with the role DP prior (alg. 6–7). With ``prior`` set it
+  first learns roles on a source map, from ``expert_episodes`` expert battles
+  (``expert:M``) or from ``prior_episodes`` battles of its own BPS (``bps:M``), and carries
+  them to the target map (sec. 4.4). With ``prior=none`` and ``expert_episodes`` > 0 it first
+  learns from that many expert battles of the target map itself (``episodes=0`` is learning
+  from the expert alone).
+- ``bps-fresh``: the same algorithm never given a prior (fig. 4.8's "BPS" next to
+  "BPS: BPS Map 1").
+- ``bps-independent``, ``bps-single``: BPS with every unit its own role, or one role for all
+  (they cannot use transferred roles; with ``prior=none`` they see the same expert battles).
+- ``olpomdp``: independent log-linear policies per unit by OLPOMDP (Baxter et al. 2001).
+- ``random``: θ = 0, uniform over valid actions; ``expert``: the hand-set expert of the map
+  (reference lines, evaluated once and repeated at each x).
+
+x = battles of experience on the target map; value = the mean total reward of the selected
+policy over ``eval_episodes`` fresh battles. Per run, ``win_rate`` is the fraction of
+``final_eval_episodes`` fresh battles the final policy wins, and ``roles`` the partition of
+the units it plays.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import arviz as az
+import numpy as np
+from tqdm.auto import tqdm
+
+from bayesrl.envs.battle import MAPS, BattleCore, evaluate, expert_theta, play
+from bayesrl.errors import ConfigError
+from bayesrl.experiments.base import CellResult, Experiment, Figure, positive_int
+from bayesrl.inference.role_prior import partition_mode
+from bayesrl.models.role_prior import Structure
+from bayesrl.policies.baselines.olpomdp import OLPOMDPSettings, team_olpomdp_episode
+from bayesrl.policies.bps import (
+    BayesianPolicySearch,
+    BPSIteration,
+    BPSSettings,
+    transferred_roles,
+)
+from bayesrl.utils import FloatArray, check_integer
+
+
+@dataclass(frozen=True)
+class RolesConfig:
+    """Settings of the ``roles`` experiment."""
+
+    map: int = 4
+    """Target map (1–5, thesis Table 4.1)."""
+    prior: str = "none"
+    """Roles carried to the target map by bps: none, expert:M (learnt from expert battles on
+    map M) or bps:M (learnt by BPS on map M)."""
+    expert_episodes: int = 40
+    """Expert battles: on the source map for prior=expert:M; on the target map (learning
+    from the expert before RL) for prior=none; unused for prior=bps:M."""
+    prior_episodes: int = 200
+    """Battles of BPS on the source map for prior=bps:M."""
+    episodes: int = 200
+    """Battles of experience on the target map (x axis)."""
+    episodes_per_iteration: int = 10
+    """n, battles acted with each selected policy before the next inference (alg. 6)."""
+    mcmc_draws: int = 100
+    """T, draws of q per iteration from which the policy is selected (eq. 4.11)."""
+    tune: int = 100
+    """Tuning steps before the draws."""
+    max_treedepth: int = 4
+    """NUTS tree-depth cap (2^depth − 1 leapfrog steps per draw at most)."""
+    max_roles: int = 0
+    """Role slots of the target map (the DP truncation); 0: one per unit."""
+    sigma: float = 3.0
+    """Standard deviation of G0 = N(0, σ²I) over role parameters."""
+    alpha: float = 1.0
+    """DP concentration α (eq. 4.7)."""
+    frozen_roles: bool = True
+    """Transferred role parameters stay fixed (sec. 4.4: "we fix the set of previously
+    identified roles"); false samples them too, with prior N(θ_source, σ²I)."""
+    estimator: str = "ordinary"
+    """Importance-sampling estimate of Û: ordinary or weighted (Shelton 2001)."""
+    eval_episodes: int = 20
+    """Fresh battles scoring the selected policy at each point of the curve."""
+    final_eval_episodes: int = 100
+    """Fresh battles giving each run's final win rate."""
+    olpomdp_step_size: float = 0.01
+    """OLPOMDP's step size α."""
+    olpomdp_trace_decay: float = 0.9
+    """OLPOMDP's eligibility-trace decay β."""
+
+    def validate(self) -> None:
+        if self.map not in MAPS:
+            raise ConfigError(f"map must be one of {sorted(MAPS)}, got {self.map!r}")
+        self.source()
+        check_integer("expert_episodes", self.expert_episodes, 0, ConfigError)
+        check_integer("episodes", self.episodes, 0, ConfigError)
+        for name in ("episodes_per_iteration", "mcmc_draws", "max_treedepth", "eval_episodes",
+                     "final_eval_episodes", "prior_episodes"):
+            positive_int(name, getattr(self, name))
+        check_integer("tune", self.tune, 0, ConfigError)
+        check_integer("max_roles", self.max_roles, 0, ConfigError)
+        if self.estimator not in ("ordinary", "weighted"):
+            raise ConfigError(f"estimator must be ordinary or weighted, got {self.estimator!r}")
+        for name in ("sigma", "alpha", "olpomdp_step_size"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ConfigError(f"{name} must be a positive number, got {value!r}")
+        if not 0 <= self.olpomdp_trace_decay < 1:
+            raise ConfigError(
+                f"olpomdp_trace_decay must lie in [0, 1), got {self.olpomdp_trace_decay!r}"
+            )
+        if self.prior.startswith("expert:") and self.expert_episodes == 0:
+            raise ConfigError("prior=expert:M needs expert_episodes > 0")
+        if self.prior == "none" and self.expert_episodes == 0 and self.episodes == 0:
+            raise ConfigError("nothing to learn from: expert_episodes=0 and episodes=0")
+
+    def source(self) -> tuple[str, int] | None:
+        """``(kind, map)`` of the prior, or None."""
+        if self.prior == "none":
+            return None
+        kind, _, number = self.prior.partition(":")
+        if kind not in ("expert", "bps") or not number.isdigit() or int(number) not in MAPS:
+            raise ConfigError(
+                f"prior={self.prior!r} is not understood; expected none, expert:M or bps:M "
+                f"with M in {sorted(MAPS)}"
+            )
+        return kind, int(number)
+
+    def bps_settings(self, structure: Structure = "dp") -> BPSSettings:
+        return BPSSettings(
+            structure=structure,
+            episodes_per_iteration=self.episodes_per_iteration,
+            draws=self.mcmc_draws,
+            tune=self.tune,
+            max_treedepth=self.max_treedepth,
+            max_roles=self.max_roles or None,
+            sigma=self.sigma,
+            alpha=self.alpha,
+            estimator=self.estimator,  # type: ignore[arg-type]
+            eval_episodes=self.eval_episodes,
+        )
+
+
+ALGORITHMS = {
+    "bps": "BPS with the role DP prior, roles transferred per `prior` (Wilson 2012, ch. 4)",
+    "bps-fresh": "BPS with the role DP prior, never given a prior (fig. 4.8's BPS)",
+    "bps-independent": "BPS, every unit its own role (thesis baseline)",
+    "bps-single": "BPS, one role for all units (thesis baseline)",
+    "olpomdp": "independent log-linear policies by OLPOMDP (Baxter et al. 2001)",
+    "random": "theta = 0: uniform over valid actions (reference line)",
+    "expert": "the map's hand-set expert policy (reference line)",
+}
+
+STRUCTURES: dict[str, Structure] = {
+    "bps": "dp",
+    "bps-fresh": "dp",
+    "bps-independent": "independent",
+    "bps-single": "single",
+}
+
+
+def _unit_names(core: BattleCore) -> list[str]:
+    return [f"{kind}{u}" for u, kind in enumerate(core.unit_types[: core.n_friendly])]
+
+
+def describe_roles(core: BattleCore, assignment: Sequence[int]) -> str:
+    """A partition as text: ``archer0 archer1 | ballista5``, roles by first unit."""
+    names = _unit_names(core)
+    groups: dict[int, list[str]] = {}
+    for u, c in enumerate(assignment):
+        groups.setdefault(int(c), []).append(names[u])
+    return " | ".join(" ".join(g) for g in groups.values())
+
+
+def _seed(rng: np.random.Generator) -> int:
+    return int(rng.integers(2**31))
+
+
+def _learn_source(
+    config: RolesConfig, kind: str, source_map: int, rng: np.random.Generator, progress: bool
+) -> tuple[BayesianPolicySearch, BPSIteration]:
+    """Roles on the source map: from expert battles, or from BPS's own battles."""
+    core = BattleCore(source_map)
+    search = BayesianPolicySearch(core, config.bps_settings(), seed=_seed(rng))
+    if kind == "expert":
+        theta = expert_theta(core)
+        search.observe(play(core, theta, config.expert_episodes, rng), theta)
+        return search, search.infer()
+    iterations = search.run(config.prior_episodes, progress=progress)
+    return search, iterations[-1]
+
+
+def _bps_cell(
+    config: RolesConfig, algorithm: str, rng: np.random.Generator, progress: bool
+) -> CellResult:
+    core = BattleCore(config.map)
+    posteriors: dict[str, az.InferenceData] = {}
+    metrics: dict[str, Any] = {}
+    transferred = None
+    source = config.source() if algorithm == "bps" else None
+    if source is not None:
+        kind, source_map = source
+        source_search, source_iteration = _learn_source(config, kind, source_map, rng, progress)
+        transferred = transferred_roles(
+            source_iteration.policy, source_search.unit_features, config.frozen_roles
+        )
+        if source_iteration.idata is not None:
+            posteriors["source"] = source_iteration.idata
+        metrics["source_win_rate"] = source_iteration.evaluation.win_rate
+        metrics["source_roles"] = describe_roles(
+            source_search.core, source_iteration.policy.assignment
+        )
+    search = BayesianPolicySearch(
+        core, config.bps_settings(STRUCTURES[algorithm]), transferred, seed=_seed(rng)
+    )
+    expert_seen = 0
+    if source is None and config.expert_episodes > 0:
+        metrics["win_rate_before"] = search.evaluate(config.final_eval_episodes).win_rate
+        theta = expert_theta(core)
+        search.observe(play(core, theta, config.expert_episodes, rng), theta)
+        expert_seen = config.expert_episodes
+        iterations = [search.infer()]
+        if config.episodes:
+            iterations += search.run(config.episodes, progress=progress)[1:]
+    else:
+        iterations = search.run(config.episodes, progress=progress)
+    rows = [(float(it.episodes - expert_seen), it.evaluation.mean_return) for it in iterations]
+    final = search.evaluate(config.final_eval_episodes)
+    metrics.update(win_rate=final.win_rate, final_return=final.mean_return)
+    metrics["roles"] = describe_roles(core, search.policy.assignment)
+    metrics["n_roles"] = float(len(set(search.policy.assignment.tolist())))
+    last = next((it.idata for it in reversed(iterations) if it.idata is not None), None)
+    if last is not None:
+        posteriors["final"] = last
+        if STRUCTURES[algorithm] == "dp":
+            mode, frequency = partition_mode(last)
+            metrics["partition_mode"] = describe_roles(core, mode)
+            metrics["partition_mode_frequency"] = frequency
+    return CellResult(rows=rows, metrics=metrics, posteriors=posteriors)
+
+
+def _olpomdp_cell(config: RolesConfig, rng: np.random.Generator, progress: bool) -> CellResult:
+    core = BattleCore(config.map)
+    settings = OLPOMDPSettings(config.olpomdp_step_size, config.olpomdp_trace_decay)
+    theta: FloatArray = np.zeros((core.n_friendly, 20))
+
+    def score(n: int) -> tuple[float, float]:
+        outcome = evaluate(core, theta, n, rng)
+        return float(outcome.returns.mean()), float(outcome.won.mean())
+
+    rows = [(0.0, score(config.eval_episodes)[0])]
+    for episode in tqdm(range(1, config.episodes + 1), disable=not progress, desc="OLPOMDP"):
+        theta = team_olpomdp_episode(core, theta, settings, rng).theta
+        if episode % config.episodes_per_iteration == 0 or episode == config.episodes:
+            rows.append((float(episode), score(config.eval_episodes)[0]))
+    final_return, win_rate = score(config.final_eval_episodes)
+    return CellResult(rows, {"win_rate": win_rate, "final_return": final_return})
+
+
+def _reference_cell(config: RolesConfig, algorithm: str, rng: np.random.Generator) -> CellResult:
+    core = BattleCore(config.map)
+    theta = expert_theta(core) if algorithm == "expert" else np.zeros((core.n_friendly, 20))
+    outcome = evaluate(core, theta, config.final_eval_episodes, rng)
+    value = float(outcome.returns.mean())
+    n = config.episodes_per_iteration
+    xs = [0, *range(n, config.episodes, n), config.episodes] if config.episodes else [0]
+    rows = [(float(x), value) for x in dict.fromkeys(xs)]
+    return CellResult(rows, {"win_rate": float(outcome.won.mean()), "final_return": value})
+
+
+def run_cell(
+    config: RolesConfig, algorithm: str, rng: np.random.Generator, progress: bool = False
+) -> CellResult:
+    """One run of ``algorithm`` on the target map: its curve, win rate and roles."""
+    if algorithm in STRUCTURES:
+        return _bps_cell(config, algorithm, rng, progress)
+    if algorithm == "olpomdp":
+        return _olpomdp_cell(config, rng, progress)
+    return _reference_cell(config, algorithm, rng)
+
+
+def headline(config: RolesConfig, cells: Mapping[str, Sequence[CellResult]]) -> dict[str, Any]:
+    """Per algorithm: mean win rate and final return over runs, the curve's first and last
+    means, and the most frequent role partition of the final policies."""
+    out: dict[str, Any] = {"map": config.map, "prior": config.prior}
+    for algorithm, results in cells.items():
+        entry: dict[str, Any] = {}
+        for key in ("win_rate", "final_return", "win_rate_before", "source_win_rate", "n_roles"):
+            values = [float(v) for r in results if (v := r.metrics.get(key)) is not None]
+            entry[key] = float(np.mean(values)) if values else None
+        roles = Counter(str(r.metrics["roles"]) for r in results if "roles" in r.metrics)
+        if roles:
+            entry["roles"], count = roles.most_common(1)[0]
+            entry["roles_runs"] = count
+        if results and results[0].rows:
+            entry["curve_first"] = float(np.mean([r.rows[0][1] for r in results]))
+            entry["curve_last"] = float(np.mean([r.rows[-1][1] for r in results]))
+        out[algorithm] = entry
+    return out
+
+
+EXPERIMENT = Experiment(
+    name="roles",
+    title="tactical battles: BPS with a DP prior over multi-agent roles, transfer (ch. 4)",
+    config_cls=RolesConfig,
+    algorithms=ALGORITHMS,
+    run_cell=run_cell,
+    x_label="battles of experience on the target map",
+    value_label="average total reward per battle of the selected policy",
+    value_definition=(
+        "mean total reward of the policy selected after x battles of experience on the target "
+        "map, over eval_episodes fresh battles (random and expert: evaluated once, repeated)"
+    ),
+    headline=headline,
+)
+
+_BASELINES = ("bps-independent", "bps-single", "olpomdp")
+_QUICK = {
+    "episodes": 40,
+    "episodes_per_iteration": 20,
+    "mcmc_draws": 40,
+    "tune": 40,
+    "max_treedepth": 3,
+    "eval_episodes": 10,
+    "final_eval_episodes": 40,
+    "prior_episodes": 40,
+}
+
+FIGURES = (
+    Figure(
+        id="fig4.5",
+        title="map 4: RL after learning roles from expert play on map 1",
+        experiment="roles",
+        algorithms=("bps", *_BASELINES),
+        settings={"map": 4, "prior": "expert:1", "expert_episodes": 40, "episodes": 200},
+        runs=20,
+        quick_settings=_QUICK,
+        quick_runs=1,
+    ),
+    Figure(
+        id="fig4.6",
+        title="map 5: RL after learning roles from expert play on map 2",
+        experiment="roles",
+        algorithms=("bps", *_BASELINES),
+        settings={"map": 5, "prior": "expert:2", "expert_episodes": 40, "episodes": 200},
+        runs=20,
+        quick_settings=_QUICK,
+        quick_runs=1,
+    ),
+    Figure(
+        id="fig4.7",
+        title="map 4: learning roles by RL, no transfer",
+        experiment="roles",
+        algorithms=("bps", *_BASELINES),
+        settings={"map": 4, "prior": "none", "expert_episodes": 0, "episodes": 400},
+        runs=20,
+        quick_settings=_QUICK,
+        quick_runs=1,
+    ),
+    Figure(
+        id="fig4.8",
+        title="map 5: learning roles by RL, and BPS with the roles BPS learnt on map 1 "
+        "(fig. 4.8's map-4 panel is fig4.7)",
+        experiment="roles",
+        algorithms=("bps", "bps-fresh", *_BASELINES, "random"),
+        settings={
+            "map": 5,
+            "prior": "bps:1",
+            "prior_episodes": 200,
+            "expert_episodes": 0,
+            "episodes": 400,
+        },
+        runs=20,
+        quick_settings=_QUICK,
+        quick_runs=1,
+    ),
+)
