@@ -219,7 +219,7 @@ def _bps_cell(
         core, config.bps_settings(STRUCTURES[algorithm]), transferred, seed=_seed(rng)
     )
     expert_seen = 0
-    if source is None and config.expert_episodes > 0:
+    if config.prior == "none" and config.expert_episodes > 0:
         metrics["win_rate_before"] = search.evaluate(config.final_eval_episodes).win_rate
         theta = expert_theta(core)
         search.observe(play(core, theta, config.expert_episodes, rng), theta)

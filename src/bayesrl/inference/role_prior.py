@@ -98,7 +98,8 @@ class RoleExperience:
             )
         returns = np.asarray(battles.returns, dtype=float)
         low, high = self.return_bounds
-        if returns.size and (returns.min() < low or returns.max() > high):
+        slack = 1e-9 * (high - low)  # sums of per-epoch rewards round at the bounds
+        if returns.size and (returns.min() < low - slack or returns.max() > high + slack):
             raise ValueError(
                 f"returns in [{returns.min()}, {returns.max()}] leave the return bounds "
                 f"[{low}, {high}]"
@@ -141,7 +142,7 @@ class RoleExperience:
             unit=np.concatenate(self._unit),
             episode=np.concatenate(self._episode),
             log_behaviour=np.zeros(len(returns)),
-            utility=np.maximum((returns - low) / (high - low), 1e-12),
+            utility=np.clip((returns - low) / (high - low), 1e-12, 1.0),
             unit_features=self.unit_features,
         )
 
