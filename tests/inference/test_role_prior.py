@@ -92,7 +92,10 @@ def test_sampler_finds_the_expert_partition_from_a_wrong_start(start):
     assignment = np.arange(6) if start == "apart" else np.array([0, 1, 2, 0, 1, 2])
     theta0 = np.zeros((6, 4))
     idata = fit_role_posterior(
-        model, draws=150, tune=150, seed=2,
+        model,
+        draws=150,
+        tune=150,
+        seed=2,
         initvals={"assignment": assignment, "theta": theta0},
     )
     mode, frequency = partition_mode(idata)

@@ -45,8 +45,9 @@ from bayesrl.policies.bps import (
     BPSIteration,
     BPSSettings,
     transferred_roles,
+    unit_names,
 )
-from bayesrl.utils import FloatArray, check_integer
+from bayesrl.utils import FloatArray, IntArray, check_integer
 
 
 @dataclass(frozen=True)
@@ -99,8 +100,14 @@ class RolesConfig:
         self.source()
         check_integer("expert_episodes", self.expert_episodes, 0, ConfigError)
         check_integer("episodes", self.episodes, 0, ConfigError)
-        for name in ("episodes_per_iteration", "mcmc_draws", "max_treedepth", "eval_episodes",
-                     "final_eval_episodes", "prior_episodes"):
+        for name in (
+            "episodes_per_iteration",
+            "mcmc_draws",
+            "max_treedepth",
+            "eval_episodes",
+            "final_eval_episodes",
+            "prior_episodes",
+        ):
             positive_int(name, getattr(self, name))
         check_integer("tune", self.tune, 0, ConfigError)
         check_integer("max_roles", self.max_roles, 0, ConfigError)
@@ -164,13 +171,9 @@ STRUCTURES: dict[str, Structure] = {
 }
 
 
-def _unit_names(core: BattleCore) -> list[str]:
-    return [f"{kind}{u}" for u, kind in enumerate(core.unit_types[: core.n_friendly])]
-
-
-def describe_roles(core: BattleCore, assignment: Sequence[int]) -> str:
+def describe_roles(core: BattleCore, assignment: Sequence[int] | IntArray) -> str:
     """A partition as text: ``archer0 archer1 | ballista5``, roles by first unit."""
-    names = _unit_names(core)
+    names = unit_names(core)
     groups: dict[int, list[str]] = {}
     for u, c in enumerate(assignment):
         groups.setdefault(int(c), []).append(names[u])

@@ -242,7 +242,7 @@ def fit_role_posterior(
 
 
 def _stacked(idata: az.InferenceData, name: str) -> NDArray[Any]:
-    values = idata.posterior[name].values  # chain x draw x ...
+    values = idata["posterior"][name].values  # chain x draw x ...
     return values.reshape(-1, *values.shape[2:])
 
 
@@ -259,7 +259,7 @@ def select_policy(
     log_u = _stacked(idata, "log_expected_return")
     best = int(np.argmax(log_u))
     theta = _stacked(idata, "theta")[best]
-    post = idata.posterior
+    post = idata["posterior"]
     if "assignment" in post:
         assignment = _stacked(idata, "assignment")[best].astype(int)
         width = _stacked(idata, "log_kernel_width")[best]

@@ -51,8 +51,8 @@ from typing import Any, Literal
 import numpy as np
 import pymc as pm
 import pytensor.tensor as pt
-from pytensor.gradient import disconnected_grad
 from numpy.typing import NDArray
+from pytensor.gradient import disconnected_grad
 from scipy.special import logsumexp
 
 from bayesrl.utils import FloatArray, IntArray, check_choice, check_integer, check_positive
@@ -205,7 +205,7 @@ def decision_log_probs(
 def episode_log_probs(theta_units: FloatArray, data: RoleData) -> FloatArray:
     """log P(ξ_i | θ) of each stored episode: the sum of its decisions' log-probabilities."""
     per_row = decision_log_probs(theta_units, data.features, data.mask, data.actions, data.unit)
-    return np.bincount(data.episode, weights=per_row, minlength=data.n_episodes)
+    return np.bincount(data.episode, weights=per_row, minlength=data.n_episodes).astype(float)
 
 
 def mixture_log_density(log_densities: FloatArray, counts: Sequence[int]) -> FloatArray:
@@ -374,9 +374,7 @@ def _pt_episode_log_probs(theta_units: Any, data: RoleData) -> Any:
     chosen_term = pt.sum(pt.as_tensor_variable(sums) * theta_units[None], axis=(1, 2))
     if not log_norms:
         return chosen_term
-    per_episode = pt.zeros(data.n_episodes)[np.concatenate(episodes)].inc(
-        pt.concatenate(log_norms)
-    )
+    per_episode = pt.zeros(data.n_episodes)[np.concatenate(episodes)].inc(pt.concatenate(log_norms))
     return chosen_term - per_episode
 
 

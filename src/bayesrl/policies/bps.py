@@ -115,6 +115,11 @@ class BPSIteration:
     idata: az.InferenceData | None = field(default=None, repr=False)
 
 
+def unit_names(core: BattleCore) -> list[str]:
+    """Friendly units named by type and index: ``archer0``, …, ``ballista5``."""
+    return [f"{kind}{u}" for u, kind in enumerate(core.unit_types[: core.n_friendly])]
+
+
 def transferred_roles(
     policy: SelectedPolicy, unit_features: FloatArray, frozen: bool = True
 ) -> TransferredRoles:
@@ -220,8 +225,9 @@ class BayesianPolicySearch:
         assignment = n_old + np.minimum(np.arange(self.n_units), slots - 1)
         if self.transferred is not None and self.transferred.frozen:
             return {"theta_new": theta_new, "assignment": assignment}
-        theta = np.concatenate([self.transferred.theta, theta_new]) if n_old else theta_new
-        return {"theta": theta, "assignment": assignment}
+        if self.transferred is not None:
+            theta_new = np.concatenate([self.transferred.theta, theta_new])
+        return {"theta": theta_new, "assignment": assignment}
 
     def infer(self, progressbar: bool = False) -> BPSIteration:
         """Sample q (alg. 7) from all stored battles and select by eq. 4.11."""
@@ -236,7 +242,7 @@ class BayesianPolicySearch:
             transferred=self.transferred,
             action_feature_names=ACTION_FEATURE_NAMES,
             unit_feature_names=UNIT_FEATURE_NAMES,
-            unit_names=[f"{kind}{u}" for u, kind in enumerate(self.core.unit_types[: self.n_units])],
+            unit_names=unit_names(self.core),
         )
         idata = fit_role_posterior(
             model,

@@ -1,0 +1,127 @@
+"""The ``roles`` experiment (ch. 4): config keys, tiny runs, stored posteriors, figures."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bayesrl.envs.battle import BattleCore
+from bayesrl.errors import ConfigError
+from bayesrl.experiments.base import apply_settings
+from bayesrl.experiments.cli import main
+from bayesrl.experiments.registry import get_figure
+from bayesrl.experiments.roles import FIGURES, RolesConfig, describe_roles, run_cell
+
+TINY = {
+    "episodes": 10,
+    "episodes_per_iteration": 10,
+    "mcmc_draws": 10,
+    "tune": 10,
+    "max_treedepth": 2,
+    "eval_episodes": 5,
+    "final_eval_episodes": 20,
+    "expert_episodes": 10,
+}
+
+
+def test_issue_keys_exist() -> None:
+    names = set(RolesConfig.__dataclass_fields__)
+    assert {
+        "map",
+        "prior",
+        "expert_episodes",
+        "episodes",
+        "episodes_per_iteration",
+        "mcmc_draws",
+        "max_roles",
+        "sigma",
+        "alpha",
+        "frozen_roles",
+    } <= names
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "match"),
+    [
+        ("map", "6", "map must be one of"),
+        ("prior", "expert", "prior='expert' is not understood"),
+        ("prior", "bps:0", "prior='bps:0' is not understood"),
+        ("sigma", "0", "sigma must be a positive number"),
+        ("olpomdp_trace_decay", "1", "olpomdp_trace_decay must lie in"),
+        ("estimator", "fancy", "estimator must be ordinary or weighted"),
+    ],
+)
+def test_bad_settings(key: str, value: str, match: str) -> None:
+    with pytest.raises(ConfigError, match=match):
+        apply_settings(RolesConfig(), {key: value})
+
+
+def test_learning_from_the_expert_alone_wins_map_1() -> None:
+    config = apply_settings(
+        RolesConfig(),
+        {
+            **TINY,
+            "map": 1,
+            "episodes": 0,
+            "expert_episodes": 20,
+            "mcmc_draws": 30,
+            "tune": 30,
+            "max_treedepth": 3,
+        },
+    )
+    cell = run_cell(config, "bps", np.random.default_rng(0))
+    assert [x for x, _ in cell.rows] == [0.0]
+    assert cell.metrics["win_rate_before"] <= 0.1
+    assert cell.metrics["win_rate"] >= 0.85
+    assert "ballista5" in cell.metrics["roles"]
+    assert set(cell.posteriors) == {"final"}
+
+
+def test_transfer_cell_learns_the_source_first_and_curves_count_target_battles() -> None:
+    config = apply_settings(RolesConfig(), {**TINY, "map": 4, "prior": "expert:1"})
+    cell = run_cell(config, "bps", np.random.default_rng(1))
+    assert [x for x, _ in cell.rows] == [0.0, 10.0]
+    assert set(cell.posteriors) == {"source", "final"}
+    assert "ballista5" in cell.metrics["source_roles"]
+    assert cell.metrics["partition_mode_frequency"] > 0
+
+
+def test_reference_lines_and_olpomdp() -> None:
+    config = apply_settings(RolesConfig(), {**TINY, "map": 1, "episodes": 20})
+    expert = run_cell(config, "expert", np.random.default_rng(2))
+    random = run_cell(config, "random", np.random.default_rng(2))
+    assert [x for x, _ in expert.rows] == [0.0, 10.0, 20.0]
+    assert expert.metrics["win_rate"] >= 0.9 > 0.2 >= random.metrics["win_rate"]
+    olpomdp = run_cell(config, "olpomdp", np.random.default_rng(3))
+    assert [x for x, _ in olpomdp.rows] == [0.0, 10.0, 20.0]
+    assert 0.0 <= olpomdp.metrics["win_rate"] <= 1.0
+
+
+def test_describe_roles_names_units_by_type() -> None:
+    assert describe_roles(BattleCore(1), [2, 2, 0, 0, 0, 1]) == (
+        "archer0 archer1 | archer2 archer3 archer4 | ballista5"
+    )
+
+
+def test_cli_run_writes_curves_summary_posteriors_and_report(tmp_path: Path) -> None:
+    out = tmp_path / "roles"
+    settings = [f"{k}={v}" for k, v in {**TINY, "map": 1}.items()]
+    argv = ["run", "roles", "--algorithms", "bps-single,random", "--quiet", "--out", str(out)]
+    for s in settings:
+        argv += ["--set", s]
+    assert main(argv) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert "win_rate" in summary["per_run_metrics"]["bps-single"]["run0"]
+    assert summary["per_run_metrics"]["bps-single"]["run0"]["roles"].count("|") == 0
+    assert list((out / "posteriors").glob("*.nc"))
+    assert main(["report", str(out)]) == 0
+    assert "log_expected_return" in (out / "report.html").read_text()
+
+
+def test_figures_are_registered() -> None:
+    assert [f.id for f in FIGURES] == ["fig4.5", "fig4.6", "fig4.7", "fig4.8"]
+    assert get_figure("fig4.5").settings["prior"] == "expert:1"
+    assert get_figure("fig4.8").settings["prior"] == "bps:1"
