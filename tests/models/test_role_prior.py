@@ -216,3 +216,20 @@ def test_bad_inputs_are_named():
         RoleData(**{**data.__dict__, "mask": np.zeros_like(data.mask)})
     with pytest.raises(ValueError, match="structure must be one of"):
         build_role_prior(data, structure="pairs")  # type: ignore[arg-type]
+
+
+def test_masked_actions_with_huge_logits_do_not_overflow_the_normaliser():
+    # An invalid action whose features give a logit 1000 above the valid ones.
+    features = np.array([[[1.0], [2.0], [1000.0]]], dtype=np.float32)
+    mask = np.array([[True, True, False]])
+    data = RoleData(
+        features, mask, np.array([1]), np.array([0]), np.array([0]), np.zeros(1), np.ones(1),
+        np.zeros((1, 1)),
+    )
+    model = build_role_prior(data, structure="single", sigma=3.0)
+    from scipy.stats import norm
+
+    logp = model.compile_logp()({"theta": np.array([[1.0]])})
+    value = logp - norm(0, 3).logpdf(1.0)
+    expected = episode_log_probs(np.array([[1.0]]), data)[0]
+    assert value == pytest.approx(expected) and expected == pytest.approx(-np.log1p(np.e**-1))

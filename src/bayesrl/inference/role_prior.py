@@ -199,6 +199,7 @@ def fit_role_posterior(
     initvals: dict[str, Any] | None = None,
     progressbar: bool = False,
     max_treedepth: int = 10,
+    assignment_proposal: str = "proportional",
 ) -> az.InferenceData:
     """Sample q(θ, c, φ) (algorithm 7) with PyMC's compound step.
 
@@ -221,7 +222,9 @@ def fit_role_posterior(
     with model, quiet_pymc():
         steps: list[Any] = []
         if "assignment" in names:
-            steps.append(pm.CategoricalGibbsMetropolis([model["assignment"]]))
+            steps.append(
+                pm.CategoricalGibbsMetropolis([model["assignment"]], proposal=assignment_proposal)
+            )
         continuous = [model[n] for n in ("theta", "theta_new") if n in names]
         steps.append(
             pm.NUTS(continuous, max_treedepth=max_treedepth, early_max_treedepth=max_treedepth)

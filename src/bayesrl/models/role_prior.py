@@ -367,8 +367,10 @@ def _pt_episode_log_probs(theta_units: Any, data: RoleData) -> Any:
             continue
         flat = data.features[idx].astype(np.float64).reshape(-1, n_feat)
         logits = pt.dot(pt.as_tensor_variable(flat), theta_units[u]).reshape((idx.size, n_actions))
+        # Invalid actions' features are arbitrary: they must not set the running max.
+        logits = pt.where(data.mask[idx], logits, -np.inf)
         top = disconnected_grad(pt.max(logits, axis=1, keepdims=True))
-        total = pt.sum(pt.exp(logits - top) * data.mask[idx], axis=1)
+        total = pt.sum(pt.exp(logits - top), axis=1)
         log_norms.append(pt.log(total) + top[:, 0])
         episodes.append(data.episode[idx])
     chosen_term = pt.sum(pt.as_tensor_variable(sums) * theta_units[None], axis=(1, 2))
