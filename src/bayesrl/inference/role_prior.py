@@ -199,7 +199,7 @@ def fit_role_posterior(
     initvals: dict[str, Any] | None = None,
     progressbar: bool = False,
     max_treedepth: int = 10,
-    assignment_proposal: str = "proportional",
+    assignment_proposal: str = "uniform",
 ) -> az.InferenceData:
     """Sample q(θ, c, φ) (algorithm 7) with PyMC's compound step.
 
@@ -209,6 +209,13 @@ def fit_role_posterior(
     proposal on the kernel parameters). Models without assignments (the fixed-structure
     baselines) get NUTS alone. ``max_treedepth`` caps NUTS's trajectories at
     2^max_treedepth − 1 leapfrog steps per draw.
+
+    ``assignment_proposal`` is ``CategoricalGibbsMetropolis``'s: ``"uniform"`` (a Metropolis
+    step to a uniformly drawn other role slot, one logp evaluation per unit) by default.
+    ``"proportional"`` (every slot evaluated, the current one excluded) divides by
+    1 − P(current slot), which is 0 in floating point once the current slot is ~37 nats
+    more probable than all others, the usual state of this posterior, and then fails with
+    "Probabilities do not sum to 1".
 
     Returns:
         ArviZ ``InferenceData`` with the model's coords and dims (unit, role,
