@@ -15,6 +15,7 @@ from bayesrl.inference.role_prior import (
     fit_role_posterior,
     n_roles_per_draw,
     nearest_transferred_roles,
+    partition_changes,
     partition_mode,
     select_policy,
 )
@@ -132,3 +133,15 @@ def test_new_units_start_in_the_role_of_their_nearest_transferred_unit():
     old = TransferredRoles(np.zeros((2, 4)), UNIT_FEATURES[[0, 3]], np.array([1, 0]))
     got = nearest_transferred_roles(UNIT_FEATURES[[4, 1, 2]], old)
     assert got.tolist() == [0, 1, 1]
+
+
+def test_partition_changes_count_moves_between_partitions():
+    import arviz as az
+
+    draws = np.array([[[0, 0, 1], [1, 1, 0], [0, 1, 1], [0, 1, 1], [2, 2, 2]]])
+    idata = az.from_dict(posterior={"assignment": draws})
+    # [0,0,1] and [1,1,0] are the same partition; then two changes.
+    assert partition_changes(idata) == (2, 3)
+    mode, frequency = partition_mode(idata)
+    assert mode in {(0, 0, 1), (0, 1, 1)} and frequency == pytest.approx(0.4)
+    assert coassignment_matrix(idata)[0, 1] == pytest.approx(0.6)

@@ -17,6 +17,7 @@
 
 from __future__ import annotations
 
+import itertools
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -315,3 +316,12 @@ def nearest_transferred_roles(unit_features: FloatArray, transferred: Transferre
     new, old = pooled[: len(unit_features)], pooled[len(unit_features) :]
     distance = ((new[:, None, :] - old[None, :, :]) ** 2).sum(axis=-1)
     return np.asarray(transferred.assignments[np.argmin(distance, axis=1)])
+
+
+def partition_changes(idata: az.InferenceData) -> tuple[int, int]:
+    """How much the chains move between partitions: the number of draws whose partition
+    differs from the draw before (within a chain), and the number of distinct partitions."""
+    values = idata["posterior"]["assignment"].values  # chain x draw x unit
+    labels = [[canonical_partition(row) for row in chain] for chain in values]
+    changes = sum(sum(a != b for a, b in itertools.pairwise(chain)) for chain in labels)
+    return int(changes), len({p for chain in labels for p in chain})

@@ -25,6 +25,11 @@ import numpy as np
 import pandas as pd
 
 from bayesrl.errors import ConfigError
+from bayesrl.inference.role_prior import (
+    coassignment_matrix,
+    partition_changes,
+    partition_mode,
+)
 from bayesrl.utils import atomic_write
 
 RHAT_MAX = 1.01
@@ -119,6 +124,32 @@ def _results_table(summary: dict[str, Any]) -> str:
     return f"<table><tr>{header}</tr>{''.join(rows)}</table>"
 
 
+def _partition_html(idata: az.InferenceData) -> str:
+    """The role partition posterior of a ch. 4 fit: co-assignment heatmap, posterior mode,
+    and how often the chain changed partition (labels are exchangeable, so the role
+    parameters' R-hat says little; these summaries do not depend on the labels)."""
+    co = coassignment_matrix(idata)
+    mode, frequency = partition_mode(idata)
+    changes, distinct = partition_changes(idata)
+    units = [str(u) for u in idata.posterior["assignment"].coords["unit"].values]
+    fig, ax = plt.subplots(figsize=(1.2 + 0.45 * len(units), 1 + 0.45 * len(units)))
+    image = ax.imshow(co, vmin=0, vmax=1, cmap="viridis")
+    ax.set_xticks(range(len(units)), units, rotation=90)
+    ax.set_yticks(range(len(units)), units)
+    ax.set_title("P(same role)")
+    fig.colorbar(image, ax=ax, fraction=0.046)
+    groups: dict[int, list[str]] = {}
+    for unit, label in zip(units, mode, strict=True):
+        groups.setdefault(label, []).append(unit)
+    mode_text = " | ".join(" ".join(g) for g in groups.values())
+    draws = idata.posterior.sizes.get("chain", 1) * idata.posterior.sizes.get("draw", 0)
+    return (
+        f"<p>role partition: posterior mode <code>{html.escape(mode_text)}</code> in "
+        f"{frequency:.0%} of {draws} draws; the chain changed partition {changes} times and "
+        f"visited {distinct} distinct partitions.</p>" + _img(_png(fig), "co-assignment matrix")
+    )
+
+
 def write_report(root: Path | str) -> Path:
     """Write ``root/report.html`` for a results directory and return its path.
 
@@ -145,6 +176,7 @@ def write_report(root: Path | str) -> Path:
         names = list(idata.posterior.data_vars)[:MAX_PLOTTED_VARIABLES]
         trace = az.plot_trace(idata, var_names=names, compact=True)
         rank = az.plot_rank(idata, var_names=names)
+        partitions = _partition_html(idata) if "assignment" in idata.posterior else ""
         sections.append(
             f"<h3>{html.escape(path.stem)}</h3>"
             f"<p>chains × draws: {idata.posterior.sizes.get('chain', 1)} × "
@@ -153,6 +185,7 @@ def write_report(root: Path | str) -> Path:
             + _summary_html(table)
             + _img(_png(np.ravel(trace)[0].figure), f"trace plot {path.stem}")
             + _img(_png(np.ravel(rank)[0].figure), f"rank plot {path.stem}")
+            + partitions
         )
 
     if all_failures:
