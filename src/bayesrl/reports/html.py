@@ -131,7 +131,8 @@ def _partition_html(idata: az.InferenceData) -> str:
     co = coassignment_matrix(idata)
     mode, frequency = partition_mode(idata)
     changes, distinct = partition_changes(idata)
-    units = [str(u) for u in idata.posterior["assignment"].coords["unit"].values]
+    posterior = idata["posterior"]
+    units = [str(u) for u in posterior["assignment"].coords["unit"].values]
     fig, ax = plt.subplots(figsize=(1.2 + 0.45 * len(units), 1 + 0.45 * len(units)))
     image = ax.imshow(co, vmin=0, vmax=1, cmap="viridis")
     ax.set_xticks(range(len(units)), units, rotation=90)
@@ -142,7 +143,7 @@ def _partition_html(idata: az.InferenceData) -> str:
     for unit, label in zip(units, mode, strict=True):
         groups.setdefault(label, []).append(unit)
     mode_text = " | ".join(" ".join(g) for g in groups.values())
-    draws = idata.posterior.sizes.get("chain", 1) * idata.posterior.sizes.get("draw", 0)
+    draws = posterior.sizes.get("chain", 1) * posterior.sizes.get("draw", 0)
     return (
         f"<p>role partition: posterior mode <code>{html.escape(mode_text)}</code> in "
         f"{frequency:.0%} of {draws} draws; the chain changed partition {changes} times and "
