@@ -12,23 +12,24 @@ NOTEBOOK: Path = NOTEBOOKS / "ch4_role_discovery.ipynb"
 
 def test_ch4_notebook() -> None:
     """Measured at the smoke settings (20 expert battles on map 1, one chain of 30 draws after
-    30 tuning steps, NUTS tree depth 3, 20 battles on map 4 in iterations of 10, 50 fresh
-    battles per score), at SEED 2012 and, in brackets, 2013:
+    30 tuning steps, NUTS tree depth 3, 20 battles on map 4 in one iteration, 50 fresh battles
+    per score) at SEED 2012:
 
-    - map 1: expert wins 1.00 (1.00), random (θ = 0) 0.06 (0.06), the policy learnt from the
-      expert 0.96 (0.96), mean return 15.2 (16.0) against the random policy's −2.9;
-    - the partition selected and the posterior mode: archers | ballista (both seeds), the mode's
-      frequency 1.00 (0.77); P(two archers share a role) averaged over the 10 pairs 1.00
-      (0.91), P(an archer shares the ballista's role) 0.00 (0.00); log Û bulk ESS 6.7 (9.4),
-      split R-hat 1.2 (1.24);
-    - map 4 (expert 18.4, random −5.1): the transferred policy's first score 16.1 (17.2), its
-      final 16.0 (7.7, win rate 0.26: the argmax-Û draw can be worse than the transferred
-      start), BPS-Single −5.4 (−6.3) and BPS-Independent −3.3 (−4.4), both winning 0.00.
+    - map 1: expert wins 1.00, random (θ = 0) 0.06, the policy learnt from the expert 0.96,
+      mean return 15.2 against the random policy's −2.9;
+    - the partition selected and the posterior mode: archers | ballista, the mode's frequency
+      1.00; P(two archers share a role), mean over the 10 pairs, 1.00; P(an archer shares the
+      ballista's role) 0.00; log Û bulk ESS 9.2 of 30 draws, split R-hat 1.23;
+    - map 4 (expert 18.4, random −5.1): the transferred policy's first score 16.1, its final
+      16.5 (win rate 0.92), BPS-Single −4.4 and BPS-Independent −4.1, both winning 0.00.
 
-    A prototype with a different random stream found 3 roles (archers split in two groups, the
-    ballista alone) with the archer-pair mean at 0.44, so the archers are only required to share
-    more often than an archer and the ballista do, by a margin. The final transfer return varies
-    most (7.7–16.0 over the two seeds); it is only required to beat both baselines.
+    At SEED 2013 (with 10-battle iterations on map 4) the numbers were alike (learnt win rate
+    0.96, archer pairs 0.91, mode frequency 0.77) but the transfer run ended at 7.7 (win rate
+    0.26): the argmax-Û draw can be worse than the transferred start, so the final transfer
+    return is only required to beat both baselines. A prototype with another random stream
+    found 3 roles (archers in two groups, the ballista alone) with the archer-pair mean at 0.44,
+    so the archers are only required to share more often than an archer and the ballista do.
+    Sampler outputs vary between runs even at a fixed seed (see the notebook), hence the margins.
     """
     results = run_notebook(NOTEBOOK)
     assert results["smoke_test"] is True
