@@ -27,6 +27,7 @@ import arviz as az
 import numpy as np
 import pymc as pm
 from numpy.typing import NDArray
+from threadpoolctl import threadpool_limits
 
 from bayesrl.inference.sampling import quiet_pymc
 from bayesrl.models.role_prior import (
@@ -239,17 +240,20 @@ def fit_role_posterior(
         )
         if "log_kernel_width" in names:
             steps.append(pm.Metropolis([model["log_kernel_width"]]))
-        return pm.sample(
-            draws=draws,
-            tune=tune,
-            chains=chains,
-            cores=1,
-            step=steps,
-            initvals=initvals,
-            random_seed=seed,
-            progressbar=progressbar,
-            compute_convergence_checks=False,
-        )
+        # The step methods have compiled (and loaded PyTensor's BLAS) by now. One BLAS
+        # thread keeps every sum in one order, so a seed gives the same draws every run.
+        with threadpool_limits(limits=1, user_api="blas"):
+            return pm.sample(
+                draws=draws,
+                tune=tune,
+                chains=chains,
+                cores=1,
+                step=steps,
+                initvals=initvals,
+                random_seed=seed,
+                progressbar=progressbar,
+                compute_convergence_checks=False,
+            )
 
 
 def _stacked(idata: az.InferenceData, name: str) -> NDArray[Any]:

@@ -16,10 +16,11 @@ fixed-structure baselines BPS-Independent and BPS-Single are the same loop with
 
 Choices where the thesis is silent: the first policy is θ = 0 (uniform over valid actions)
 without transfer, and each new unit playing the role of its most similar transferred unit
-with transfer; every sampling run starts from "every unit in its own slot", each slot's
-parameters at the unit's current θ_{c_u}, so that merging roles (which Gibbs moves do
-easily) rather than splitting them (which they rarely do: a fresh slot's parameters come
-from G0) is what the chain must find.
+with transfer. Without transfer every sampling run starts from "every unit in its own
+slot", each slot's parameters at the unit's current θ_{c_u}, so that merging roles (which
+Gibbs moves do easily) rather than splitting them (which they rarely do: a fresh slot's
+parameters come from G0) is what the chain must find. With transfer it starts from the
+current policy's roles, so transferred roles are reused unless new ones do better.
 """
 
 from __future__ import annotations
@@ -209,12 +210,23 @@ class BayesianPolicySearch:
         ]
 
     def _initvals(self) -> dict[str, Any]:
-        """Every unit in its own slot at its current parameters (see the module docstring)."""
+        """The chain's start (see the module docstring): the current policy's state with
+        transferred roles, else every unit in its own slot at its current parameters."""
         s = self.settings
         current = self.policy.theta_units
         n_old = self.transferred.n_roles if self.transferred is not None else 0
         slots = self._n_new_slots()
         theta_new = np.zeros((slots, current.shape[1]))
+        if self.transferred is not None:
+            # Keep the current assignment: new slots hold the current draw's parameters
+            # where it has them (after the first inference), else G0's mean.
+            held = self.policy.theta[n_old:]
+            theta_new[: len(held)] = held[:slots]
+            assignment = self.policy.assignment.copy()
+            if self.transferred.frozen:
+                return {"theta_new": theta_new, "assignment": assignment}
+            theta = np.concatenate([self.transferred.theta, theta_new])
+            return {"theta": theta, "assignment": assignment}
         if s.structure == "single":
             theta_new[0] = current.mean(axis=0)
             return {"theta": theta_new}
@@ -222,11 +234,7 @@ class BayesianPolicySearch:
         theta_new[:k] = current[:k]
         if s.structure == "independent":
             return {"theta": theta_new}
-        assignment = n_old + np.minimum(np.arange(self.n_units), slots - 1)
-        if self.transferred is not None and self.transferred.frozen:
-            return {"theta_new": theta_new, "assignment": assignment}
-        if self.transferred is not None:
-            theta_new = np.concatenate([self.transferred.theta, theta_new])
+        assignment = np.minimum(np.arange(self.n_units), slots - 1)
         return {"theta": theta_new, "assignment": assignment}
 
     def infer(self, progressbar: bool = False) -> BPSIteration:
