@@ -19,7 +19,7 @@ from bayesrl.policies.baselines.q_cmac import (
 )
 from bayesrl.policies.learners import Checkpoint, PolicySearchProblem
 from bayesrl.policies.tile_coding import TileCoder
-from tests.conftest import ENV_IDS
+from tests.conftest import SINGLE_AGENT_ENV_IDS
 
 
 def _weights(checkpoint: Checkpoint) -> np.ndarray:
@@ -132,7 +132,7 @@ def test_checkpoints_snapshots_and_determinism() -> None:
         np.testing.assert_array_equal(_weights(c), _weights(d))
 
 
-@pytest.mark.parametrize("env_id", ENV_IDS)
+@pytest.mark.parametrize("env_id", SINGLE_AGENT_ENV_IDS)
 def test_every_domain_runs_and_the_greedy_controller_is_vectorised(env_id: str, rng) -> None:
     core = make_core(env_id, max_steps=30)
     problem = PolicySearchProblem(core, policy_for(core), episodes=2)

@@ -20,7 +20,7 @@ from bayesrl.policies.baselines.q_cmac import (
 )
 from bayesrl.policies.learners import PolicySearchProblem
 from bayesrl.policies.tile_coding import TileCoder
-from tests.conftest import ENV_IDS
+from tests.conftest import SINGLE_AGENT_ENV_IDS
 
 # --- tile coder -------------------------------------------------------------------------
 
@@ -193,7 +193,7 @@ def test_action_sets() -> None:
         action_set(spaces.Box(-1.0, 1.0, shape=(1,)), (-2.0, 2.0))
 
 
-@pytest.mark.parametrize("env_id", ENV_IDS)
+@pytest.mark.parametrize("env_id", SINGLE_AGENT_ENV_IDS)
 def test_every_domain_runs_and_the_greedy_controller_is_vectorised(env_id: str, rng) -> None:
     core = make_core(env_id, max_steps=30)
     low, high = core.observation_box()
