@@ -223,7 +223,13 @@ def test_masked_actions_with_huge_logits_do_not_overflow_the_normaliser():
     features = np.array([[[1.0], [2.0], [1000.0]]], dtype=np.float32)
     mask = np.array([[True, True, False]])
     data = RoleData(
-        features, mask, np.array([1]), np.array([0]), np.array([0]), np.zeros(1), np.ones(1),
+        features,
+        mask,
+        np.array([1]),
+        np.array([0]),
+        np.array([0]),
+        np.zeros(1),
+        np.ones(1),
         np.zeros((1, 1)),
     )
     model = build_role_prior(data, structure="single", sigma=3.0)
