@@ -50,6 +50,7 @@ from typing import Any, Literal
 
 import numpy as np
 import pymc as pm
+import pytensor
 import pytensor.tensor as pt
 from numpy.typing import NDArray
 from pytensor.gradient import disconnected_grad
@@ -355,6 +356,9 @@ def _pt_episode_log_probs(theta_units: Any, data: RoleData) -> Any:
     chosen features in episode i, and the normaliser is one matrix-vector product per unit
     over that unit's rows (memory-bound, so each feature is read once per evaluation). The
     running max of the log-sum-exp is a constant of the gradient (it cancels exactly).
+    The data enter as shared variables, not constants: PyTensor keys its compiled C modules
+    by the graph's constants, so constant data would compile and cache new modules,
+    megabytes each, for every new set of battles.
     """
     rows, n_actions, n_feat = data.features.shape
     chosen = data.features[np.arange(rows), data.actions].astype(np.float64)
@@ -365,18 +369,22 @@ def _pt_episode_log_probs(theta_units: Any, data: RoleData) -> Any:
         idx = np.flatnonzero(data.unit == u)
         if idx.size == 0:
             continue
-        flat = data.features[idx].astype(np.float64).reshape(-1, n_feat)
-        logits = pt.dot(pt.as_tensor_variable(flat), theta_units[u]).reshape((idx.size, n_actions))
+        # Shared, not constant: graph rewrites would otherwise hash and fold megabytes of
+        # constants at every compilation (three per fit, one per step method).
+        flat = pytensor.shared(data.features[idx].astype(np.float64).reshape(-1, n_feat))
+        logits = pt.dot(flat, theta_units[u]).reshape((idx.size, n_actions))
         # Invalid actions' features are arbitrary: they must not set the running max.
-        logits = pt.where(data.mask[idx], logits, -np.inf)
+        logits = pt.where(pytensor.shared(data.mask[idx]), logits, -np.inf)
         top = disconnected_grad(pt.max(logits, axis=1, keepdims=True))
         total = pt.sum(pt.exp(logits - top), axis=1)
         log_norms.append(pt.log(total) + top[:, 0])
         episodes.append(data.episode[idx])
-    chosen_term = pt.sum(pt.as_tensor_variable(sums) * theta_units[None], axis=(1, 2))
+    chosen_term = pt.sum(pytensor.shared(sums) * theta_units[None], axis=(1, 2))
     if not log_norms:
         return chosen_term
-    per_episode = pt.zeros(data.n_episodes)[np.concatenate(episodes)].inc(pt.concatenate(log_norms))
+    per_episode = pt.zeros(data.n_episodes)[pytensor.shared(np.concatenate(episodes))].inc(
+        pt.concatenate(log_norms)
+    )
     return chosen_term - per_episode
 
 
@@ -489,7 +497,12 @@ def build_role_prior(
         log_target = _pt_episode_log_probs(theta_units, data)
         log_u = pm.Deterministic(
             "log_expected_return",
-            log_importance_return(log_target, data.log_behaviour, data.utility, estimator),
+            log_importance_return(
+                log_target,
+                pytensor.shared(data.log_behaviour),
+                pytensor.shared(data.utility),
+                estimator,
+            ),
         )
         # A Potential renames the variable it wraps; give it its own node so the
         # deterministic keeps its name.
