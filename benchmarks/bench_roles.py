@@ -32,7 +32,8 @@ from bayesrl.policies.bps import BPSSettings
 
 
 def load() -> str:
-    return "load %.2f %.2f %.2f" % os.getloadavg()
+    one, five, fifteen = os.getloadavg()
+    return f"load {one:.2f} {five:.2f} {fifteen:.2f}"
 
 
 def simulation_speed(n: int = 200) -> None:
