@@ -25,6 +25,8 @@ from dataclasses import dataclass, field
 from functools import cache
 from typing import Any, Literal
 
+import numpy as np
+
 from bayesrl.errors import ConfigError
 from bayesrl.utils import check_positive_int
 
@@ -293,6 +295,20 @@ def config_from_dict(cls: type, data: Mapping[str, Any]) -> Any:
                     value = math.nan  # and a NaN float into null
             kwargs[f.name] = value
     return cls(**kwargs)
+
+
+def headline_entry(results: Sequence[CellResult], keys: Sequence[str]) -> dict[str, Any]:
+    """One algorithm's headline: per metric key, its mean over the runs where it is defined
+    (None where it is nowhere), and the mean first and last curve values (``curve_first``,
+    ``curve_last``)."""
+    entry: dict[str, Any] = {}
+    for key in keys:
+        values = [float(v) for r in results if (v := r.metrics.get(key)) is not None]
+        entry[key] = float(np.mean(values)) if values else None
+    if results and results[0].rows:
+        entry["curve_first"] = float(np.mean([r.rows[0][1] for r in results]))
+        entry["curve_last"] = float(np.mean([r.rows[-1][1] for r in results]))
+    return entry
 
 
 def positive_int(name: str, value: int) -> None:

@@ -27,7 +27,14 @@ from tqdm.auto import tqdm
 
 from bayesrl.envs.colored_maze import MTRLTaskDistribution
 from bayesrl.errors import ConfigError
-from bayesrl.experiments.base import CellResult, Experiment, Figure, in_range, positive_int
+from bayesrl.experiments.base import (
+    CellResult,
+    Experiment,
+    Figure,
+    headline_entry,
+    in_range,
+    positive_int,
+)
 from bayesrl.inference.mdp_mixture import (
     adjusted_rand_index,
     assignment_probabilities,
@@ -241,23 +248,19 @@ def headline(config: MTRLConfig, cells: Mapping[str, Sequence[CellResult]]) -> d
     tasks (``classes_in_training``); the curve's first and last points."""
     out: dict[str, Any] = {"n_classes": config.n_classes, "tolerance": config.tolerance}
     for algorithm, results in cells.items():
-        entry: dict[str, Any] = {}
-        for key in (
-            "first_episode_return",
-            "last_episode_return",
-            "optimal_return",
-            "steps_to_optimal",
-            "fraction_reaching_optimal",
-            "classes_in_training",
-            "classes_found",
-            "class_recovery_ari",
-        ):
-            values = [v for r in results if (v := r.metrics.get(key)) is not None]
-            entry[key] = float(np.mean(values)) if values else None
-        if results and results[0].rows:
-            entry["curve_first"] = float(np.mean([r.rows[0][1] for r in results]))
-            entry["curve_last"] = float(np.mean([r.rows[-1][1] for r in results]))
-        out[algorithm] = entry
+        out[algorithm] = headline_entry(
+            results,
+            (
+                "first_episode_return",
+                "last_episode_return",
+                "optimal_return",
+                "steps_to_optimal",
+                "fraction_reaching_optimal",
+                "classes_in_training",
+                "classes_found",
+                "class_recovery_ari",
+            ),
+        )
     return out
 
 

@@ -34,9 +34,22 @@ import arviz as az
 import numpy as np
 from tqdm.auto import tqdm
 
-from bayesrl.envs.battle import MAPS, BattleCore, evaluate, expert_theta, play
+from bayesrl.envs.battle import (
+    MAPS,
+    N_ACTION_FEATURES,
+    BattleCore,
+    evaluate,
+    expert_theta,
+    play,
+)
 from bayesrl.errors import ConfigError
-from bayesrl.experiments.base import CellResult, Experiment, Figure, positive_int
+from bayesrl.experiments.base import (
+    CellResult,
+    Experiment,
+    Figure,
+    headline_entry,
+    positive_int,
+)
 from bayesrl.inference.role_prior import partition_mode
 from bayesrl.models.role_prior import Structure
 from bayesrl.policies.baselines.olpomdp import OLPOMDPSettings, team_olpomdp_episode
@@ -250,7 +263,7 @@ def _bps_cell(
 def _olpomdp_cell(config: RolesConfig, rng: np.random.Generator, progress: bool) -> CellResult:
     core = BattleCore(config.map)
     settings = OLPOMDPSettings(config.olpomdp_step_size, config.olpomdp_trace_decay)
-    theta: FloatArray = np.zeros((core.n_friendly, 20))
+    theta: FloatArray = np.zeros((core.n_friendly, N_ACTION_FEATURES))
 
     def score(n: int) -> tuple[float, float]:
         outcome = evaluate(core, theta, n, rng)
@@ -267,7 +280,10 @@ def _olpomdp_cell(config: RolesConfig, rng: np.random.Generator, progress: bool)
 
 def _reference_cell(config: RolesConfig, algorithm: str, rng: np.random.Generator) -> CellResult:
     core = BattleCore(config.map)
-    theta = expert_theta(core) if algorithm == "expert" else np.zeros((core.n_friendly, 20))
+    if algorithm == "expert":
+        theta = expert_theta(core)
+    else:
+        theta = np.zeros((core.n_friendly, N_ACTION_FEATURES))
     outcome = evaluate(core, theta, config.final_eval_episodes, rng)
     value = float(outcome.returns.mean())
     n = config.episodes_per_iteration
@@ -292,17 +308,13 @@ def headline(config: RolesConfig, cells: Mapping[str, Sequence[CellResult]]) -> 
     means, and the most frequent role partition of the final policies."""
     out: dict[str, Any] = {"map": config.map, "prior": config.prior}
     for algorithm, results in cells.items():
-        entry: dict[str, Any] = {}
-        for key in ("win_rate", "final_return", "win_rate_before", "source_win_rate", "n_roles"):
-            values = [float(v) for r in results if (v := r.metrics.get(key)) is not None]
-            entry[key] = float(np.mean(values)) if values else None
+        entry = headline_entry(
+            results, ("win_rate", "final_return", "win_rate_before", "source_win_rate", "n_roles")
+        )
         roles = Counter(str(r.metrics["roles"]) for r in results if "roles" in r.metrics)
         if roles:
             entry["roles"], count = roles.most_common(1)[0]
             entry["roles_runs"] = count
-        if results and results[0].rows:
-            entry["curve_first"] = float(np.mean([r.rows[0][1] for r in results]))
-            entry["curve_last"] = float(np.mean([r.rows[-1][1] for r in results]))
         out[algorithm] = entry
     return out
 
