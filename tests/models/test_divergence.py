@@ -375,3 +375,130 @@ def test_fast_paths_equal_the_step_by_step_log_likelihood(env_id: str, horizon: 
 
         _, steps, _ = _softmax_statistics(policy, bank)
         assert steps.shape[0] == int(bank.mask.sum())  # padded steps are skipped
+
+
+def _enumerated_bank(theta: np.ndarray) -> TrajectoryBank:
+    """Every trajectory of the MDP once, all owned by the one policy ``theta``."""
+    m = len(MDP.log_env)
+    mask = MDP.mask
+    return TrajectoryBank.from_trajectories(
+        Trajectories(
+            observations=MDP.states[..., None].astype(np.float64),
+            actions=MDP.actions,
+            rewards=np.zeros(mask.shape),
+            log_probs=MDP.step_log_probs(theta),
+            mask=mask,
+            terminated=MDP.states[:, -1] == TERMINAL,
+            theta=theta[None],
+            theta_index=np.zeros(m, dtype=np.int64),
+        ),
+        features,
+    )
+
+
+def test_per_state_kl_sums_have_the_exact_trajectory_kl_as_expectation() -> None:
+    """The chain rule behind the Rao-Blackwellised estimator: over ξ ~ P(ξ|θ_j), the reverse
+    sums Σ_t KL(π_j ‖ π_θ)(s_t) average to KL(P_j ‖ P_θ) exactly, and over ξ ~ P(ξ|θ) the
+    forward sums to KL(P_θ ‖ P_j) (start and transition terms cancel); checked by summing
+    over every trajectory with its exact probability."""
+    from bayesrl.models.divergence import trajectory_step_kl
+
+    theta_j = THETAS[0]
+    bank = _enumerated_bank(theta_j)
+    log_lik, forward, reverse = (x.numpy() for x in trajectory_step_kl(POLICY, THETA_NEW, bank))
+    np.testing.assert_allclose(log_lik, MDP.step_log_probs(THETA_NEW).sum(axis=1), atol=1e-12)
+    p_j, p_new = np.exp(MDP.log_prob(theta_j)), np.exp(MDP.log_prob(THETA_NEW))
+    assert np.sum(p_j * reverse) == pytest.approx(exact_kl(theta_j, THETA_NEW), abs=1e-12)
+    assert np.sum(p_new * forward) == pytest.approx(exact_kl(THETA_NEW, theta_j), abs=1e-12)
+    assert forward.min() >= 0 and reverse.min() >= 0
+    # The importance weights w = P(ξ|θ)/P(ξ|θ_j) carry the forward sums to θ's distribution.
+    w = np.exp(log_lik - bank.log_likelihood.numpy())
+    assert np.sum(p_j * w * forward) == pytest.approx(exact_kl(THETA_NEW, theta_j), abs=1e-12)
+
+
+def test_rao_blackwell_estimate_converges_with_a_smaller_error_than_the_log_ratio(rng) -> None:
+    theta_j = THETAS[0]
+    kl_fwd, kl_rev = exact_kl(THETA_NEW, theta_j), exact_kl(theta_j, THETA_NEW)
+    replicates, n_each = 40, 300
+    bank = TrajectoryBank.from_trajectories(
+        sample(np.repeat(theta_j[None], replicates, 0), n_each, rng), features
+    )
+    errors = {}
+    for estimator in ("log-ratio", "rao-blackwell"):
+        fwd, rev = (x.numpy() for x in new_policy_kl(POLICY, THETA_NEW, bank, estimator=estimator))
+        assert abs(rev.mean() - kl_rev) < 0.05 * kl_rev
+        assert abs(fwd.mean() - kl_fwd) < 0.05 * kl_fwd
+        errors[estimator] = np.sqrt(np.mean((rev - kl_rev) ** 2))
+    assert errors["rao-blackwell"] < 0.5 * errors["log-ratio"]
+
+
+def test_rao_blackwell_divergence_is_smooth_through_an_observed_policy(rng) -> None:
+    """With one episode, the log-ratio KL̂(θ ‖ θ_j) is linear in θ near θ_j and changes sign
+    there (D̂ = r(|log w|): a kink); the per-state sums are quadratic, ≥ 0, on both sides."""
+    bank = TrajectoryBank.from_trajectories(sample(THETAS[:1], 1, rng), features)
+    direction = THETA_MOVED - THETA_NEW
+    steps = np.array([-2e-3, -1e-3, 1e-3, 2e-3])
+    theta = THETAS[0] + steps[:, None] * direction
+    fwd, rev = (x.numpy()[:, 0] for x in new_policy_kl(POLICY, theta, bank))
+    assert np.sign(fwd[0]) == -np.sign(fwd[-1])  # the log-ratio crosses zero at θ_j
+    fwd, rev = (
+        x.numpy()[:, 0] for x in new_policy_kl(POLICY, theta, bank, estimator="rao-blackwell")
+    )
+    for kl in (fwd, rev):
+        assert kl.min() > 0
+        np.testing.assert_allclose(kl[[0, 3]] / kl[[1, 2]], 4.0, rtol=0.01)  # ∝ step²
+
+
+@pytest.mark.parametrize("env_id", ["bayesrl/MountainCar-v0", "bayesrl/PlanarArm-v0"])
+def test_two_action_per_state_kl_matches_the_general_softmax(env_id: str, rng) -> None:
+    """The Bernoulli form (two actions per controller) against log-softmax by brute force over
+    the padded steps."""
+    from bayesrl.models.divergence import trajectory_step_kl
+
+    core = make_core(env_id, max_steps=25)
+    policy = policy_for(core)
+    assert isinstance(policy, SoftmaxPolicy) and policy.n_actions == 2
+    bank = TrajectoryBank.from_trajectories(
+        rollout(core, policy, rng.normal(size=(3, policy.dim)), 2, rng), core.features
+    )
+    theta = torch.as_tensor(rng.normal(size=(4, policy.dim)))
+    log_lik, forward, reverse = trajectory_step_kl(policy, theta, bank)
+
+    log_p = torch.log_softmax(  # b x N x T x K x A
+        torch.einsum("bkaf,ntf->bntka", policy.unflatten(theta), bank.features), dim=-1
+    )
+    log_q = torch.log_softmax(  # N x T x K x A, each trajectory's own policy
+        torch.einsum("nkaf,ntf->ntka", policy.unflatten(bank.theta[bank.owner]), bank.features),
+        dim=-1,
+    )
+    mask = bank.mask[..., None]
+    expect_fwd = ((log_p.exp() * (log_p - log_q)).sum(-1) * mask).sum(dim=(-1, -2))
+    expect_rev = ((log_q.exp() * (log_q - log_p)).sum(-1) * mask).sum(dim=(-1, -2))
+    torch.testing.assert_close(forward, expect_fwd, rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(reverse, expect_rev, rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(
+        log_lik, trajectory_log_likelihood(policy, theta, bank), rtol=1e-10, atol=1e-10
+    )
+
+
+def test_gaussian_per_state_kl_is_the_closed_form(rng) -> None:
+    from bayesrl.models.divergence import trajectory_step_kl
+
+    core = make_core("bayesrl/CartPole-v0", max_steps=25)
+    policy = policy_for(core)
+    bank = TrajectoryBank.from_trajectories(
+        rollout(core, policy, rng.normal(size=(3, policy.dim)), 2, rng), core.features
+    )
+    theta = torch.as_tensor(rng.normal(size=(4, policy.dim)))
+    _, forward, reverse = trajectory_step_kl(policy, theta, bank)
+    delta = theta[:, None, :] - bank.theta[bank.owner][None]  # b x N x d (one action)
+    mean_gap = torch.einsum("bnf,ntf->bnt", delta, bank.features)
+    expected = 0.5 * (mean_gap**2 * bank.mask).sum(-1) / policy.noise_std**2
+    torch.testing.assert_close(forward, expected, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(reverse, expected, rtol=1e-10, atol=1e-12)
+
+
+def test_unknown_estimator_is_refused() -> None:
+    bank = _enumerated_bank(THETAS[0])
+    with pytest.raises(ValueError, match="estimator must be one of log-ratio, rao-blackwell"):
+        new_policy_kl(POLICY, THETA_NEW, bank, estimator="exact")

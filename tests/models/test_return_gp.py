@@ -85,7 +85,12 @@ def test_builder_checks_shapes() -> None:
         return_gp(torch.zeros(3, 2), torch.zeros(3), squared_exponential_kernel(2, 1.0))
 
 
-def _bank_and_kernel(alpha: float = 1.0, episodes: int = 3, gram_estimator: str = "importance"):
+def _bank_and_kernel(
+    alpha: float = 1.0,
+    episodes: int = 3,
+    gram_estimator: str = "importance",
+    divergence: str = "log-ratio",
+):
     from bayesrl.envs import MountainCarCore
     from bayesrl.envs.rollout import rollout
     from bayesrl.models.policy import policy_for
@@ -99,33 +104,43 @@ def _bank_and_kernel(alpha: float = 1.0, episodes: int = 3, gram_estimator: str 
     bank = TrajectoryBank.from_trajectories(
         rollout(core, policy, thetas, episodes, rng), core.features
     )
-    kernel = BehaviourKernel(policy, bank, alpha=alpha, gram_estimator=gram_estimator)
+    kernel = BehaviourKernel(
+        policy, bank, alpha=alpha, gram_estimator=gram_estimator, divergence=divergence
+    )
     return policy, bank, kernel, torch.as_tensor(thetas)
 
 
-def _observed_d(policy, bank, gram_estimator: str) -> torch.Tensor:
+def _observed_d(policy, bank, gram_estimator: str, divergence: str = "log-ratio") -> torch.Tensor:
     from bayesrl.models.divergence import new_policy_divergence, observed_divergence
 
     if gram_estimator == "own":
-        return observed_divergence(policy, bank)
-    one_sided = new_policy_divergence(policy, bank.theta, bank)  # [i, j]: θ_i on ξ_j
+        return observed_divergence(policy, bank, estimator=divergence)
+    # [i, j]: θ_i on ξ_j
+    one_sided = new_policy_divergence(policy, bank.theta, bank, estimator=divergence)
     return (0.5 * (one_sided + one_sided.T)).fill_diagonal_(0.0)
 
 
 @pytest.mark.parametrize(
-    ("gram_estimator", "episodes", "indefinite"),
-    # Measured smallest eigenvalue of exp(−0.5 D̂): 0.10 (importance, 3 episodes),
-    # 0.18 (own, 3 episodes), −0.0019 (own, 1 episode: exp(−αD̂) is not a kernel there).
-    [("importance", 3, False), ("own", 3, False), ("own", 1, True)],
+    ("gram_estimator", "episodes", "indefinite", "divergence"),
+    # Measured smallest eigenvalue of exp(−0.5 D̂): log-ratio 0.10 (importance, 3 episodes),
+    # 0.18 (own, 3 episodes), −0.0019 (own, 1 episode: exp(−αD̂) is not a kernel there);
+    # rao-blackwell 0.10 (importance, 1 episode), 0.17 (own, 3 episodes).
+    [
+        ("importance", 3, False, "log-ratio"),
+        ("own", 3, False, "log-ratio"),
+        ("own", 1, True, "log-ratio"),
+        ("importance", 1, False, "rao-blackwell"),
+        ("own", 3, False, "rao-blackwell"),
+    ],
 )
 def test_behaviour_kernel_on_observed_policies_is_the_projected_exp_minus_alpha_d(
-    gram_estimator: str, episodes: int, indefinite: bool
+    gram_estimator: str, episodes: int, indefinite: bool, divergence: str
 ) -> None:
     policy, bank, kernel, x = _bank_and_kernel(
-        alpha=0.5, episodes=episodes, gram_estimator=gram_estimator
+        alpha=0.5, episodes=episodes, gram_estimator=gram_estimator, divergence=divergence
     )
     gram = kernel(x, x).to_dense().detach().numpy()
-    raw = np.exp(-0.5 * _observed_d(policy, bank, gram_estimator).numpy())
+    raw = np.exp(-0.5 * _observed_d(policy, bank, gram_estimator, divergence).numpy())
     values, vectors = np.linalg.eigh(raw)
     assert (values.min() < kernel.psd_floor) == indefinite  # the case this parameter is for
     assert np.linalg.eigvalsh(gram).min() >= kernel.psd_floor * (1 - 1e-9)
@@ -139,13 +154,16 @@ def test_behaviour_kernel_on_observed_policies_is_the_projected_exp_minus_alpha_
         np.testing.assert_allclose(np.diag(gram), 1.0, atol=1e-12)
 
 
-def test_behaviour_kernel_for_new_policies_uses_the_importance_sampled_divergence() -> None:
+@pytest.mark.parametrize("divergence", ["log-ratio", "rao-blackwell"])
+def test_behaviour_kernel_for_new_policies_uses_the_importance_sampled_divergence(
+    divergence: str,
+) -> None:
     from bayesrl.models.divergence import new_policy_divergence
 
-    policy, bank, kernel, x = _bank_and_kernel()
+    policy, bank, kernel, x = _bank_and_kernel(divergence=divergence)
     new = torch.zeros(1, policy.dim, dtype=torch.float64, requires_grad=True)
     cross = kernel(new, x).to_dense()
-    expected = torch.exp(-new_policy_divergence(policy, new, bank))
+    expected = torch.exp(-new_policy_divergence(policy, new, bank, estimator=divergence))
     torch.testing.assert_close(cross, expected)
     torch.testing.assert_close(kernel(x, new).to_dense(), expected.transpose(-1, -2))
     assert kernel(new, new).to_dense().item() == 1.0
@@ -207,9 +225,10 @@ def test_match_finds_bank_rows_exactly_including_signed_zeros() -> None:
     assert kernel._match(negative_zero).tolist() == [0]  # −0.0 == 0.0, as with ==
 
 
-def test_median_distance_is_the_median_of_the_distinct_pairs() -> None:
-    policy, bank, kernel, _ = _bank_and_kernel()
-    d = _observed_d(policy, bank, "importance")
+@pytest.mark.parametrize("divergence", ["log-ratio", "rao-blackwell"])
+def test_median_distance_is_the_median_of_the_distinct_pairs(divergence: str) -> None:
+    policy, bank, kernel, _ = _bank_and_kernel(divergence=divergence)
+    d = _observed_d(policy, bank, "importance", divergence)
     pairs = [float(d[i, j]) for i in range(4) for j in range(i + 1, 4)]
     assert kernel.median_distance() == pytest.approx(float(torch.tensor(pairs).median()))
 

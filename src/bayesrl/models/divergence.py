@@ -56,6 +56,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from functools import partial
+from typing import cast
 
 import numpy as np
 import torch
@@ -287,21 +288,205 @@ def trajectory_log_likelihood(
     else:
         per_theta = bank.n_trajectories * bank.horizon * policy.dim
         chunk_fn = partial(_log_likelihood_chunk, policy, bank)
-    size = max(1, max_elements // max(per_theta, 1))
-    if size >= flat.shape[0]:
-        out = chunk_fn(flat)
-    else:
-        recompute = torch.is_grad_enabled() and flat.requires_grad
-        parts = [
-            checkpoint(chunk_fn, part, use_reentrant=False) if recompute else chunk_fn(part)
-            for part in torch.split(flat, size)
-        ]
-        out = torch.cat(parts)
+    out = _chunked(chunk_fn, flat, per_theta, max_elements)
     return out.reshape(*theta.shape[:-1], bank.n_trajectories)
 
 
+def _chunked(
+    chunk_fn: Callable[[torch.Tensor], torch.Tensor],
+    flat: torch.Tensor,
+    per_theta: int,
+    max_elements: int,
+) -> torch.Tensor:
+    """``chunk_fn`` over ``flat`` (``b x d``) in chunks of at most ``max_elements`` elements
+    (``per_theta`` per row), concatenated; chunks are checkpointed under autograd."""
+    size = max(1, max_elements // max(per_theta, 1))
+    if size >= flat.shape[0]:
+        return chunk_fn(flat)
+    recompute = torch.is_grad_enabled() and flat.requires_grad
+    parts = [
+        checkpoint(chunk_fn, part, use_reentrant=False) if recompute else chunk_fn(part)
+        for part in torch.split(flat, size)
+    ]
+    return torch.cat(parts)
+
+
+#: Estimators of the KLs between a new θ and an observed θ_j, see :func:`new_policy_kl`.
+KL_ESTIMATORS = ("log-ratio", "rao-blackwell")
+
+
+def _check_estimator(estimator: str) -> str:
+    if estimator not in KL_ESTIMATORS:
+        raise ValueError(f"estimator must be one of {', '.join(KL_ESTIMATORS)}, got {estimator!r}")
+    return estimator
+
+
+def _softmax_owner_statistics(
+    policy: SoftmaxPolicy, bank: TrajectoryBank
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """What the per-state KLs need of the behaviour policies, cached until the bank grows.
+
+    With q_t = π(· | s_t, θ_owner) at the M real steps: (``N x d`` Σ_t q_t ⊗ φ_t, the
+    expected-action analogue of the linear statistic of :func:`_softmax_statistics`; ``N``
+    Σ_t Σ_k Σ_a q log q; ``M x K x A`` log q_t). Then for any θ, with ℓ_t(θ) the log-partition
+    of step t, Σ_t KL(q_t ‖ π_θ(·|s_t)) = Σ_t Σ q log q − ⟨θ, Σ_t q_t ⊗ φ_t⟩ + Σ_t ℓ_t(θ).
+    """
+    cached = getattr(bank, "_owner_cache", None)
+    if cached is not None and cached[0] == bank.n_trajectories:
+        return cast(tuple[torch.Tensor, torch.Tensor, torch.Tensor], cached[1])
+    _, steps, step_owner = _softmax_statistics(policy, bank)
+    k, a, f = policy.n_factors, policy.n_actions, policy.n_features
+    theta = bank.theta[bank.owner[step_owner]]  # M x d
+    logits = torch.einsum("mcf,mf->mc", theta.reshape(-1, k * a, f), steps)
+    log_q = torch.log_softmax(logits.reshape(-1, k, a), dim=-1)
+    q = log_q.exp()
+    zeros = torch.zeros((bank.n_trajectories, policy.dim), dtype=torch.float64)
+    expected = zeros.index_add(0, step_owner, torch.einsum("mka,mf->mkaf", q, steps).flatten(1))
+    entropy = torch.zeros(bank.n_trajectories, dtype=torch.float64).index_add(
+        0, step_owner, (q * log_q).sum(dim=(-1, -2))
+    )
+    stats = (expected, entropy, log_q)
+    bank._owner_cache = (bank.n_trajectories, stats)  # type: ignore[attr-defined]
+    return stats
+
+
+def _softmax_step_kl(
+    policy: SoftmaxPolicy, bank: TrajectoryBank, theta: torch.Tensor
+) -> torch.Tensor:
+    """``b x d`` → ``b x N x 3``: per trajectory, Σ_t log π(a_t|s_t, θ), Σ_t KL(π_θ ‖ π_j)(s_t)
+    and Σ_t KL(π_j ‖ π_θ)(s_t), π_j the trajectory's own (behaviour) policy.
+
+    The log-likelihood and the reverse sum are linear statistics plus Σ_t ℓ_t(θ) (see
+    :func:`_softmax_owner_statistics`); only the forward sum needs π_θ at every step. Two
+    actions use the Bernoulli form KL = p(z − z_q) − softplus(z) + softplus(z_q) in the logit
+    differences z, z_q, on ``b x M x K`` instead of ``b x M x K x A`` elements.
+    """
+    linear, steps, step_owner = _softmax_statistics(policy, bank)
+    expected, entropy, log_q = _softmax_owner_statistics(policy, bank)
+    k, a, f = policy.n_factors, policy.n_actions, policy.n_features
+    b = theta.shape[0]
+    zeros = torch.zeros((b, bank.n_trajectories, 2), dtype=torch.float64)
+    if a == 2:
+        # Σ_t ℓ_t = ⟨θ_{·,0}, Σ_t φ_t⟩ + Σ_t softplus(z_t), z the logit difference.
+        w = theta.reshape(b, k, 2, f)
+        z = steps @ (w[:, :, 1] - w[:, :, 0]).transpose(-1, -2)  # b x M x K
+        z_q = log_q[..., 1] - log_q[..., 0]  # M x K
+        softplus = torch.nn.functional.softplus(z)
+        per_step = torch.stack(
+            [softplus.sum(dim=-1), (torch.sigmoid(z) * (z - z_q) - softplus).sum(dim=-1)], dim=-1
+        )
+        sums = zeros.index_add(1, step_owner, per_step)
+        feature_sums, softplus_q = _binary_owner_sums(policy, bank)
+        partition = torch.einsum("bkf,nf->bn", w[:, :, 0], feature_sums) + sums[..., 0]
+        forward = sums[..., 1] + softplus_q
+    else:
+        weights = theta.reshape(b, k * a, f).transpose(-1, -2)  # b x F x K·A
+        logits = (steps @ weights).reshape(b, -1, k, a)  # b x M x K x A
+        shift = logits.detach().amax(dim=-1, keepdim=True)
+        log_partition = (logits - shift).exp().sum(dim=-1, keepdim=True).log() + shift
+        log_p = logits - log_partition
+        per_step = torch.stack(
+            [
+                log_partition.squeeze(-1).sum(dim=-1),
+                (log_p.exp() * (log_p - log_q)).sum(dim=(-1, -2)),
+            ],
+            dim=-1,
+        )
+        sums = zeros.index_add(1, step_owner, per_step)
+        partition, forward = sums[..., 0], sums[..., 1]
+    log_lik = theta @ linear.T - partition
+    reverse = entropy - theta @ expected.T + partition
+    return torch.stack([log_lik, forward, reverse], dim=-1)
+
+
+def _binary_owner_sums(
+    policy: SoftmaxPolicy, bank: TrajectoryBank
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per trajectory, ``N x F`` Σ_t φ_t and ``N`` Σ_t Σ_k softplus(z_q,t) (the behaviour
+    policy's logit differences), for the two-action form of :func:`_softmax_step_kl`."""
+    cached = getattr(bank, "_binary_cache", None)
+    if cached is not None and cached[0] == bank.n_trajectories:
+        return cast(tuple[torch.Tensor, torch.Tensor], cached[1])
+    _, steps, step_owner = _softmax_statistics(policy, bank)
+    log_q = _softmax_owner_statistics(policy, bank)[2]
+    softplus_q = torch.nn.functional.softplus(log_q[..., 1] - log_q[..., 0]).sum(dim=-1)
+    n = bank.n_trajectories
+    stats = (
+        torch.zeros((n, policy.n_features), dtype=torch.float64).index_add(0, step_owner, steps),
+        torch.zeros(n, dtype=torch.float64).index_add(0, step_owner, softplus_q),
+    )
+    bank._binary_cache = (n, stats)  # type: ignore[attr-defined]
+    return stats
+
+
+def _gaussian_step_kl(
+    policy: LinearGaussianPolicy, bank: TrajectoryBank, theta: torch.Tensor
+) -> torch.Tensor:
+    """``b x d`` → ``b x N x 3`` as :func:`_softmax_step_kl`, in closed form: with equal noise
+    KL(N(Wφ, σ²I) ‖ N(W_jφ, σ²I)) = ‖(W − W_j)φ‖² / 2σ² in both directions, and its sum over
+    a trajectory is ⟨(W − W_j) Σ_t φ_tφ_tᵀ, W − W_j⟩ / 2σ² (the cached Σ φφᵀ)."""
+    _, _, s_phiphi, _ = _gaussian_statistics(policy, bank)
+    shape = (policy.action_dim, policy.n_features)
+    delta = theta.reshape(-1, 1, *shape) - bank.theta[bank.owner].reshape(1, -1, *shape)
+    kl = 0.5 * torch.einsum("bndf,nfg,bndg->bn", delta, s_phiphi, delta) / policy.noise_std**2
+    log_lik = _gaussian_log_likelihood(policy, bank, theta)
+    return torch.stack([log_lik, kl, kl], dim=-1)
+
+
+def trajectory_step_kl(
+    policy: Policy,
+    theta: torch.Tensor | ArrayLike,
+    bank: TrajectoryBank,
+    *,
+    max_elements: int = DEFAULT_MAX_ELEMENTS,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per trajectory ξ of the bank: log P(ξ | θ) (policy part) and the two per-state KL sums.
+
+    With π_j the policy that generated ξ, Σ_{t∈ξ} KL(π_θ(·|s_t) ‖ π_j(·|s_t)) and
+    Σ_{t∈ξ} KL(π_j(·|s_t) ‖ π_θ(·|s_t)): the chain rule of the KL between trajectory
+    densities, KL(P(ξ|θ) ‖ P(ξ|θ_j)) = E_{ξ~θ}[Σ_t KL(π_θ ‖ π_j)(s_t)] (the start-state and
+    transition terms cancel, as in sec. 5.2.2), with the expectation over each step's action
+    taken in closed form instead of by the sampled action. The ingredients of
+    :func:`new_policy_kl`'s ``"rao-blackwell"`` estimator.
+
+    Args:
+        policy: a :class:`~bayesrl.models.policy.SoftmaxPolicy` or
+            :class:`~bayesrl.models.policy.LinearGaussianPolicy` (the per-state KL needs the
+            action distribution in closed form).
+        theta: ``... x d`` parameters.
+        bank: the trajectories.
+        max_elements: chunk budget, as in :func:`trajectory_log_likelihood`.
+
+    Returns:
+        ``(log_likelihood, forward, reverse)``, each ``... x N``, differentiable in ``theta``;
+        the two KL sums are non-negative and 0 at θ = θ_j.
+    """
+    theta = _as_theta(policy, theta)
+    _check_bank(policy, bank)
+    check_positive_int("max_elements", max_elements)
+    flat = theta.reshape(-1, policy.dim)
+    if isinstance(policy, LinearGaussianPolicy):
+        out = _gaussian_step_kl(policy, bank, flat)
+    elif isinstance(policy, SoftmaxPolicy):
+        per_theta = (
+            _softmax_statistics(policy, bank)[1].shape[0] * policy.n_factors * policy.n_actions
+        )
+        out = _chunked(partial(_softmax_step_kl, policy, bank), flat, per_theta, max_elements)
+    else:
+        raise ValueError(
+            f"the per-state KL needs a SoftmaxPolicy or LinearGaussianPolicy, got "
+            f"{type(policy).__name__}"
+        )
+    out = out.reshape(*theta.shape[:-1], bank.n_trajectories, 3)
+    return out[..., 0], out[..., 1], out[..., 2]
+
+
 def observed_kl(
-    policy: Policy, bank: TrajectoryBank, *, max_elements: int = DEFAULT_MAX_ELEMENTS
+    policy: Policy,
+    bank: TrajectoryBank,
+    *,
+    estimator: str = "log-ratio",
+    max_elements: int = DEFAULT_MAX_ELEMENTS,
 ) -> torch.Tensor:
     """Monte-Carlo KL̂(i ‖ j) between the bank's observed policies (thesis sec. 5.2.2).
 
@@ -312,14 +497,22 @@ def observed_kl(
     Args:
         policy: the policy class of the bank's trajectories.
         bank: n ≥ 1 observed policies.
+        estimator: ``"log-ratio"`` (the thesis's, above) or ``"rao-blackwell"``: each
+            trajectory's log-ratio replaced by its per-state KL sum Σ_t KL(π_i ‖ π_j)(s_t)
+            (:func:`trajectory_step_kl`), non-negative and of lower variance.
         max_elements: chunk budget of :func:`trajectory_log_likelihood`.
 
     Returns:
         ``n x n`` float64; row i is the policy whose trajectories are averaged. Entries can
         be negative for finite samples.
     """
-    others = trajectory_log_likelihood(policy, bank.theta, bank, max_elements=max_elements)
-    log_ratio = bank.log_likelihood[None, :] - others  # [j, ξ] = log P(ξ|θ_owner) − log P(ξ|θ_j)
+    if _check_estimator(estimator) == "rao-blackwell":
+        # [j, ξ] = Σ_t KL(π_owner ‖ π_j)(s_t), the reverse sums of θ_j on ξ
+        log_ratio = trajectory_step_kl(policy, bank.theta, bank, max_elements=max_elements)[2]
+    else:
+        others = trajectory_log_likelihood(policy, bank.theta, bank, max_elements=max_elements)
+        # [j, ξ] = log P(ξ|θ_owner) − log P(ξ|θ_j)
+        log_ratio = bank.log_likelihood[None, :] - others
     n = bank.n_policies
     sums = torch.zeros((n, n), dtype=torch.float64).index_add(1, bank.owner, log_ratio)
     kl = (sums / bank.counts).T
@@ -331,6 +524,7 @@ def observed_divergence(
     bank: TrajectoryBank,
     *,
     eps: float = DEFAULT_EPS,
+    estimator: str = "log-ratio",
     max_elements: int = DEFAULT_MAX_ELEMENTS,
 ) -> torch.Tensor:
     """D̂(θ_i, θ_j) = r_ε(KL̂(i‖j)) + r_ε(KL̂(j‖i)) between observed policies (sec. 5.2.2).
@@ -339,13 +533,14 @@ def observed_divergence(
         policy: the policy class of the bank's trajectories.
         bank: n ≥ 1 observed policies.
         eps: ε of the smoothed root r_ε(x) = √(max(x, 0) + ε) − √ε; 0 for the exact root.
+        estimator: of the KLs, see :func:`observed_kl`.
         max_elements: chunk budget of :func:`trajectory_log_likelihood`.
 
     Returns:
         ``n x n`` float64, non-negative, exactly symmetric, zero diagonal.
     """
     eps = _check_eps(eps)
-    kl = observed_kl(policy, bank, max_elements=max_elements)
+    kl = observed_kl(policy, bank, estimator=estimator, max_elements=max_elements)
     return _smooth_root(kl, eps) + _smooth_root(kl.T, eps)
 
 
@@ -354,6 +549,7 @@ def new_policy_kl(
     theta: torch.Tensor | ArrayLike,
     bank: TrajectoryBank,
     *,
+    estimator: str = "log-ratio",
     max_elements: int = DEFAULT_MAX_ELEMENTS,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Importance-sampled KL estimates between new θ and each observed θ_j (sec. 5.2.2).
@@ -367,16 +563,40 @@ def new_policy_kl(
     The normalisation is a log-sum-exp within each policy's trajectories, so it is finite
     for any log-weights. At θ = θ_j, w ≡ 1 and both are 0.
 
+    ``estimator="rao-blackwell"`` (ours) keeps the weights and replaces each trajectory's
+    log w(ξ) by the conditional expectation of its steps' log-ratios given the visited states
+    (:func:`trajectory_step_kl`): by the chain rule of the KL,
+
+        KL̂(θ ‖ θ_j) = Σ_{ξ∈ξ_j} w̃(ξ) Σ_{t∈ξ} KL(π_θ ‖ π_j)(s_t),
+        KL̂(θ_j ‖ θ) = (1/|ξ_j|) Σ_{ξ∈ξ_j} Σ_{t∈ξ} KL(π_j ‖ π_θ)(s_t).
+
+    Both are non-negative, 0 only where the two policies act alike on the visited states,
+    and smooth in θ (quadratic near θ_j); the reverse term is unbiased. The log-ratio
+    estimator is linear in θ near θ_j and changes sign there, so with one episode per
+    policy D̂(θ, θ_j) = r_ε(|log w|) has a ridge of kinks through every observed θ_j, on which
+    the maximiser of expected improvement sits and along which L-BFGS-B crawls
+    (docs/decisions.md). The per-state terms are also of lower variance: the sampled
+    actions' noise is averaged out in closed form.
+
     Args:
         policy: the policy class of the bank's trajectories.
         theta: ``... x d`` new parameters.
         bank: n ≥ 1 observed policies.
+        estimator: ``"log-ratio"`` (the thesis's) or ``"rao-blackwell"``, see above.
         max_elements: chunk budget of :func:`trajectory_log_likelihood`.
 
     Returns:
         ``(forward, reverse)``, each ``... x n`` float64, differentiable in ``theta``.
     """
-    log_lik = trajectory_log_likelihood(policy, theta, bank, max_elements=max_elements)
+    rao_blackwell = _check_estimator(estimator) == "rao-blackwell"
+    if rao_blackwell:
+        log_lik, step_forward, step_reverse = trajectory_step_kl(
+            policy, theta, bank, max_elements=max_elements
+        )
+        step_forward = step_forward.reshape(-1, bank.n_trajectories)
+        step_reverse = step_reverse.reshape(-1, bank.n_trajectories)
+    else:
+        log_lik = trajectory_log_likelihood(policy, theta, bank, max_elements=max_elements)
     log_w = (log_lik - bank.log_likelihood).reshape(-1, bank.n_trajectories)
     n, owner = bank.n_policies, bank.owner
     # Per-policy max as the log-sum-exp shift. Detached: log-sum-exp does not depend on the
@@ -388,8 +608,12 @@ def new_policy_kl(
     zeros = torch.zeros((log_w.shape[0], n), dtype=torch.float64)
     log_norm = shift + torch.log(zeros.index_add(1, owner, scaled))
     weights = torch.exp(log_w - log_norm[:, owner])
-    forward = zeros.index_add(1, owner, weights * log_w)
-    reverse = zeros.index_add(1, owner, -log_w) / bank.counts
+    if rao_blackwell:
+        forward = zeros.index_add(1, owner, weights * step_forward)
+        reverse = zeros.index_add(1, owner, step_reverse) / bank.counts
+    else:
+        forward = zeros.index_add(1, owner, weights * log_w)
+        reverse = zeros.index_add(1, owner, -log_w) / bank.counts
     batch = log_lik.shape[:-1]
     return forward.reshape(*batch, n), reverse.reshape(*batch, n)
 
@@ -400,6 +624,7 @@ def new_policy_divergence(
     bank: TrajectoryBank,
     *,
     eps: float = DEFAULT_EPS,
+    estimator: str = "log-ratio",
     max_elements: int = DEFAULT_MAX_ELEMENTS,
 ) -> torch.Tensor:
     """Importance-sampled D̂(θ, θ_j) = r_ε(KL̂(θ‖θ_j)) + r_ε(KL̂(θ_j‖θ)) (sec. 5.2.2).
@@ -413,6 +638,7 @@ def new_policy_divergence(
         bank: n ≥ 1 observed policies.
         eps: ε of the smoothed root r_ε(x) = √(max(x, 0) + ε) − √ε; > 0 keeps the gradient
             finite where an estimate is 0 (e.g. at θ = θ_j).
+        estimator: of the KLs, see :func:`new_policy_kl`.
         max_elements: chunk budget of :func:`trajectory_log_likelihood`.
 
     Returns:
@@ -434,5 +660,7 @@ def new_policy_divergence(
     0.0
     """
     eps = _check_eps(eps)
-    forward, reverse = new_policy_kl(policy, theta, bank, max_elements=max_elements)
+    forward, reverse = new_policy_kl(
+        policy, theta, bank, estimator=estimator, max_elements=max_elements
+    )
     return _smooth_root(forward, eps) + _smooth_root(reverse, eps)

@@ -38,7 +38,11 @@ from gpytorch.priors import GammaPrior
 from torch import Tensor
 from torch.nn import Module
 
-from bayesrl.models.divergence import new_policy_divergence, observed_divergence
+from bayesrl.models.divergence import (
+    KL_ESTIMATORS,
+    new_policy_divergence,
+    observed_divergence,
+)
 from bayesrl.models.policy import Policy
 from bayesrl.models.trajectory_bank import TrajectoryBank
 
@@ -147,6 +151,13 @@ class BehaviourKernel(Kernel):
         fit_alpha: whether α is a trainable hyper-parameter.
         gram_estimator: ``"importance"`` or ``"own"``, see above.
         unexplained_floor: f of the candidates' shrinkage, see above.
+        divergence: estimator of the KLs inside D̂: ``"rao-blackwell"`` (default, ours) or
+            ``"log-ratio"`` (the thesis's importance-sampled log-ratios), see
+            :func:`~bayesrl.models.divergence.new_policy_kl`. With one episode per policy
+            the log-ratio estimate makes D̂(θ, θ_j) = r_ε(|log w_j(θ)|), a ridge of kinks
+            through every evaluated θ_j, on which the maximiser of expected improvement
+            sits and along which L-BFGS-B crawls; the per-state KLs are smooth there
+            (docs/decisions.md).
     """
 
     has_lengthscale = False
@@ -160,9 +171,15 @@ class BehaviourKernel(Kernel):
         fit_alpha: bool = False,
         gram_estimator: str = "importance",
         unexplained_floor: float = 0.01,
+        divergence: str = "rao-blackwell",
         **kwargs: Any,
     ) -> None:
         super().__init__(**kwargs)
+        if divergence not in KL_ESTIMATORS:
+            raise ValueError(
+                f"divergence must be one of {', '.join(KL_ESTIMATORS)}, got {divergence!r}"
+            )
+        self.divergence = divergence
         if not alpha > 0:
             raise ValueError(f"alpha must be positive, got {alpha!r}")
         if gram_estimator not in ("importance", "own"):
@@ -207,10 +224,12 @@ class BehaviourKernel(Kernel):
         n = self.bank.n_policies
         if self._observed_cache is None or self._observed_cache[0] != n:
             if self.gram_estimator == "own":
-                d = observed_divergence(self.policy, self.bank)
+                d = observed_divergence(self.policy, self.bank, estimator=self.divergence)
             else:
                 with torch.no_grad():  # row i: θ_i against every ξ_j
-                    one_sided = new_policy_divergence(self.policy, self.bank.theta, self.bank)
+                    one_sided = new_policy_divergence(
+                        self.policy, self.bank.theta, self.bank, estimator=self.divergence
+                    )
                 d = 0.5 * (one_sided + one_sided.T)
                 d = d.masked_fill(torch.eye(n, dtype=torch.bool), 0.0)
             self._observed_cache = (n, d)
@@ -289,7 +308,9 @@ class BehaviourKernel(Kernel):
         """
         flat = x.reshape(-1, x.shape[-1])
         rows = torch.nonzero(~observed.reshape(-1)).squeeze(-1)
-        estimates = new_policy_divergence(self.policy, flat[rows], self.bank)
+        estimates = new_policy_divergence(
+            self.policy, flat[rows], self.bank, estimator=self.divergence
+        )
         out = torch.zeros(
             (flat.shape[0], self.bank.n_policies), dtype=estimates.dtype, device=x.device
         ).index_put((rows,), estimates)
