@@ -5,26 +5,30 @@
    over 4 classes + 3 auxiliary ones after 200 observed steps, w from its conjugate
    posterior, the goal from the goal posterior, Dijkstra on the 900-cell graph, the greedy
    action. Value iteration (γ = 1, from V = 0, and warm-started from the previous decision's
-   V) is timed on the same sampled MDPs for comparison. Target: < 5 ms.
-2. The marginalised model's compile time (model build + ``pm.NUTS``, which compiles logp and
-   its gradient), then its refit time after compilation (``MixtureFitter.fit``:
-   ``pm.sample`` with the experiment's defaults, 200 tune + 200 draws, one chain) on 10, 50
-   and 200 tasks drawn from the generator (D = 40). Target: 50 tasks < 20 s. (The explicit
-   sampler, the experiments' default, recompiles its compound step on every fit; its time
-   at 50 tasks is the "s" column of part 3.)
-3. The sampler comparison of the issue on the same 50 tasks: marginalised NUTS against the
-   explicit ``CategoricalGibbsMetropolis`` + NUTS compound step, both from the same start
-   partition: adjusted Rand index of Ψ̂ against the true classes, posterior mode of the
-   occupied classes, wall time of a second fit, min bulk ESS per second of α and lp.
+   V) is timed on the same sampled MDPs for comparison. Target: ≤ 1 ms.
+2. The sampler comparison on 50 tasks of 4 classes (D = 40): marginalised NUTS against the
+   explicit ``CategoricalGibbsMetropolis`` + NUTS compound step, both at the fitter's
+   defaults (chains, draws, tune, target acceptance) and from the same jittered start
+   partition, side by side in this process. Per sampler, the second fit (the first
+   compiles; the explicit step compiles on every fit, which its seconds include): accuracy
+   (adjusted Rand index of Ψ̂ against the true classes, posterior mode of the occupied
+   classes), seconds, leapfrog steps, bulk ESS of α and ESS per second, the label-invariant
+   R-hats (:func:`~bayesrl.inference.mdp_mixture.convergence`) and the divergences.
+3. The default fitter's compile time (model build + ``pm.NUTS``, which compiles logp and its
+   gradient), then its refit time after compilation (``MixtureFitter.fit`` at its defaults)
+   on 10, 50 and 200 tasks drawn from the generator (D = 40), with the label-invariant
+   R-hats and divergences of each refit. Target: 50 tasks ≤ 5 s with R-hat ≤ 1.01 for α, the
+   number of occupied classes and every task pair's co-assignment, and no divergence.
 
-Timings share the machine with whatever else runs; the header prints the load average.
-The last line is the decision time.
+Every timing prints the load average beside it (the machine is shared). The last line is the
+refit time at 50 tasks.
 
 Run: ``.venv/bin/python benchmarks/bench_mtrl.py``.
 """
 
 from __future__ import annotations
 
+import logging
 import os
 import statistics
 import time
@@ -41,6 +45,7 @@ from bayesrl.inference.mdp_mixture import (
     MixtureFitter,
     adjusted_rand_index,
     assignment_probabilities,
+    convergence,
     hpd_draw,
     occupied_classes,
     posterior_mode,
@@ -52,38 +57,51 @@ from bayesrl.policies.mtrl import greedy_action, plan, prior_for
 N_DECISIONS = 300
 
 
+def load() -> str:
+    """The 1-minute load average, printed beside every timing."""
+    return f"load {os.getloadavg()[0]:.1f}"
+
+
+def fit_summary(
+    fitter: MixtureFitter, idata: az.InferenceData, estimates: np.ndarray, seed: int
+) -> dict[str, float]:
+    """Seconds, leapfrog steps, α's bulk ESS, the label-invariant R-hats, divergences."""
+    check = convergence(idata, estimates, np.random.default_rng(seed))
+    stats = idata["sample_stats"]
+    steps = stats["n_steps"] if "n_steps" in stats else None
+    return {
+        "seconds": fitter.last_wall_time,
+        "steps": float(steps.sum()) if steps is not None else float("nan"),
+        "ess_alpha": check.ess_alpha,
+        "ess_per_second": check.ess_alpha / fitter.last_wall_time,
+        **{f"rhat_{k}": v for k, v in check.rhat.items()},
+        "divergences": float(check.divergences),
+    }
+
+
 def compare_samplers(
-    estimates: np.ndarray,
-    truth: Sequence[int],
-    prior: ClassPrior,
-    truncation: int = 10,
-    draws: int = 300,
-    tune: int = 300,
-    seed: int = 0,
+    estimates: np.ndarray, truth: Sequence[int], prior: ClassPrior, seed: int = 0
 ) -> dict[str, dict[str, float]]:
     """Marginalised NUTS against the explicit compound step on the same data and start.
 
-    Per sampler: the adjusted Rand index of Ψ̂'s assignments against the true classes, the
-    posterior mode of the number of occupied classes, wall time of the second fit (after
-    compilation), and the bulk ESS per second of the label-invariant quantities α and lp
-    (their minimum).
+    Both at :class:`MixtureFitter`'s defaults; per sampler, the second fit's
+    :func:`fit_summary` with the adjusted Rand index of Ψ̂'s assignments against the true
+    classes and the posterior mode of the number of occupied classes.
     """
     out: dict[str, dict[str, float]] = {}
     samplers: tuple[Assignments, ...] = ("marginal", "explicit")
     for assignments in samplers:
-        fitter = MixtureFitter(prior, truncation, assignments, draws=draws, tune=tune)
+        fitter = MixtureFitter(prior, assignments=assignments)
         fitter.fit(estimates, seed)  # compiles
         idata = fitter.fit(estimates, seed + 1)
         probs = assignment_probabilities(idata, estimates)
         best = hpd_draw(idata)
-        ess = az.ess(idata.posterior[["alpha"]])["alpha"].item()
-        ess_lp = az.ess(idata.sample_stats[["lp"]])["lp"].item()
         rng = np.random.default_rng(seed)
         out[assignments] = {
             "ari": adjusted_rand_index(truth, probs[best].argmax(-1)),
             "classes_found": float(posterior_mode(occupied_classes(probs, rng))),
-            "seconds": fitter.last_wall_time,
-            "ess_per_second": min(ess, ess_lp) / fitter.last_wall_time,
+            **fit_summary(fitter, idata, estimates, seed),
+            "load": os.getloadavg()[0],
         }
     return out
 
@@ -136,55 +154,82 @@ def decision_times() -> tuple[float, float, float]:
     return tuple(1e3 * statistics.median(t) for t in (times, vi_cold, vi_warm))  # type: ignore[return-value]
 
 
-def refit_times() -> tuple[float, dict[int, float]]:
+def refit_times() -> tuple[float, dict[int, dict[str, float]]]:
+    """Compile seconds of the default fitter, then its refits' :func:`fit_summary` by size."""
     dist = MTRLTaskDistribution(domain=1, size=20, n_colors=8, n_classes=4, seed=1)
     prior = prior_for(dist)
     tasks = dist.sample_tasks(200, np.random.default_rng(1))
     y = np.array([t.weights for t in tasks])
+    fitter = MixtureFitter(prior)
     start = time.perf_counter()
-    fitter = MixtureFitter(prior, truncation=10, assignments="marginal", draws=200, tune=200)
-    fitter.model = build_mdp_mixture(y[:10], prior, 10)
+    fitter.model = build_mdp_mixture(y[:10], prior, fitter.truncation)
     with fitter.model:
-        fitter._step = pm.NUTS()
+        fitter._step = pm.NUTS(target_accept=fitter.target_accept)
     compile_seconds = time.perf_counter() - start
     fitter.fit(y[:10], seed=0)  # warm-up: the first pm.sample also builds the trace functions
     out = {}
-    for n in (10, 50, 200):
-        fitter.fit(y[:n], seed=n)
-        out[n] = fitter.last_wall_time
+    for n in (10, 200, 50):
+        idata = fitter.fit(y[:n], seed=n)
+        out[n] = {**fit_summary(fitter, idata, y[:n], n), "load": os.getloadavg()[0]}
     return compile_seconds, out
+
+
+def rhats(row: dict[str, float]) -> str:
+    return (
+        f"R-hat alpha {row['rhat_alpha']:.4f}, occupied classes "
+        f"{row['rhat_occupied_classes']:.4f}, co-assignment (max over pairs) "
+        f"{row['rhat_coassigned']:.4f}; ESS alpha {row['ess_alpha']:.0f}; "
+        f"divergences {row['divergences']:.0f}"
+    )
 
 
 def main() -> None:
     warnings.filterwarnings("ignore")
-    print(f"load average: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+    logging.getLogger("pymc").setLevel(logging.ERROR)
+    print(f"{os.cpu_count()} cores, {load()}")
     decision, vi_cold, vi_warm = decision_times()
-    print(f"decision (sample class, w, goal + Dijkstra + greedy action), 30x30: {decision:.2f} ms")
+    print(
+        f"decision (sample class, w, goal + Dijkstra + greedy action), 30x30: "
+        f"{decision:.2f} ms ({load()})"
+    )
     print(
         f"value iteration on the same sampled MDPs: cold {vi_cold:.1f} ms, "
         f"warm-started {vi_warm:.1f} ms"
     )
-    compile_seconds, refits = refit_times()
-    print(f"compile (model + NUTS logp/gradient): {compile_seconds:.1f} s")
-    for n, seconds in refits.items():
-        print(f"refit after compilation, {n:>3} tasks (200 tune + 200 draws): {seconds:.1f} s")
     dist = MTRLTaskDistribution(domain=1, size=20, n_colors=8, n_classes=4, seed=2)
+    defaults = MixtureFitter(prior_for(dist))
+    budget = (
+        f"{defaults.chains} chains x ({defaults.tune} tune + {defaults.draws} draws), "
+        f"target accept {defaults.target_accept}"
+    )
     tasks = dist.sample_tasks(50, np.random.default_rng(2))
     comparison = compare_samplers(
-        np.array([t.weights for t in tasks]),
-        [t.true_class for t in tasks],
-        prior_for(dist),
-        truncation=10,
-        draws=200,
-        tune=200,
+        np.array([t.weights for t in tasks]), [t.true_class for t in tasks], prior_for(dist)
     )
-    print(f"{'sampler (50 tasks, 4 classes)':<32}{'ARI':>6}{'classes':>9}{'s':>8}{'ESS/s':>8}")
+    print(f"sampler comparison, 50 tasks of 4 classes, {budget}:")
+    print(
+        f"{'sampler':<10}{'ARI':>6}{'classes':>8}{'s':>7}{'steps':>8}{'ESS(a)':>8}"
+        f"{'ESS/s':>7}{'Rh(a)':>8}{'Rh(K)':>8}{'Rh(co)':>8}{'div':>5}{'load':>6}"
+    )
     for name, row in comparison.items():
         print(
-            f"{name:<32}{row['ari']:>6.2f}{row['classes_found']:>9.0f}"
-            f"{row['seconds']:>8.1f}{row['ess_per_second']:>8.2f}"
+            f"{name:<10}{row['ari']:>6.2f}{row['classes_found']:>8.0f}{row['seconds']:>7.1f}"
+            f"{row['steps']:>8.0f}{row['ess_alpha']:>8.0f}{row['ess_per_second']:>7.1f}"
+            f"{row['rhat_alpha']:>8.4f}{row['rhat_occupied_classes']:>8.4f}"
+            f"{row['rhat_coassigned']:>8.4f}{row['divergences']:>5.0f}{row['load']:>6.1f}"
+        )
+    ratio = comparison["marginal"]["ess_per_second"] / comparison["explicit"]["ess_per_second"]
+    print(f"marginal/explicit ESS(alpha) per second = {ratio:.2f}")
+    compile_seconds, refits = refit_times()
+    print(f"compile (model + NUTS logp/gradient): {compile_seconds:.1f} s ({load()})")
+    for n in sorted(refits):
+        row = refits[n]
+        print(
+            f"refit after compilation, {n:>3} tasks ({budget}): {row['seconds']:.1f} s, "
+            f"{row['steps']:.0f} leapfrog steps (load {row['load']:.1f}); {rhats(row)}"
         )
     print(f"bench_mtrl: decision ms on 30x30 = {decision:.2f}")
+    print(f"bench_mtrl: refit seconds at 50 tasks = {refits[50]['seconds']:.2f}")
 
 
 if __name__ == "__main__":

@@ -5,8 +5,10 @@ from __future__ import annotations
 import arviz as az
 import numpy as np
 import pytest
+import xarray as xr
 from scipy import stats
 from scipy.sparse.csgraph import connected_components
+from scipy.special import polygamma
 
 from bayesrl.inference import mdp_mixture
 from bayesrl.inference.mdp_mixture import (
@@ -16,8 +18,13 @@ from bayesrl.inference.mdp_mixture import (
     assignment_probabilities,
     class_weights,
     coassignment_matrix,
+    convergence,
     hpd_draw,
     initial_partition,
+    initial_scales,
+    initial_values,
+    label_invariant_draws,
+    label_invariant_rhat,
     occupied_classes,
     posterior_mode,
 )
@@ -107,7 +114,16 @@ def test_well_separated_classes_are_recovered_from_a_wrong_start(
     truth, y, prior = _three_classes(4)
     start_labels = WRONG_STARTS[start](y, prior, 12)
     assert adjusted_rand_index(truth, start_labels) == 0.0  # the start is wrong
-    fitter = MixtureFitter(prior, truncation=12, assignments=assignments, draws=200, tune=200)  # type: ignore[arg-type]
+    # One chain at target acceptance 0.8: the settings the docstring's measurements used.
+    fitter = MixtureFitter(
+        prior,
+        truncation=12,
+        assignments=assignments,  # type: ignore[arg-type]
+        draws=200,
+        tune=200,
+        chains=1,
+        target_accept=0.8,
+    )
     idata = fitter.fit(y, seed=5)
     p = assignment_probabilities(idata, y)
     co = coassignment_matrix(p)
@@ -122,3 +138,95 @@ def test_well_separated_classes_are_recovered_from_a_wrong_start(
     assert idata.posterior.sizes["draw"] == 200
     co = coassignment_matrix(assignment_probabilities(idata, y[::2]))
     assert adjusted_rand_index(truth[::2], _majority_partition(co)) == 1.0
+
+
+def test_label_invariant_rhat_on_known_cases() -> None:
+    """Constant everywhere: 1; constant per chain but different: huge; by-hand R-hat."""
+    rng = np.random.default_rng(0)
+    x = rng.standard_normal((2, 100))
+    shifted = x + np.array([[0.0], [3.0]])  # two chains three sds apart
+    draws = xr.Dataset(
+        {
+            "same": (("chain", "draw"), np.ones((2, 100))),
+            "apart": (
+                ("chain", "draw", "pair"),
+                np.stack([np.zeros((2, 1)), np.ones((2, 1))]).reshape(2, 1, 2).repeat(100, 1),
+            ),
+            "mixed": (("chain", "draw"), x),
+            "shifted": (("chain", "draw"), shifted),
+        }
+    )
+    rhat = label_invariant_rhat(draws)
+    assert rhat["same"] == 1.0
+    assert rhat["apart"] > 100
+    assert rhat["mixed"] == pytest.approx(float(az.rhat(x)))
+    assert rhat["mixed"] < 1.05
+    # Chains three sds apart: far above any convergence bar.
+    assert rhat["shifted"] > 1.5
+
+
+def test_label_invariant_draws_ignore_relabelling() -> None:
+    """Two chains whose classes carry swapped labels agree on every label-invariant quantity."""
+    y = np.array([[0.0], [0.1], [5.0]])
+    one = {"class_mean": [[0.0], [5.0]], "stick": [0.6]}
+    swapped = {"class_mean": [[5.0], [0.0]], "stick": [0.4]}
+    chains = [one, swapped]
+    idata = az.from_dict(
+        posterior={
+            "stick": np.array([[c["stick"]] * 4 for c in chains]),
+            "class_mean": np.array([[c["class_mean"]] * 4 for c in chains]),
+            "class_var": np.full((2, 4, 2, 1), 0.01),
+            "alpha": np.ones((2, 4)),
+        },
+        sample_stats={"lp": np.zeros((2, 4)), "diverging": np.zeros((2, 4), dtype=bool)},
+    )
+    draws = label_invariant_draws(idata, y, np.random.default_rng(0))
+    assert draws["coassigned"].sizes["pair"] == 3
+    np.testing.assert_array_equal(draws["coassigned"].values[..., 0], 1.0)  # tasks 0, 1
+    np.testing.assert_array_equal(draws["coassigned"].values[..., 1:], 0.0)
+    np.testing.assert_array_equal(draws["occupied_classes"].values, 2)
+    check = convergence(idata, y, np.random.default_rng(0))
+    assert check.rhat == {"alpha": 1.0, "occupied_classes": 1.0, "coassigned": 1.0}
+    assert check.converged() and check.divergences == 0
+    # Raw class means are not label-invariant: their R-hat sees the swap.
+    assert float(az.rhat(idata.posterior[["class_mean"]])["class_mean"].max()) > 100
+
+
+def test_initial_scales_match_the_conjugate_spreads() -> None:
+    """Class means' variance 1/(1/s² + n/s²_within); log-variance ψ′(a + n/2); empty: G0."""
+    truth, y, prior = _three_classes(4)
+    scales = initial_scales(y, truth, prior, 5)
+    within = y[truth == 1].var(axis=0)
+    expected = 1.0 / (1.0 / prior.mean_scale**2 + 4 / within)
+    np.testing.assert_allclose(scales["class_mean"][1], expected)
+    np.testing.assert_allclose(scales["class_mean"][4], prior.mean_scale**2)
+    np.testing.assert_allclose(scales["class_var_log__"][0], polygamma(1, prior.var_shape + 2))
+    # Stick 0 of 12 tasks: Beta(1 + 4, 1 + 8); log-odds variance ψ′(5) + ψ′(9).
+    assert scales["stick_interval__"][0] == pytest.approx(polygamma(1, 5) + polygamma(1, 9))
+    start = initial_values(y, truth, prior, 5)
+    jittered = initial_values(y, truth, prior, 5, np.random.default_rng(0))
+    z = (jittered["class_mean"] - start["class_mean"]) / np.sqrt(scales["class_mean"])
+    assert 0.5 < z.std() < 1.5 and np.all(jittered["stick"] == start["stick"])
+
+
+def test_two_chains_on_well_separated_classes() -> None:
+    """The default sampler, 2 chains, 12 tasks of 3 classes: α's R-hat ≤ 1.01, no divergence,
+    the classes recovered; α is added from its conditional Gamma given the sticks.
+
+    At this size (seed 1, 300 draws) the occupied-class and co-assignment R-hats are 1.13
+    and 1.20: a class is split now and then and the chains disagree on how often, so only
+    α's is asserted here; the 50-task case is ``benchmarks/bench_mtrl.py``'s.
+    """
+    truth, y, prior = _three_classes(4)
+    fitter = MixtureFitter(prior, truncation=6, draws=300, tune=200)
+    idata = fitter.fit(y, seed=1)
+    assert idata.posterior.sizes["chain"] == 2 and "alpha" in idata.posterior
+    check = convergence(idata, y, np.random.default_rng(0))
+    assert check.rhat["alpha"] <= 1.01 and check.divergences == 0, check
+    co = coassignment_matrix(assignment_probabilities(idata, y))
+    assert adjusted_rand_index(truth, _majority_partition(co)) == 1.0
+    # α | v is Gamma(a + K − 1, b − Σ log(1 − v)): the draws' mean matches the conditionals'.
+    v = idata.posterior["stick"].values
+    conditional_mean = (prior.alpha_shape + 5) / (prior.alpha_rate - np.log1p(-v).sum(-1))
+    alpha = idata.posterior["alpha"].values
+    assert abs(alpha.mean() - conditional_mean.mean()) < 4 * alpha.std() / np.sqrt(alpha.size)

@@ -5,12 +5,15 @@ from __future__ import annotations
 import arviz as az
 import numpy as np
 import pymc as pm
+import pytensor.tensor as pt
 import pytest
-from scipy import stats
+from scipy import integrate, stats
 
 from bayesrl.models.mdp_mixture import (
     ClassPrior,
     build_mdp_mixture,
+    collapsed_stick_logp,
+    concentration_posterior,
     diagonal_mixture_logp,
     stick_breaking,
 )
@@ -19,6 +22,56 @@ from bayesrl.models.mdp_mixture import (
 def test_stick_breaking_weights() -> None:
     w = stick_breaking(np.array([0.5, 0.5, 0.5])).eval()
     np.testing.assert_allclose(w, [0.5, 0.25, 0.125, 0.125])
+
+
+def test_collapsed_stick_prior_and_concentration_posterior_against_quadrature() -> None:
+    """α ~ Gamma(1.5, 0.7) integrated out of Π_k Beta(v_k; 1, α) numerically: the density of
+    the sticks, and the conditional mean and variance of α given them."""
+    v = np.array([0.2, 0.7, 0.05, 0.4])
+    shape, rate = 1.5, 0.7
+
+    def joint(a: float, power: int = 0) -> float:
+        return float(
+            a**power * stats.gamma(shape, scale=1 / rate).pdf(a) * stats.beta(1, a).pdf(v).prod()
+        )
+
+    evidence = integrate.quad(joint, 0, np.inf)[0]
+    logp = collapsed_stick_logp(pt.as_tensor(v), shape, rate).eval()
+    assert logp == pytest.approx(np.log(evidence), rel=1e-7)
+    post_shape, post_rate = concentration_posterior(v[None], shape, rate)
+    mean = integrate.quad(joint, 0, np.inf, args=(1,))[0] / evidence
+    second = integrate.quad(joint, 0, np.inf, args=(2,))[0] / evidence
+    assert post_shape[0] / post_rate[0] == pytest.approx(mean, rel=1e-7)
+    assert post_shape[0] / post_rate[0] ** 2 == pytest.approx(second - mean**2, rel=1e-6)
+
+
+def test_model_density_is_the_collapsed_stick_prior_plus_g0_plus_the_mixture() -> None:
+    """The marginal model's joint log density at a point, term by term with scipy."""
+    prior = ClassPrior.from_niw(2, mean_loc=0.0, kappa=1.0, iw_scale=1.0, iw_dof=3.0)
+    y = np.array([[0.1, -0.2], [1.0, 2.0], [0.3, 0.3]])
+    model = build_mdp_mixture(y, prior, truncation=3)
+    v = np.array([0.6, 0.3])
+    mean = np.array([[0.0, 0.1], [1.0, 1.5], [-0.5, 0.2]])
+    var = np.array([[0.5, 0.4], [0.8, 1.2], [0.3, 0.9]])
+    point = {
+        "stick_interval__": np.log(v / (1 - v)),
+        "class_mean": mean,
+        "class_var_log__": np.log(var),
+    }
+    logp = model.compile_logp(jacobian=False)(point)
+    weights = np.array([v[0], (1 - v[0]) * v[1], (1 - v[0]) * (1 - v[1])])
+    mixture = np.log(
+        sum(
+            weights[k] * stats.multivariate_normal(mean[k], np.diag(var[k])).pdf(y)
+            for k in range(3)
+        )
+    ).sum()
+    g0 = (
+        stats.norm(prior.mean_loc, prior.mean_scale).logpdf(mean).sum()
+        + stats.invgamma(prior.var_shape, scale=prior.var_rate).logpdf(var).sum()
+    )
+    sticks = collapsed_stick_logp(pt.as_tensor(v), prior.alpha_shape, prior.alpha_rate).eval()
+    assert logp == pytest.approx(mixture + g0 + sticks)
 
 
 def test_mixture_logp_against_scipy() -> None:
@@ -41,7 +94,6 @@ def test_explicit_model_logp_against_scipy() -> None:
     y = np.array([[0.1, -0.2], [1.0, 2.0], [0.3, 0.3]])
     model = build_mdp_mixture(y, prior, truncation=3, assignments="explicit")
     assert {v.name for v in model.free_RVs} == {
-        "alpha",
         "stick",
         "class_mean",
         "class_var",
@@ -62,7 +114,7 @@ def test_every_variable_has_dims() -> None:
     prior = ClassPrior.from_niw(2, mean_loc=0.0, kappa=1.0, iw_scale=1.0, iw_dof=3.0)
     for assignments in ("marginal", "explicit"):
         model = build_mdp_mixture(np.zeros((4, 2)), prior, 3, assignments)  # type: ignore[arg-type]
-        named = [v for v in model.named_vars if v not in ("alpha",)]
+        named = [v for v in model.named_vars if v != "stick_prior"]  # a scalar potential
         assert all(model.named_vars_to_dims.get(v) for v in named), model.named_vars_to_dims
 
 
@@ -100,7 +152,11 @@ def test_conjugate_case_recovers_the_analytic_posterior() -> None:
     known_var = np.array([0.3, 0.1])
     y = rng.normal([-1.0, 0.2], np.sqrt(known_var), size=(n, dim))
     model = build_mdp_mixture(y, prior, truncation=2)
-    conjugate = pm.do(model, {"stick": np.array([1.0]), "class_var": np.tile(known_var, (2, 1))})
+    # The first stick at 1 − 1e-12, not 1: the collapsed stick density is infinite at 1; the
+    # second class's weight 1e-12 moves the density by about 1e-12.
+    conjugate = pm.do(
+        model, {"stick": np.array([1.0 - 1e-12]), "class_var": np.tile(known_var, (2, 1))}
+    )
     with conjugate:
         idata = pm.sample(
             draws=600,

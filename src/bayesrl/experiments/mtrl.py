@@ -84,8 +84,11 @@ class MTRLConfig:
     """Posterior draws per hierarchy refit (pm.sample)."""
     tune: int = 200
     """Tuning steps per hierarchy refit."""
-    sampler: Literal["marginal", "explicit"] = "explicit"
-    """Hierarchy sampler: explicit (Gibbs assignments + NUTS, the default) or marginal (NUTS)."""
+    chains: int = 2
+    """Chains per hierarchy refit (run one after the other; 2 or more give an R-hat)."""
+    sampler: Literal["marginal", "explicit"] = "marginal"
+    """Hierarchy sampler: marginal (NUTS on the summed-out mixture, the default) or explicit
+    (Gibbs assignments + NUTS)."""
     class_rule: Literal["sample", "map"] = "sample"
     """Class of each sampled MDP: drawn from its posterior, or the posterior mode."""
     tolerance: float = 0.02
@@ -105,6 +108,7 @@ class MTRLConfig:
             "eval_every",
             "draws",
             "tune",
+            "chains",
         ):
             positive_int(name, getattr(self, name))
         if self.size < 4:
@@ -193,6 +197,7 @@ def run_cell(
         truncation=config.truncation,
         draws=config.draws,
         tune=config.tune,
+        chains=config.chains,
         sampler=config.sampler,
     )
     rows: list[tuple[float, float]] = []

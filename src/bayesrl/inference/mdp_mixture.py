@@ -2,13 +2,16 @@
 
 :class:`MixtureFitter` samples Pr(Ψ | M̂_1..M̂_i) with ``pm.sample`` on the model of
 :mod:`bayesrl.models.mdp_mixture`, built once and refitted on a growing set of tasks through
-``pm.set_data``. The chain starts from a partition of the tasks cut from an average-linkage
-dendrogram where G0 finds two tasks equally likely to share a class or not
-(:func:`initial_partition`): a chain can stay in the mode it starts in (moving a class's
-members at once is a rare event for either sampler), so the start decides which mode is
-explored first (docs/decisions.md). The returned Ψ̂ is the draw of highest posterior
-density (sec. 3.4, :func:`hpd_draw`), reduced to its occupied classes (:class:`Hierarchy`).
-Summaries are label-invariant (:func:`coassignment_matrix`, :func:`occupied_classes`).
+``pm.set_data``. Every chain starts from one partition of the tasks, cut from an
+average-linkage dendrogram where G0 finds two tasks equally likely to share a class or not
+(:func:`initial_partition`), with its class means jittered by their posterior spread: a
+chain can stay in the mode it starts in (moving a class's members at once is a rare event
+for either sampler), so the start decides which mode is explored first (docs/decisions.md).
+Several chains from the same partition therefore check convergence within its mode, not
+that no better mode exists. The returned Ψ̂ is the draw of highest posterior density
+(sec. 3.4, :func:`hpd_draw`), reduced to its occupied classes (:class:`Hierarchy`).
+Summaries and convergence checks are label-invariant (:func:`coassignment_matrix`,
+:func:`occupied_classes`, :func:`convergence`).
 
 The exact within-task posteriors given the fitted hierarchy are in
 :mod:`bayesrl.inference.task_posterior`.
@@ -24,10 +27,20 @@ from typing import Any
 import arviz as az
 import numpy as np
 import pymc as pm
+import xarray as xr
+from pymc.blocking import DictToArrayBijection
+from pymc.step_methods.hmc.integration import CpuLeapfrogIntegrator
+from pymc.step_methods.hmc.quadpotential import QuadPotentialDiagAdapt
 from scipy.cluster.hierarchy import fcluster, linkage
+from scipy.special import polygamma
 
-from bayesrl.models.mdp_mixture import Assignments, ClassPrior, build_mdp_mixture
-from bayesrl.utils import FloatArray, IntArray
+from bayesrl.models.mdp_mixture import (
+    Assignments,
+    ClassPrior,
+    build_mdp_mixture,
+    concentration_posterior,
+)
+from bayesrl.utils import FloatArray, IntArray, check_positive_int
 
 # ------------------------------------------------------------------------------ between tasks
 
@@ -56,12 +69,19 @@ def initial_partition(estimates: FloatArray, prior: ClassPrior, truncation: int)
 
 
 def initial_values(
-    estimates: FloatArray, labels: IntArray, prior: ClassPrior, truncation: int
+    estimates: FloatArray,
+    labels: IntArray,
+    prior: ClassPrior,
+    truncation: int,
+    rng: np.random.Generator | None = None,
 ) -> dict[str, FloatArray]:
-    """The chain's start: occupied classes at their tasks' means, the rest at G0's means.
+    """A chain's start: occupied classes at their tasks' means, the rest at G0's means.
 
     Stick fractions give each occupied class its share of the tasks; variances start at
-    E[σ²] of G0 (a single task per class carries no variance information).
+    E[σ²] of G0 (a single task per class carries no variance information). With ``rng``,
+    the start is jittered within the start partition's mode: each class mean moves by one
+    draw of its approximate posterior spread (:func:`initial_scales`), so chains begin at
+    different points of the same partition.
     """
     dim = prior.dim
     mean = np.tile(np.asarray(prior.mean_loc, dtype=float), (truncation, 1))
@@ -69,35 +89,95 @@ def initial_values(
     counts = np.bincount(labels, minlength=truncation).astype(float)
     for k in np.unique(labels):
         mean[k] = estimates[labels == k].mean(axis=0)
+    if rng is not None:
+        spread = initial_scales(estimates, labels, prior, truncation)["class_mean"]
+        mean = mean + np.sqrt(spread) * rng.standard_normal(mean.shape)
     share = (counts + 0.5) / (counts + 0.5).sum()
     remaining = 1.0 - np.concatenate([[0.0], np.cumsum(share)[:-1]])
     stick = np.clip(share[:-1] / remaining[:-1], 1e-3, 1 - 1e-3)
     assert mean.shape == (truncation, dim)
-    return {"class_mean": mean, "class_var": var, "stick": stick, "alpha": np.array(1.0)}
+    return {"class_mean": mean, "class_var": var, "stick": stick}
+
+
+def initial_scales(
+    estimates: FloatArray, labels: IntArray, prior: ClassPrior, truncation: int
+) -> dict[str, FloatArray]:
+    """Approximate posterior variances on the sampler's space, given the start partition.
+
+    Keyed by value variable: class means Var(μ_k | σ²_k = s²_k, n_k tasks) with s²_k the
+    class's sample variance (G0's E[σ²] for a single task), log-variances the log-Inv-Gamma
+    variance ψ′(a_d + n_k/2), stick log-odds the logit-Beta variance ψ′(1 + n_k) +
+    ψ′(1 + n_{>k}) (ψ′ the trigamma function; α at its prior mean 1). Empty classes get
+    G0's own spread. NUTS's diagonal mass matrix starts here instead of at the identity,
+    which the class means' posterior spread undercuts by two orders of magnitude.
+    """
+    y = np.asarray(estimates, dtype=float)
+    n = np.bincount(labels, minlength=truncation).astype(float)
+    expected = prior.expected_var()
+    within = np.array(
+        [y[labels == k].var(axis=0) if n[k] > 1 else expected for k in range(truncation)]
+    )
+    prior_var = np.asarray(prior.mean_scale, dtype=float) ** 2
+    mean_var = 1.0 / (1.0 / prior_var + n[:, None] / np.maximum(within, 1e-12))
+    log_var = polygamma(1, np.asarray(prior.var_shape, dtype=float)[None] + n[:, None] / 2)
+    later = n[::-1].cumsum()[::-1][1:]
+    stick = polygamma(1, 1.0 + n[:-1]) + polygamma(1, 1.0 + later)
+    return {"stick_interval__": stick, "class_mean": mean_var, "class_var_log__": log_var}
+
+
+def _unconstrained(values: dict[str, FloatArray]) -> dict[str, FloatArray]:
+    """:func:`initial_values` on the sampler's space (the model's interval and log transforms)."""
+    v = values["stick"]
+    return {
+        "stick_interval__": np.log(v) - np.log1p(-v),
+        "class_mean": values["class_mean"],
+        "class_var_log__": np.log(values["class_var"]),
+    }
+
+
+def _start_potential(
+    step: pm.NUTS, start: dict[str, FloatArray], scales: dict[str, FloatArray]
+) -> None:
+    """Give ``step`` a diagonal mass-matrix adaptation that starts from ``scales``."""
+    names = [v.name for v in step.vars]
+    point = _unconstrained(start)
+    mean = DictToArrayBijection.map({k: point[k] for k in names}).data
+    diag = DictToArrayBijection.map({k: scales[k] for k in names}).data
+    step.potential = QuadPotentialDiagAdapt(len(diag), mean, diag, 10, rng=step.rng)
+    step.integrator = CpuLeapfrogIntegrator(step.potential, step._logp_dlogp_func)
 
 
 @dataclass
 class MixtureFitter:
     """The DP mixture built once, refitted on each new set of task estimates (alg. 3, line 10).
 
+    Every chain starts in the partition of :func:`initial_partition`, its class means
+    jittered by their posterior spread (:func:`initial_values`), with NUTS's mass matrix
+    started at :func:`initial_scales`. Chains that share the start partition test
+    convergence within that partition's mode; a better mode none of them visits is not
+    detected (the module docstring). α is drawn per draw from its conditional given the
+    sticks (:func:`~bayesrl.models.mdp_mixture.concentration_posterior`) and added to the
+    posterior as ``alpha``.
+
     Args:
         prior: G0 and the concentration prior.
         truncation: K sticks of the truncated DP.
-        assignments: "explicit" (``CategoricalGibbsMetropolis`` on c, NUTS on the rest; the
-            default, for its higher ESS per second, see docs/decisions.md) or "marginal"
-            (NUTS on the summed-out mixture: compiled once, and its per-draw assignment
-            probabilities give a Rao-Blackwellised co-assignment matrix).
-        draws, tune, chains: ``pm.sample``'s budget.
+        assignments: "marginal" (NUTS on the summed-out mixture, the default: compiled once,
+            the higher ESS per second, see docs/decisions.md; its per-draw assignment
+            probabilities give a Rao-Blackwellised co-assignment matrix) or "explicit"
+            (``CategoricalGibbsMetropolis`` on c, NUTS on the rest, built for each fit).
+        draws, tune, chains: ``pm.sample``'s budget per chain; chains run one after the
+            other in this process (``cores=1``).
         target_accept: NUTS's target acceptance.
     """
 
     prior: ClassPrior
     truncation: int = 10
-    assignments: Assignments = "explicit"
-    draws: int = 300
+    assignments: Assignments = "marginal"
+    draws: int = 800
     tune: int = 300
-    chains: int = 1
-    target_accept: float = 0.8
+    chains: int = 2
+    target_accept: float = 0.9
     model: pm.Model | None = field(default=None, init=False, repr=False)
     last_wall_time: float = field(default=float("nan"), init=False)
     _step: Any = field(default=None, init=False, repr=False)
@@ -108,15 +188,17 @@ class MixtureFitter:
         The marginalised model's NUTS step is built (its logp and gradient compiled) on the
         first call and reused afterwards: the task estimates are shared data, so a refit on
         more tasks costs only sampling. The explicit model's Gibbs step is shaped by the
-        number of tasks, so ``pm.sample`` assigns and compiles its compound step each call.
-        The deterministic π is not traced (no per-draw function to compile); it is recomputed
-        from the sticks by :func:`class_weights`.
+        number of tasks, so its compound step is built and compiled on each call. The
+        deterministic π is not traced; it is recomputed from the sticks by
+        :func:`class_weights`. ``last_wall_time`` covers everything from the step's
+        potential to α's draws.
         """
         estimates = np.asarray(estimates, dtype=float)
         if estimates.ndim != 2 or len(estimates) == 0:
             raise ValueError(
                 f"estimates must be a non-empty n_tasks x D array, got shape {estimates.shape}"
             )
+        check_positive_int("chains", self.chains)
         if self.model is None:
             self.model = build_mdp_mixture(estimates, self.prior, self.truncation, self.assignments)
         else:
@@ -125,30 +207,47 @@ class MixtureFitter:
                 model=self.model,
                 coords={"task": np.arange(len(estimates))},
             )
+        rng = np.random.default_rng(seed)
         labels = initial_partition(estimates, self.prior, self.truncation)
-        init: dict[str, Any] = initial_values(estimates, labels, self.prior, self.truncation)
-        if self.assignments == "explicit":
-            init["assignment"] = labels
+        starts: list[dict[str, Any]] = [
+            initial_values(estimates, labels, self.prior, self.truncation, rng)
+            for _ in range(self.chains)
+        ]
+        scales = initial_scales(estimates, labels, self.prior, self.truncation)
+        names = ["stick", "class_mean", "class_var"]
         start = time.perf_counter()
-        names = ["alpha", "stick", "class_mean", "class_var"]
         with self.model:
-            if self.assignments == "marginal" and self._step is None:
-                self._step = pm.NUTS(target_accept=self.target_accept)
-            step = self._step if self.assignments == "marginal" else None
+            if self.assignments == "marginal":
+                if self._step is None:
+                    self._step = pm.NUTS(target_accept=self.target_accept)
+                nuts = step = self._step
+            else:
+                for init in starts:
+                    init["assignment"] = labels
+                nuts = pm.NUTS(
+                    [self.model[name] for name in names], target_accept=self.target_accept
+                )
+                step = [nuts, pm.CategoricalGibbsMetropolis([self.model["assignment"]])]
+                names.append("assignment")
+            _start_potential(nuts, starts[0], scales)
             idata = pm.sample(
                 step=step,
-                var_names=[*names, "assignment"] if self.assignments == "explicit" else names,
+                var_names=names,
                 draws=self.draws,
                 tune=self.tune,
                 chains=self.chains,
                 cores=1,
-                init="adapt_diag",
-                initvals=init,
+                initvals=starts,
                 random_seed=seed,
                 progressbar=progressbar,
                 compute_convergence_checks=False,
-                **({} if step is not None else {"target_accept": self.target_accept}),
             )
+        shape, rate = concentration_posterior(
+            _group(idata, "posterior")["stick"].values,
+            self.prior.alpha_shape,
+            self.prior.alpha_rate,
+        )
+        _group(idata, "posterior")["alpha"] = (("chain", "draw"), rng.gamma(shape, 1.0 / rate))
         self.last_wall_time = time.perf_counter() - start
         return idata
 
@@ -203,12 +302,97 @@ def coassignment_matrix(probabilities: FloatArray) -> FloatArray:
     return np.asarray(np.einsum("sik,sjk->ij", probabilities, probabilities) / len(probabilities))
 
 
+def sample_assignments(probabilities: FloatArray, rng: np.random.Generator) -> IntArray:
+    """One assignment vector per draw from Pr(c_i = k | draw): ``draws x n_tasks``."""
+    cum = np.cumsum(probabilities, axis=-1)
+    u = rng.random(probabilities.shape[:-1])[..., None]
+    return np.minimum((u > cum).sum(axis=-1), probabilities.shape[-1] - 1)
+
+
 def occupied_classes(probabilities: FloatArray, rng: np.random.Generator) -> IntArray:
     """The number of occupied classes in each draw (assignments drawn from ``probabilities``)."""
-    cum = np.cumsum(probabilities, axis=-1)
-    u = rng.random(probabilities.shape[:2])[..., None]
-    c = np.minimum((u > cum).sum(axis=-1), probabilities.shape[-1] - 1)
+    c = sample_assignments(probabilities, rng)
     return np.array([len(np.unique(row)) for row in c], dtype=np.int64)
+
+
+def label_invariant_draws(
+    idata: az.InferenceData, estimates: FloatArray, rng: np.random.Generator
+) -> xr.Dataset:
+    """The quantities whose meaning survives relabelling the classes, per chain and draw.
+
+    ``alpha``; ``occupied_classes`` and ``coassigned`` (the indicator c_i = c_j of each task
+    pair i < j, dimension ``pair``) from one assignment vector drawn per draw
+    (:func:`sample_assignments`; the sampled c itself for explicit assignments). Class
+    means, variances and weights are exchangeable between labels, so their R-hat across
+    chains measures label switching, not convergence.
+    """
+    posterior = _group(idata, "posterior")
+    chains, draws = posterior.sizes["chain"], posterior.sizes["draw"]
+    c = sample_assignments(assignment_probabilities(idata, estimates), rng)
+    occupied = np.array([len(np.unique(row)) for row in c], dtype=np.int64)
+    i, j = np.triu_indices(c.shape[1], 1)
+    return xr.Dataset(
+        {
+            "alpha": (("chain", "draw"), posterior["alpha"].values),
+            "occupied_classes": (("chain", "draw"), occupied.reshape(chains, draws)),
+            "coassigned": (
+                ("chain", "draw", "pair"),
+                (c[:, i] == c[:, j]).astype(float).reshape(chains, draws, -1),
+            ),
+        }
+    )
+
+
+def label_invariant_rhat(draws: xr.Dataset) -> dict[str, float]:
+    """ArviZ's rank-normalised split R-hat of each quantity (its maximum over pairs).
+
+    A quantity that takes one value in every draw of every chain has R-hat 1: the chains
+    agree exactly (ArviZ returns NaN, the within-chain variance being 0). One that is
+    constant within each chain but differs between chains keeps ArviZ's huge value.
+    """
+    out: dict[str, float] = {}
+    for name, values in draws.data_vars.items():
+        flat = values.values.reshape(values.sizes["chain"], values.sizes["draw"], -1)
+        constant = np.all(flat == flat[:1, :1], axis=(0, 1))
+        rhat = np.ones(flat.shape[-1])
+        varying = ~constant
+        if varying.any():
+            quantity = xr.Dataset({name: (("chain", "draw", "q"), flat[..., varying])})
+            rhat[varying] = az.rhat(quantity)[name].values
+        out[str(name)] = float(np.max(rhat))
+    return out
+
+
+@dataclass(frozen=True)
+class Convergence:
+    """Label-invariant convergence of a multi-chain fit (:func:`convergence`).
+
+    Attributes:
+        rhat: max R-hat of ``alpha``, ``occupied_classes`` and ``coassigned``.
+        ess_alpha: bulk ESS of α.
+        divergences: divergent NUTS transitions after tuning.
+    """
+
+    rhat: dict[str, float]
+    ess_alpha: float
+    divergences: int
+
+    def converged(self, bar: float = 1.01) -> bool:
+        """Every R-hat at most ``bar`` and no divergence."""
+        return max(self.rhat.values()) <= bar and self.divergences == 0
+
+
+def convergence(
+    idata: az.InferenceData, estimates: FloatArray, rng: np.random.Generator
+) -> Convergence:
+    """R-hat of the label-invariant quantities, α's bulk ESS and the divergences of a fit."""
+    draws = label_invariant_draws(idata, estimates, rng)
+    stats = _group(idata, "sample_stats")
+    return Convergence(
+        rhat=label_invariant_rhat(draws),
+        ess_alpha=float(az.ess(draws[["alpha"]])["alpha"]),
+        divergences=int(stats["diverging"].sum()) if "diverging" in stats else 0,
+    )
 
 
 def posterior_mode(values: IntArray) -> int:

@@ -7,7 +7,7 @@ The generative model, declared in PyMC:
 .. math::
 
     \\alpha \\sim \\mathrm{Gamma}(a, b), \\quad
-    v_k \\sim \\mathrm{Beta}(1, \\alpha), \\quad
+    v_k \\mid \\alpha \\sim \\mathrm{Beta}(1, \\alpha), \\quad
     \\pi_k = v_k \\prod_{j<k} (1 - v_j) \\quad (k < K), \\quad
     \\pi_K = \\prod_{j<K} (1 - v_j)
 
@@ -16,7 +16,11 @@ The generative model, declared in PyMC:
     \\hat M_i \\mid c_i = k \\sim N(\\mu_k, \\mathrm{diag}(\\sigma^2_k))
 
 a Dirichlet process truncated at K sticks (Ishwaran & James 2001) with G0 the product of the
-class mean and variance priors. Two declarations of the assignments c_i:
+class mean and variance priors. The concentration α is integrated out of the stick prior in
+closed form (:func:`collapsed_stick_logp`; the Gamma prior is conjugate to Π_k Beta(v_k; 1, α)),
+so the sampler never meets the funnel between α and the empty classes' sticks; α is drawn
+afterwards from its exact conditional Gamma given the sticks (:func:`concentration_posterior`).
+Two declarations of the assignments c_i:
 
 - ``assignments="marginal"``: c_i summed out in closed form (a ``pm.CustomDist`` whose
   density is the K-component mixture, :func:`diagonal_mixture_logp`), all parameters
@@ -50,6 +54,7 @@ import numpy as np
 import pymc as pm
 import pytensor.tensor as pt
 from numpy.typing import NDArray
+from scipy.special import gammaln
 
 from bayesrl.utils import FloatArray, check_integer
 
@@ -160,6 +165,50 @@ class ClassPrior:
         return means, variances
 
 
+def collapsed_stick_logp(
+    v: pt.TensorVariable, alpha_shape: float, alpha_rate: float
+) -> pt.TensorVariable:
+    """log p(v) of the K − 1 sticks with α ~ Gamma(a, b) integrated out of Π_k Beta(v_k; 1, α).
+
+    With S = Σ_k log(1 − v_k) ≤ 0, ∫ Gamma(α; a, b) Π_k α (1 − v_k)^(α−1) dα gives
+
+    .. math::
+
+        \\log p(v) = a \\log b − \\log Γ(a) + \\log Γ(a + K − 1)
+        − (a + K − 1) \\log(b − S) − S.
+
+    >>> from scipy import integrate, stats
+    >>> v = np.array([0.3, 0.6])
+    >>> exact = integrate.quad(
+    ...     lambda a: stats.gamma(2.0, scale=0.5).pdf(a) * stats.beta(1, a).pdf(v).prod(), 0, np.inf
+    ... )[0]
+    >>> bool(np.isclose(collapsed_stick_logp(pt.as_tensor(v), 2.0, 2.0).eval(), np.log(exact)))
+    True
+    """
+    n = v.shape[-1]
+    s = pt.sum(pt.log1p(-v), axis=-1)
+    shape = alpha_shape + n
+    return (
+        alpha_shape * np.log(alpha_rate)
+        - gammaln(alpha_shape)
+        + pt.gammaln(shape)
+        - shape * pt.log(alpha_rate - s)
+        - s
+    )
+
+
+def concentration_posterior(
+    sticks: FloatArray, alpha_shape: float, alpha_rate: float
+) -> tuple[FloatArray, FloatArray]:
+    """The Gamma(shape, rate) of α | v for each row of sticks (``... x K−1``).
+
+    Gamma(a, b) times Π_k α (1 − v_k)^(α−1) is Gamma(a + K − 1, b − Σ_k log(1 − v_k)).
+    """
+    v = np.asarray(sticks, dtype=float)
+    s = np.log1p(-v).sum(axis=-1)
+    return np.full(s.shape, alpha_shape + v.shape[-1]), alpha_rate - s
+
+
 def stick_breaking(v: pt.TensorVariable) -> pt.TensorVariable:
     """π from K − 1 stick fractions v: π_k = v_k Π_{j<k}(1 − v_j), the last stick the rest."""
     remaining = pt.concatenate([pt.ones(1), pt.cumprod(1.0 - v)])
@@ -222,7 +271,7 @@ def build_mdp_mixture(
     >>> sorted(model.named_vars_to_dims["class_mean"])
     ['class', 'dim']
     >>> [v.name for v in model.free_RVs]
-    ['alpha', 'stick', 'class_mean', 'class_var']
+    ['stick', 'class_mean', 'class_var']
     """
     estimates = np.asarray(estimates, dtype=float)
     if estimates.ndim != 2 or estimates.shape[1] != prior.dim:
@@ -243,8 +292,8 @@ def build_mdp_mixture(
     }
     with pm.Model(coords=coords) as model:
         data = pm.Data("estimates", estimates, dims=("task", "dim"))
-        alpha = pm.Gamma("alpha", alpha=prior.alpha_shape, beta=prior.alpha_rate)
-        v = pm.Beta("stick", 1.0, alpha, dims="break")
+        v = pm.Uniform("stick", 0.0, 1.0, dims="break")
+        pm.Potential("stick_prior", collapsed_stick_logp(v, prior.alpha_shape, prior.alpha_rate))
         weights = pm.Deterministic("weights", stick_breaking(v), dims="class")
         mean = pm.Normal(
             "class_mean", mu=prior.mean_loc, sigma=prior.mean_scale, dims=("class", "dim")

@@ -260,7 +260,8 @@ class MTRLLearner:
         prior: G0 over M̂ (w, and in domain 2 the goal's (row, col)).
         domain: 1 or 2.
         settings: the agent's in-task settings.
-        truncation, draws, tune, sampler: the hb-mtrl fit (``pm.sample``).
+        truncation, draws, tune, chains, sampler: the hb-mtrl fit
+            (:class:`~bayesrl.inference.mdp_mixture.MixtureFitter`, whose defaults these are).
         refit_every: refit after every this many tasks (1: after each task, as alg. 3).
     """
 
@@ -269,9 +270,10 @@ class MTRLLearner:
     domain: int
     settings: AgentSettings
     truncation: int = 10
-    draws: int = 300
+    draws: int = 800
     tune: int = 300
-    sampler: Assignments = "explicit"
+    chains: int = 2
+    sampler: Assignments = "marginal"
     refit_every: int = 1
     estimates: list[FloatArray] = field(default_factory=list)
     idata: az.InferenceData | None = None
@@ -303,7 +305,12 @@ class MTRLLearner:
             return
         if self._fitter is None:
             self._fitter = MixtureFitter(
-                self.prior, self.truncation, self.sampler, draws=self.draws, tune=self.tune
+                self.prior,
+                self.truncation,
+                self.sampler,
+                draws=self.draws,
+                tune=self.tune,
+                chains=self.chains,
             )
         self.idata = self._fitter.fit(y, seed)
         self.hierarchy = Hierarchy.from_draw(
