@@ -502,3 +502,20 @@ def test_unknown_estimator_is_refused() -> None:
     bank = _enumerated_bank(THETAS[0])
     with pytest.raises(ValueError, match="estimator must be one of log-ratio, rao-blackwell"):
         new_policy_kl(POLICY, THETA_NEW, bank, estimator="exact")
+
+
+@pytest.mark.parametrize("env_id", ["bayesrl/MountainCar-v0", "bayesrl/Acrobot-v0"])
+def test_per_state_kl_gradients_match_finite_differences(env_id: str, rng) -> None:
+    """Both softmax forms (two actions: the Bernoulli one; three: the general one) under
+    autograd, which L-BFGS-B relies on, against central finite differences."""
+    from bayesrl.models.divergence import trajectory_step_kl
+
+    core = make_core(env_id, max_steps=8)
+    policy = policy_for(core)
+    bank = TrajectoryBank.from_trajectories(
+        rollout(core, policy, rng.normal(size=(2, policy.dim)), 2, rng), core.features
+    )
+    theta = torch.as_tensor(rng.normal(size=(2, policy.dim))).requires_grad_(True)
+    assert torch.autograd.gradcheck(
+        lambda t: torch.stack(trajectory_step_kl(policy, t, bank)), (theta,), eps=1e-6, atol=1e-6
+    )

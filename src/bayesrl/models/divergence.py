@@ -365,35 +365,34 @@ def _softmax_step_kl(
     expected, entropy, log_q = _softmax_owner_statistics(policy, bank)
     k, a, f = policy.n_factors, policy.n_actions, policy.n_features
     b = theta.shape[0]
-    zeros = torch.zeros((b, bank.n_trajectories, 2), dtype=torch.float64)
+    zeros = torch.zeros((b, bank.n_trajectories), dtype=torch.float64)
+    # Steps on the last (contiguous) axis: one GEMM (b·K·A x F) @ (F x M) for all logits.
     if a == 2:
         # Σ_t ℓ_t = ⟨θ_{·,0}, Σ_t φ_t⟩ + Σ_t softplus(z_t), z the logit difference.
         w = theta.reshape(b, k, 2, f)
-        z = steps @ (w[:, :, 1] - w[:, :, 0]).transpose(-1, -2)  # b x M x K
-        z_q = log_q[..., 1] - log_q[..., 0]  # M x K
+        z = ((w[:, :, 1] - w[:, :, 0]).reshape(b * k, f) @ steps.T).reshape(b, k, -1)
+        z_q = (log_q[..., 1] - log_q[..., 0]).T  # K x M
         softplus = torch.nn.functional.softplus(z)
-        per_step = torch.stack(
-            [softplus.sum(dim=-1), (torch.sigmoid(z) * (z - z_q) - softplus).sum(dim=-1)], dim=-1
-        )
-        sums = zeros.index_add(1, step_owner, per_step)
+        if torch.is_grad_enabled() and theta.requires_grad:
+            forward_step = torch.sigmoid(z) * (z - z_q) - softplus
+        else:  # scoring many raw candidates: in place, three b x K x M buffers instead of five
+            sigmoid = torch.sigmoid(z)
+            forward_step = z.sub_(z_q).mul_(sigmoid).sub_(softplus)
         feature_sums, softplus_q = _binary_owner_sums(policy, bank)
-        partition = torch.einsum("bkf,nf->bn", w[:, :, 0], feature_sums) + sums[..., 0]
-        forward = sums[..., 1] + softplus_q
-    else:
-        weights = theta.reshape(b, k * a, f).transpose(-1, -2)  # b x F x K·A
-        logits = (steps @ weights).reshape(b, -1, k, a)  # b x M x K x A
-        shift = logits.detach().amax(dim=-1, keepdim=True)
-        log_partition = (logits - shift).exp().sum(dim=-1, keepdim=True).log() + shift
-        log_p = logits - log_partition
-        per_step = torch.stack(
-            [
-                log_partition.squeeze(-1).sum(dim=-1),
-                (log_p.exp() * (log_p - log_q)).sum(dim=(-1, -2)),
-            ],
-            dim=-1,
+        partition = torch.einsum("bkf,nf->bn", w[:, :, 0], feature_sums) + zeros.index_add(
+            1, step_owner, softplus.sum(dim=1) if k > 1 else softplus[:, 0]
         )
-        sums = zeros.index_add(1, step_owner, per_step)
-        partition, forward = sums[..., 0], sums[..., 1]
+        forward = softplus_q + zeros.index_add(
+            1, step_owner, forward_step.sum(dim=1) if k > 1 else forward_step[:, 0]
+        )
+    else:
+        logits = (theta.reshape(b * k * a, f) @ steps.T).reshape(b, k, a, -1)  # b x K x A x M
+        shift = logits.detach().amax(dim=2, keepdim=True)
+        log_partition = (logits - shift).exp().sum(dim=2, keepdim=True).log() + shift
+        log_p = logits - log_partition
+        log_q_t = log_q.permute(1, 2, 0)  # K x A x M
+        partition = zeros.index_add(1, step_owner, log_partition[:, :, 0].sum(dim=1))
+        forward = zeros.index_add(1, step_owner, (log_p.exp() * (log_p - log_q_t)).sum(dim=(1, 2)))
     log_lik = theta @ linear.T - partition
     reverse = entropy - theta @ expected.T + partition
     return torch.stack([log_lik, forward, reverse], dim=-1)
