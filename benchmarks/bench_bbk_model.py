@@ -1,5 +1,7 @@
 """How well the return GP predicts held-out policies: SE kernel against the behaviour kernel
-with either estimator between evaluated policies (``bo.bbk_gram``: importance or own).
+with either estimator between evaluated policies (``bo.bbk_gram``: importance or own) and
+either estimator of the KLs (``bo.bbk_divergence``: log-ratio, the thesis's, or
+rao-blackwell, the per-state KL sums; a kernel row is named gram/divergence).
 
 For each domain: n policies θ ~ U[−1, 1]^d with one episode each, generated as in
 ``bench_bo.py`` (same seed, horizon and data), are the training data. The GP is fitted
@@ -18,8 +20,9 @@ exactly as in one BO iteration (``BOSettings()`` defaults, α fitted). It then p
 - ``clamped``: the fraction whose predictive variance GPyTorch still clamped to its floor;
 - ``top-10``: the mean true return of the 10 test policies with the highest posterior mean.
 
-The last line is the RMSE of the default estimator over own's, averaged over the domains
-(both measured in the same run; below 1 is better).
+The last line is the RMSE of the default kernel (importance/rao-blackwell) over the previous
+default's (importance/log-ratio), averaged over the domains (both measured in the same run;
+below 1 is better).
 
 Run: ``.venv/bin/python benchmarks/bench_bbk_model.py``.
 """
@@ -41,11 +44,22 @@ from bench_bo import SETTINGS, make_data
 
 torch.set_num_threads(1)
 
-DOMAINS = (("bayesrl/PlanarArm-v0", 60), ("bayesrl/CartPole-v0", 60))
+DOMAINS = (
+    ("bayesrl/PlanarArm-v0", 60),
+    ("bayesrl/CartPole-v0", 60),
+    ("bayesrl/MountainCar-v0", 100),
+)
 N_TEST = 100
 TEST_EPISODES = 5
 TEST_SEED = 5
-KERNELS = ("se", "own", "importance")
+KERNELS = (
+    "se",
+    "own/log-ratio",
+    "importance/log-ratio",
+    "own/rao-blackwell",
+    "importance/rao-blackwell",
+)
+PREVIOUS = "importance/log-ratio"
 
 
 def evaluate(env_id: str, n: int) -> dict[str, dict[str, float]]:
@@ -60,7 +74,8 @@ def evaluate(env_id: str, n: int) -> dict[str, dict[str, float]]:
         if name == "se":
             kernel = squared_exponential_kernel(data.policy.dim, SETTINGS.rho)
         else:
-            settings = dataclasses.replace(SETTINGS, bbk_gram=name)
+            gram, divergence = name.split("/")
+            settings = dataclasses.replace(SETTINGS, bbk_gram=gram, bbk_divergence=divergence)
             kernel = ScaleKernel(behaviour_kernel_for(data.policy, data.bank, settings))
         model = fit_return_gp(return_gp(data.train_x, data.train_y, kernel, None))
         shrunk = 0.0
@@ -91,11 +106,11 @@ def evaluate(env_id: str, n: int) -> dict[str, dict[str, float]]:
         f"sd {truth.std():.1f}, best {truth.max():.1f}"
     )
     print(
-        f"{'kernel':<12}{'corr':>7}{'rmse':>9}{'|z|<2':>8}{'shrunk':>8}{'clamped':>9}{'top-10':>9}"
+        f"{'kernel':<26}{'corr':>7}{'rmse':>9}{'|z|<2':>8}{'shrunk':>8}{'clamped':>9}{'top-10':>9}"
     )
     for name, r in rows.items():
         print(
-            f"{name:<12}{r['corr']:>7.3f}{r['rmse']:>9.1f}{r['within_2sd']:>8.2f}"
+            f"{name:<26}{r['corr']:>7.3f}{r['rmse']:>9.1f}{r['within_2sd']:>8.2f}"
             f"{r['shrunk']:>8.2f}{r['clamped']:>9.2f}{r['top10']:>9.1f}"
         )
     return rows
@@ -105,11 +120,13 @@ def main() -> None:
     print(
         f"bench_bbk_model: return-GP prediction of {N_TEST} held-out random policies "
         f"(truth: mean of {TEST_EPISODES} episodes), BOSettings defaults "
-        f"(bbk_gram={SETTINGS.bbk_gram!r}, alpha_mode={SETTINGS.alpha_mode!r})"
+        f"(bbk_gram={SETTINGS.bbk_gram!r}, bbk_divergence={SETTINGS.bbk_divergence!r}, "
+        f"alpha_mode={SETTINGS.alpha_mode!r})"
     )
     results = [evaluate(env_id, n) for env_id, n in DOMAINS]
-    ratio = float(np.mean([r[SETTINGS.bbk_gram]["rmse"] / r["own"]["rmse"] for r in results]))
-    print(f"\nbench_bbk_model: {SETTINGS.bbk_gram}/own rmse ratio = {ratio:.3f}")
+    default = f"{SETTINGS.bbk_gram}/{SETTINGS.bbk_divergence}"
+    ratio = float(np.mean([r[default]["rmse"] / r[PREVIOUS]["rmse"] for r in results]))
+    print(f"\nbench_bbk_model: {default} / {PREVIOUS} rmse ratio = {ratio:.3f}")
 
 
 if __name__ == "__main__":

@@ -519,3 +519,26 @@ def test_per_state_kl_gradients_match_finite_differences(env_id: str, rng) -> No
     assert torch.autograd.gradcheck(
         lambda t: torch.stack(trajectory_step_kl(policy, t, bank)), (theta,), eps=1e-6, atol=1e-6
     )
+
+
+@pytest.mark.parametrize("estimator", ["log-ratio", "rao-blackwell"])
+def test_one_sided_divergences_grow_with_the_bank_as_if_computed_afresh(
+    estimator: str, rng
+) -> None:
+    from bayesrl.models.divergence import one_sided_divergences
+
+    core = make_core("bayesrl/MountainCar-v0", max_steps=30)
+    policy = policy_for(core)
+    thetas = rng.normal(size=(7, policy.dim))
+    bank = TrajectoryBank.from_trajectories(
+        rollout(core, policy, thetas[:3], 2, rng), core.features
+    )
+    first = one_sided_divergences(policy, bank, estimator=estimator)
+    assert first.shape == (3, 3)
+    for part in (thetas[3:4], thetas[4:]):
+        bank.append(rollout(core, policy, part, 2, rng), core.features)
+        grown = one_sided_divergences(policy, bank, estimator=estimator)
+        fresh = new_policy_divergence(policy, bank.theta, bank, estimator=estimator)
+        torch.testing.assert_close(grown, fresh, rtol=1e-10, atol=1e-10)  # diagonal: round-off
+        torch.testing.assert_close(grown[:3, :3], first, rtol=0, atol=0)  # kept, not redone
+    assert one_sided_divergences(policy, bank, estimator=estimator) is grown  # cached

@@ -663,3 +663,68 @@ def new_policy_divergence(
         policy, theta, bank, estimator=estimator, max_elements=max_elements
     )
     return _smooth_root(forward, eps) + _smooth_root(reverse, eps)
+
+
+def one_sided_divergences(
+    policy: Policy,
+    bank: TrajectoryBank,
+    *,
+    eps: float = DEFAULT_EPS,
+    estimator: str = "log-ratio",
+    max_elements: int = DEFAULT_MAX_ELEMENTS,
+) -> torch.Tensor:
+    """``n x n`` D̂_j(θ_i): :func:`new_policy_divergence` of every observed θ_i on every ξ_j.
+
+    The same numbers as ``new_policy_divergence(policy, bank.theta, bank)`` (without
+    gradients), kept on the bank and extended when :meth:`TrajectoryBank.append` adds
+    policies. Column j uses only ξ_j, so after an append only the new rows (new θ on every
+    ξ) and the new columns (old θ on the new trajectories) are estimated: a BO iteration
+    costs O(n·E·T) instead of O(n²·E·T). Entries may differ from a from-scratch estimate in
+    the last bits (other summation order), never more.
+    """
+    eps = _check_eps(eps)
+    _check_estimator(estimator)
+    n = bank.n_policies
+    caches: dict[tuple[str, float], tuple[int, int, torch.Tensor]] = getattr(
+        bank, "_one_sided_cache", {}
+    )
+    key = (estimator, eps)
+    cached = caches.get(key)
+    if cached is not None and cached[:2] == (n, bank.n_trajectories):
+        return cached[2]
+
+    def estimate(theta: torch.Tensor, on: TrajectoryBank) -> torch.Tensor:
+        with torch.no_grad():
+            return new_policy_divergence(
+                policy, theta, on, eps=eps, estimator=estimator, max_elements=max_elements
+            )
+
+    old = cached[0] if cached is not None else 0
+    if cached is None or old >= n or not torch.equal(bank.theta[:old], _cached_theta(bank, old)):
+        out = estimate(bank.theta, bank)
+    else:
+        new = bank.owner >= old
+        newest = TrajectoryBank(
+            features=bank.features[new],
+            actions=bank.actions[new],
+            mask=bank.mask[new],
+            owner=bank.owner[new] - old,
+            theta=bank.theta[old:],
+            log_likelihood=bank.log_likelihood[new],
+        )
+        out = torch.empty((n, n), dtype=torch.float64)
+        out[:old, :old] = cached[2]
+        out[:old, old:] = estimate(bank.theta[:old], newest)
+        out[old:] = estimate(bank.theta[old:], bank)
+    caches[key] = (n, bank.n_trajectories, out)
+    bank._one_sided_cache = caches  # type: ignore[attr-defined]
+    bank._one_sided_theta = bank.theta.clone()  # type: ignore[attr-defined]
+    return out
+
+
+def _cached_theta(bank: TrajectoryBank, n: int) -> torch.Tensor:
+    """The first ``n`` policy parameters when :func:`one_sided_divergences` last ran."""
+    theta = getattr(bank, "_one_sided_theta", None)
+    if theta is None or theta.shape[0] < n:
+        return torch.full((n, bank.theta.shape[1]), math.nan, dtype=torch.float64)
+    return cast(torch.Tensor, theta[:n])

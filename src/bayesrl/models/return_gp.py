@@ -42,6 +42,7 @@ from bayesrl.models.divergence import (
     KL_ESTIMATORS,
     new_policy_divergence,
     observed_divergence,
+    one_sided_divergences,
 )
 from bayesrl.models.policy import Policy
 from bayesrl.models.trajectory_bank import TrajectoryBank
@@ -226,10 +227,8 @@ class BehaviourKernel(Kernel):
             if self.gram_estimator == "own":
                 d = observed_divergence(self.policy, self.bank, estimator=self.divergence)
             else:
-                with torch.no_grad():  # row i: θ_i against every ξ_j
-                    one_sided = new_policy_divergence(
-                        self.policy, self.bank.theta, self.bank, estimator=self.divergence
-                    )
+                # row i: θ_i against every ξ_j, extended incrementally as the bank grows
+                one_sided = one_sided_divergences(self.policy, self.bank, estimator=self.divergence)
                 d = 0.5 * (one_sided + one_sided.T)
                 d = d.masked_fill(torch.eye(n, dtype=torch.bool), 0.0)
             self._observed_cache = (n, d)
