@@ -8,7 +8,9 @@ through BoTorch's ``optimize_acqf`` for SE and BBK, CMA-ES for MBOA): build the 
 for MBOA refit the linear domain models and build the model-based mean), fit the return GP
 with ``fit_return_gp``, and maximise the acquisition with ``maximize_acquisition``.
 The timed span is that refit plus the acquisition optimisation; making the roll-outs and the
-behaviour kernel's trajectory bank (which the BO loop grows incrementally) is not timed.
+behaviour kernel's trajectory bank (which the BO loop grows incrementally) is not timed, nor
+are the divergences among the first n − 1 policies, which the loop's bank keeps from its
+previous iteration (``loop_bank``).
 
 Data: n = 25, 100, 300 policies θ ~ U[−1, 1]^d (seed 0), each evaluated by ONE episode of at
 most HORIZON = 100 steps (400, the task's cap, on mountain car; the MBOA model roll-outs use
@@ -65,6 +67,7 @@ from bayesrl.envs.rollout import Trajectories, rollout
 from bayesrl.inference.acquisition import AcquisitionSettings, maximize_acquisition
 from bayesrl.inference.linear_dynamics import fit_linear_dynamics, model_returns
 from bayesrl.inference.return_gp import fit_return_gp
+from bayesrl.models.divergence import one_sided_divergences
 from bayesrl.models.policy import Policy, policy_for
 from bayesrl.models.return_gp import (
     ModelBasedMean,
@@ -152,6 +155,33 @@ def make_data(env_id: str, n: int, seed: int = DATA_SEED) -> Data:
     )
 
 
+def loop_bank(data: Data, settings: BOSettings) -> TrajectoryBank:
+    """The bank as the BO loop holds it when it refits after its n-th evaluation.
+
+    The loop appends each evaluated policy to one bank, which keeps the behaviour kernel's
+    divergences between the policies it already held (``one_sided_divergences``): here the
+    first n − 1 policies' divergences are estimated untimed, then the n-th policy is
+    appended in place as ``TrajectoryBank.append`` does, so the timed refit estimates only
+    the new row and column, as in the loop.
+    """
+    full = data.bank
+    n = full.n_policies
+    keep = full.owner < n - 1
+    bank = TrajectoryBank(
+        features=full.features[keep],
+        actions=full.actions[keep],
+        mask=full.mask[keep],
+        owner=full.owner[keep],
+        theta=full.theta[: n - 1],
+        log_likelihood=full.log_likelihood[keep],
+    )
+    if n > 1:
+        one_sided_divergences(data.policy, bank, estimator=settings.bbk_divergence)
+    for name in ("features", "actions", "mask", "owner", "theta", "log_likelihood"):
+        setattr(bank, name, getattr(full, name))
+    return bank
+
+
 class _Counted(ACQUISITION):  # type: ignore[misc,valid-type]
     """The acquisition function, counting its calls (one per batch of L-BFGS-B starts)."""
 
@@ -172,11 +202,12 @@ def bo_iteration(
     """One BO iteration as in ``bayesian_optimisation``: refit, then maximise EI (timed)."""
     rng = np.random.default_rng(seed)
     dim = data.policy.dim
+    bank = loop_bank(data, settings) if method == "bbk" else data.bank
     start = time.perf_counter()
     kernel: Kernel
     mean: Mean | None = None
     if method == "bbk":
-        kernel = ScaleKernel(behaviour_kernel_for(data.policy, data.bank, settings))
+        kernel = ScaleKernel(behaviour_kernel_for(data.policy, bank, settings))
     else:
         kernel = squared_exponential_kernel(dim, SETTINGS.rho)
     if method == "mboa":
