@@ -1,132 +1,266 @@
-"""Seconds per preference query (posterior update + selection) and the sampler comparison.
+"""Seconds per QBD query against BoTorch's PairwiseGP + EUBO, and the sampler comparison.
 
-Part 1 — time per query on mountain car (K = 10, the thesis's domain of the biggest EBC win)
-at n = 10, 50 and 100 answered queries. The data are n Random queries answered by the
-automated expert (seed 0). One query of a strategy is its selection (``random_query``,
-``qbd_query``, ``ebc_query`` with the default :class:`QuerySettings`: EBC scores 20
-candidates over 64 posterior and 128 prior draws) plus the posterior update with the new
-answer (the default :class:`SamplerSettings`: SMC, 2 chains × 150 particles, a 16-trajectory
-bank per query; SMC compiles inside every update, which is timed). The update is the same
-computation whatever chose the query, so it is timed once per n and added to each strategy's
-selection time. One untimed update precedes the table (for NUTS it holds the one-off
-compile); each selection is timed once after a warm-up call. Target: a QBD query under
-10 s at n = 50.
+Part 1 — mountain car (K = 10, 16 policy parameters). n Random queries (a start state of
+P̂0 and two prior policies) answered by the automated expert (seed 0), n = 10, 50, 100. At
+each n, side by side in this process:
 
-Part 2 — the sampler choice of :mod:`bayesrl.inference.preference`: on mountain car with 5
-Random queries, the posterior from the same bank by NUTS, Slice and SMC against the
-sampler-free reference (importance sampling from 20,000 prior draws with 8 fresh
-simulations per draw and query): wall time, the largest |mean − reference mean| in
-reference sd, the range of sd / reference sd, R-hat and bulk ESS.
+- the default posterior update (:class:`SamplerSettings`: nutpie's NUTS, 2 chains x 500
+  draws after 200 tuning iterations, a 16-trajectory bank per query): its R-hat (rank-
+  normalised split R-hat, unrounded) and bulk ESS, the bars being 1.01 and 400;
+- one QBD query: ``qbd_query`` with the default :class:`QuerySettings` plus the posterior
+  update with its answer (n + 1 queries);
+- one PairwiseGP query on the same answered queries: ``pairwise_gp_step`` (refit
+  ``PairwiseGP`` on the n compared policy pairs, then analytic EUBO over ``n_candidates``
+  pairs), the peer's whole query.
 
-The last line is the QBD target cell.
+Every timing is printed beside ``os.getloadavg()``; each is taken after a warm-up call of
+the same code (the one-off numba compile of the bank gradient happens in the first update).
+
+Part 2 — the sampler choice of :mod:`bayesrl.inference.preference`, on mountain car with 10
+Random queries and one bank for all samplers: the posterior of each candidate against the
+sampler-free reference (importance sampling from 20,000 prior draws, 8 fresh simulations per
+draw and query): seconds (after its one compile, printed apart), the largest |mean −
+reference mean| in reference sd, the range of sd / reference sd, R-hat, bulk ESS and bulk
+ESS per second. The candidates: nutpie on the compiled bank gradient (the default); nutpie
+on PyMC's model (``compile_pymc_model`` once, the bank by ``with_data``); PyMC's NUTS with
+its compiled step reused through ``pm.set_data``; PyMC's SMC (``pm.sample_smc``, which
+compiles on every call). PyMC's JAX samplers (numpyro, blackjax) are not candidates:
+``pymc.sampling.jax`` replaces shared variables by constants, so every update would be a
+new JIT compile.
+
+The last line is the target cell: the QBD/PairwiseGP seconds-per-query ratio at 50 (bar 3).
 
 Run: ``.venv/bin/python benchmarks/bench_preference.py``.
 """
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import replace
+from typing import Any
 
+import arviz as az
 import numpy as np
 
 from bayesrl.inference.preference import PreferencePosterior, SamplerSettings
+from bayesrl.inference.preference_bank import build_bank
 from bayesrl.inference.preference_reference import compare_with_reference, reference_posterior
+from bayesrl.inference.sampling import quiet_pymc
+from bayesrl.models.preference import preference_model
 from bayesrl.policies.preference.domains import make_domain
 from bayesrl.policies.preference.expert import AutomatedExpert
-from bayesrl.policies.preference.queries import QuerySettings, ebc_query, qbd_query, random_query
+from bayesrl.policies.preference.learning import pairwise_gp_step
+from bayesrl.policies.preference.queries import QuerySettings, paired_queries, qbd_query
 
 SIZES = (10, 50, 100)
-STRATEGIES = {"random": random_query, "qbd": qbd_query, "ebc": ebc_query}
-TARGET = 10.0
+BAR_RATIO, BAR_R_HAT, BAR_ESS = 3.0, 1.01, 400.0
 
 
-def answered(domain, posterior, n: int, rng: np.random.Generator) -> tuple[list, list]:
+def load() -> str:
+    return "load " + "/".join(f"{x:.1f}" for x in os.getloadavg())
+
+
+def answered(domain: Any, n: int, rng: np.random.Generator) -> tuple[list, np.ndarray, Any]:
+    """n Random queries (prior policy pairs), the expert's answers and the policy pairs."""
     expert = AutomatedExpert(domain)
-    queries, ys = [], []
-    for _ in range(n):
-        q, _ = random_query(domain, posterior, QuerySettings(), rng)
-        queries.append(q)
-        ys.append(expert.answer(q, rng))
-    return queries, ys
+    sigma = QuerySettings().prior_sigma
+    pairs = sigma * rng.standard_normal((n, 2, domain.policy.dim))
+    starts = domain.start_sampler(n, rng)
+    queries = paired_queries(domain, starts, pairs[:, 0], pairs[:, 1], rng)
+    ys = np.array([expert.answer(q, rng) for q in queries])
+    return queries, ys, pairs
 
 
-def time_per_query() -> float:
+def comparisons(pairs: np.ndarray, ys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    xs = pairs.reshape(-1, pairs.shape[-1])
+    rows = [[2 * q, 2 * q + 1] if y == 1 else [2 * q + 1, 2 * q] for q, y in enumerate(ys)]
+    return xs, np.array(rows)
+
+
+def time_per_query() -> tuple[float, list[tuple[int, float, float]]]:
     domain = make_domain("mountain-car")
     settings = QuerySettings()
     rng = np.random.default_rng(0)
+    queries, ys, pairs = answered(domain, max(SIZES) + 1, rng)
     posterior = PreferencePosterior(domain.bank_spec, settings=settings.sampler, rng=rng)
-    queries, ys = answered(domain, posterior, max(SIZES) + 1, rng)
     start = time.perf_counter()
-    posterior.update(queries[:2], np.array(ys[:2]))
-    print(f"first update (untimed in the table): {time.perf_counter() - start:.1f} s")
+    posterior.update(queries[:2], ys[:2])
     print(
-        f"{'n':>5}{'update s':>10}{'R-hat':>7}{'ESS':>6}"
-        + "".join(f"{s + ' s':>12}" for s in STRATEGIES)
+        f"first update (numba compile of the bank gradient): "
+        f"{time.perf_counter() - start:.1f} s ({load()})"
     )
-    qbd_at_50 = float("nan")
+    xs, comp = comparisons(pairs, ys)
+    pairwise_gp_step(xs[:20], comp[:10], settings, rng)  # warm-up
+    print(
+        f"{'n':>4}{'R-hat':>8}{'ESS':>6}{'update s':>10}{'qbd s':>8}{'pgp s':>8}{'ratio':>7}  load"
+    )
+    ratio_at_50 = float("nan")
+    quality = []
     for n in SIZES:
-        posterior.update(queries[:n], np.array(ys[:n]))
-        selects = {}
-        for name, select in STRATEGIES.items():
-            select(domain, posterior, settings, rng)  # warm-up
-            t0 = time.perf_counter()
-            select(domain, posterior, settings, rng)
-            selects[name] = time.perf_counter() - t0
+        diag = posterior.update(queries[:n], ys[:n])
+        quality.append((n, diag.r_hat_max, diag.ess_bulk_min))
+        qbd_query(domain, posterior, settings, rng)  # warm-up
         t0 = time.perf_counter()
-        diag = posterior.update(queries[: n + 1], np.array(ys[: n + 1]))
+        qbd_query(domain, posterior, settings, rng)
+        select = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        posterior.update(queries[: n + 1], ys[: n + 1])
         update = time.perf_counter() - t0
-        totals = {name: update + s for name, s in selects.items()}
+        t0 = time.perf_counter()
+        pairwise_gp_step(xs[: 2 * n], comp[:n], settings, rng)
+        pgp = time.perf_counter() - t0
+        ratio = (select + update) / pgp
         print(
-            f"{n:>5}{update:>10.2f}{diag.r_hat_max:>7.2f}{diag.ess_bulk_min:>6.0f}"
-            + "".join(f"{totals[s]:>12.2f}" for s in STRATEGIES)
-            + "   (selection only: "
-            + ", ".join(f"{s} {selects[s]:.3f}" for s in STRATEGIES)
-            + f"; ebc/qbd selection x{selects['ebc'] / selects['qbd']:.0f})"
+            f"{n:>4}{diag.r_hat_max:>8.4f}{diag.ess_bulk_min:>6.0f}{update:>10.2f}"
+            f"{select + update:>8.2f}{pgp:>8.2f}{ratio:>7.2f}  {load()}"
+            f"   (qbd selection {select:.3f} s; update at n+1: R-hat "
+            f"{posterior.history[-1].r_hat_max:.4f}, ESS {posterior.history[-1].ess_bulk_min:.0f},"
+            f" {posterior.history[-1].divergences} divergences)"
         )
         if n == 50:
-            qbd_at_50 = totals["qbd"]
-    return qbd_at_50
+            ratio_at_50 = ratio
+    return ratio_at_50, quality
+
+
+def _diagnostics(idata: Any) -> tuple[float, float]:
+    with quiet_pymc():
+        s = az.summary(idata, var_names=["theta"], kind="diagnostics", round_to="none")
+    return float(s["r_hat"].max()), float(s["ess_bulk"].min())
 
 
 def sampler_comparison() -> None:
+    import nutpie
+    import pymc as pm
+
     domain = make_domain("mountain-car")
     rng = np.random.default_rng(1)
-    probe = PreferencePosterior(domain.bank_spec, rng=rng)
-    queries, ys = answered(domain, probe, 5, rng)
+    queries, ys, _ = answered(domain, 10, rng)
     t0 = time.perf_counter()
     reference = reference_posterior(
-        domain.bank_spec, queries, np.array(ys), 20_000, 8, np.random.default_rng(2)
+        domain.bank_spec, queries, ys, 20_000, 8, np.random.default_rng(2)
     )
     print(
         f"\nreference: IS from 20000 prior draws, ESS {reference.ess:.0f}, "
-        f"{time.perf_counter() - t0:.1f} s"
+        f"{time.perf_counter() - t0:.1f} s ({load()})"
     )
-    print(f"{'sampler':<8}{'seconds':>9}{'max|z|':>8}{'sd ratio':>14}{'R-hat':>7}{'ESS':>6}")
-    for sampler in ("nuts", "slice", "smc"):
-        settings = replace(
-            SamplerSettings(), sampler=sampler, draws=300 if sampler == "smc" else 150
+    probe = PreferencePosterior(domain.bank_spec, rng=np.random.default_rng(3))
+    bank = build_bank(domain.bank_spec, queries, ys, probe.proposals(), np.random.default_rng(4))
+    starts = probe.samples[:2]
+    rows = []
+
+    def row(name: str, compile_s: float, seconds: float, samples: Any, idata: Any) -> None:
+        cmp = compare_with_reference(samples, reference)
+        r_hat, ess = _diagnostics(idata)
+        rows.append((name, compile_s, seconds, cmp, r_hat, ess, load()))
+
+    # 1. the default: nutpie on the compiled bank gradient (no compile but numba's, cached).
+    posterior = PreferencePosterior(domain.bank_spec, rng=np.random.default_rng(5))
+    posterior._sample_nutpie(bank, starts, 0)  # the one-off numba compile, outside timing
+    t0 = time.perf_counter()
+    idata = posterior._sample_nutpie(bank, starts, 1)
+    seconds = time.perf_counter() - t0
+    row("nutpie-bank", 0.0, seconds, idata.posterior["theta"].values.reshape(-1, 16), idata)
+
+    defaults = SamplerSettings()
+    model = preference_model(bank, domain.policy)
+    # 2. nutpie on PyMC's model, compiled once (numba backend).
+    t0 = time.perf_counter()
+    with quiet_pymc():
+        compiled = nutpie.compile_pymc_model(model, backend="numba")
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    idata = nutpie.sample(
+        compiled.with_data(y=bank.y),
+        draws=defaults.draws,
+        tune=defaults.tune,
+        chains=2,
+        cores=1,
+        seed=1,
+        progress_bar=False,
+        low_rank_modified_mass_matrix=True,
+    )
+    row(
+        "nutpie-pymc",
+        compile_s,
+        time.perf_counter() - t0,
+        idata.posterior["theta"].values.reshape(-1, 16),
+        idata,
+    )
+
+    # 3. PyMC's NUTS, its compiled step reused (the step is compiled by a first update).
+    nuts = PreferencePosterior(
+        domain.bank_spec, settings=replace(defaults, sampler="nuts"), rng=np.random.default_rng(6)
+    )
+    t0 = time.perf_counter()
+    nuts._compiled(bank)
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    with nuts._model, quiet_pymc():
+        pm.set_data({"y": bank.y})
+        idata = pm.sample(
+            draws=defaults.draws,
+            tune=defaults.tune,
+            chains=2,
+            cores=1,
+            step=nuts._step,
+            initvals=[{"theta": s} for s in starts],
+            random_seed=1,
+            progressbar=False,
+            compute_convergence_checks=False,
         )
-        posterior = PreferencePosterior(
-            domain.bank_spec, settings=settings, rng=np.random.default_rng(3)
+    row(
+        "pymc-nuts",
+        compile_s,
+        time.perf_counter() - t0,
+        idata.posterior["theta"].values.reshape(-1, 16),
+        idata,
+    )
+
+    # 4. PyMC's SMC (compiles inside every call: its time includes the compile).
+    for particles in (150, 1000):
+        t0 = time.perf_counter()
+        with model, quiet_pymc():
+            idata = pm.sample_smc(
+                draws=particles,
+                chains=2,
+                cores=1,
+                random_seed=1,
+                progressbar=False,
+                compute_convergence_checks=False,
+            )
+        row(
+            f"pymc-smc-{particles}",
+            float("nan"),
+            time.perf_counter() - t0,
+            idata.posterior["theta"].values.reshape(-1, 16),
+            idata,
         )
-        posterior.update(queries[:1], np.array(ys[:1]))  # compile (nuts, slice) outside timing
-        posterior.update(queries, np.array(ys))
-        diag = posterior.history[-1]
-        cmp = compare_with_reference(posterior.samples, reference)
+
+    print(
+        f"{'sampler':<15}{'compile':>8}{'seconds':>9}{'max|z|':>8}{'sd ratio':>12}"
+        f"{'R-hat':>8}{'ESS':>6}{'ESS/s':>8}  load"
+    )
+    for name, compile_s, seconds, cmp, r_hat, ess, ld in rows:
         print(
-            f"{sampler:<8}{diag.seconds:>9.2f}{cmp['max_abs_mean_z']:>8.2f}"
-            f"{cmp['sd_ratio_min']:>7.2f}-{cmp['sd_ratio_max']:<6.2f}{diag.r_hat_max:>7.2f}"
-            f"{diag.ess_bulk_min:>6.0f}"
+            f"{name:<15}{compile_s:>8.1f}{seconds:>9.2f}{cmp['max_abs_mean_z']:>8.2f}"
+            f"{cmp['sd_ratio_min']:>6.2f}-{cmp['sd_ratio_max']:<5.2f}{r_hat:>8.4f}"
+            f"{ess:>6.0f}{ess / seconds:>8.1f}  {ld}"
         )
 
 
 def main() -> None:
-    qbd_at_50 = time_per_query()
+    ratio_at_50, quality = time_per_query()
     sampler_comparison()
-    verdict = "meets" if qbd_at_50 < TARGET else "MISSES"
-    print(f"target: qbd query under {TARGET:.0f} s at 50 queries: {verdict}")
-    print(f"bench_preference: qbd seconds per query at 50 = {qbd_at_50:.2f}")
+    ok = all(r <= BAR_R_HAT and e >= BAR_ESS for _, r, e in quality)
+    print(
+        "default posterior at 10/50/100 queries: "
+        + ", ".join(f"n={n} R-hat {r:.4f} ESS {e:.0f}" for n, r, e in quality)
+        + f": {'meets' if ok else 'MISSES'} R-hat <= {BAR_R_HAT} and ESS >= {BAR_ESS:.0f}"
+    )
+    verdict = "meets" if ratio_at_50 <= BAR_RATIO else "MISSES"
+    print(f"target: qbd/pairwise-gp ratio <= {BAR_RATIO:.0f} at 50 queries: {verdict} ({load()})")
+    print(f"bench_preference: qbd/pairwise-gp seconds per query ratio at 50 = {ratio_at_50:.2f}")
 
 
 if __name__ == "__main__":

@@ -130,6 +130,7 @@ def learned() -> dict[str, Any]:
     out["distance_0"] = policy_distance(domain.policy, posterior.samples, TARGET, PHI_GRID)
     queries, ys = ask(domain, posterior, 20, rng)
     posterior.update(queries[:6], ys[:6])
+    out["nutpie_model"] = posterior._nutpie
     out["distance_6"] = policy_distance(domain.policy, posterior.samples, TARGET, PHI_GRID)
     out["samples_6"] = posterior.samples.copy()
     out["queries_6"] = (queries[:6], ys[:6])
@@ -156,9 +157,19 @@ def test_every_update_reports_converged_chains(learned: dict[str, Any]) -> None:
         assert diag.divergences == 0
 
 
+def test_default_sampler_builds_its_model_once_and_swaps_the_bank(
+    learned: dict[str, Any],
+) -> None:
+    posterior = learned["posterior"]
+    assert posterior.settings.sampler == "nutpie"
+    assert posterior._nutpie is learned["nutpie_model"]  # 6, 12, 20 queries: one model
+    assert posterior.idata.posterior["theta"].shape == (2, SMALL.draws, 4)
+    assert posterior.bank.n_queries == 20
+
+
 def test_map_is_the_highest_energy_draw(learned: dict[str, Any]) -> None:
     """Energies against the compiled PyMC log-density of the model on the last bank (the
-    graph NUTS and SMC sample, not the numpy code that computes ``energy``)."""
+    graph PyMC's samplers sample, against the energies nutpie's log-density reports)."""
     posterior = learned["posterior"]
     model = preference_model(
         posterior.bank,
@@ -191,7 +202,8 @@ def reference_6(learned: dict[str, Any]) -> Any:
 def test_default_posterior_agrees_with_importance_sampling_from_the_prior(
     learned: dict[str, Any], reference_6: Any
 ) -> None:
-    """The bank likelihood + SMC against fresh-simulation IS (no bank, no sampler)."""
+    """The bank likelihood + the default sampler against fresh-simulation IS (no bank, no
+    sampler)."""
     assert reference_6.ess > 100
     cmp = compare_with_reference(learned["samples_6"], reference_6)
     assert cmp["max_abs_mean_z"] < 0.5

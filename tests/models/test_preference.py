@@ -12,8 +12,10 @@ from bayesrl.models.preference import (
     PreferenceBank,
     bank_action_statistics,
     bank_log_density,
+    bank_log_likelihood_and_gradient,
     expected_dissimilarity,
     log_likelihood,
+    pack_bank,
     preference_model,
     state_action_distance,
     trajectory_distance,
@@ -152,6 +154,70 @@ def test_pymc_log_density_stays_finite_when_logits_overflow_exp(compiled: tuple)
             assert np.all(np.isfinite(dlogp({"theta": theta})))
     finally:
         swap(bank)
+
+
+def test_compiled_bank_gradient_is_the_pymc_models_log_likelihood_and_gradient(
+    compiled: tuple,
+) -> None:
+    """The numba loops nutpie samples against PyTensor's graph of the same model: three
+    actions (two contrasts per step) and a trajectory that ended early."""
+    bank, _, logp, dlogp = compiled
+    packed = pack_bank(bank, POLICY, sigma_r=0.7)
+    rng = np.random.default_rng(8)
+    for theta in rng.normal(size=(4, POLICY.dim)) * 1.5:
+        prior = -0.5 * (((theta - 0.5) / 1.5) ** 2).sum() - POLICY.dim * np.log(
+            1.5 * np.sqrt(2 * np.pi)
+        )
+        ll, grad = bank_log_likelihood_and_gradient(theta, packed)
+        # PyMC's log Φ is not scipy's log_ndtr: they agree to ~3e-9 relative.
+        assert ll == pytest.approx(logp({"theta": theta}) - prior, rel=1e-7)
+        np.testing.assert_allclose(
+            grad, dlogp({"theta": theta}) + (theta - 0.5) / 1.5**2, rtol=1e-6, atol=1e-8
+        )
+        assert np.abs(grad).max() > 1e-2
+    # Masked steps are never read: garbage past an episode's end changes nothing.
+    phi = bank.phi.copy()
+    phi[0, 1, 4:] = 1e6
+    ll, grad = bank_log_likelihood_and_gradient(
+        theta, pack_bank(PreferenceBank(**{**bank.__dict__, "phi": phi}), POLICY, sigma_r=0.7)
+    )
+    ll0, grad0 = bank_log_likelihood_and_gradient(theta, packed)
+    assert ll == pytest.approx(ll0, rel=1e-12)
+    np.testing.assert_allclose(grad, grad0, rtol=1e-10)
+
+
+def test_compiled_bank_gradient_with_two_actions() -> None:
+    """The one-contrast case (mountain car, cart-pole) against numpy and finite differences."""
+    policy = SoftmaxPolicy(n_features=3, n_actions=2)
+    rng = np.random.default_rng(9)
+    phi = rng.normal(size=(Q, N, K, 3))
+    actions = rng.integers(0, 2, size=(Q, N, K))
+    mask = np.ones((Q, N, K), dtype=bool)
+    mask[2, 3, 2:] = False
+    bank = PreferenceBank(
+        phi=phi,
+        actions=actions,
+        mask=mask,
+        log_proposal=rng.normal(size=(Q, N)),
+        dist_i=rng.uniform(0, 10, size=(Q, N)),
+        dist_j=rng.uniform(0, 10, size=(Q, N)),
+        y=rng.integers(0, 2, size=Q),
+        action_stats=bank_action_statistics(policy, phi, actions, mask),
+    )
+    packed = pack_bank(bank, policy)
+    theta = rng.normal(size=policy.dim)
+    ll, grad = bank_log_likelihood_and_gradient(theta, packed)
+    assert ll == pytest.approx(log_likelihood(theta, bank, policy).sum(), rel=1e-10)
+    eps = 1e-6
+    fd = [
+        (
+            bank_log_likelihood_and_gradient(theta + eps * e, packed)[0]
+            - bank_log_likelihood_and_gradient(theta - eps * e, packed)[0]
+        )
+        / (2 * eps)
+        for e in np.eye(policy.dim)
+    ]
+    np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-7)
 
 
 def test_model_rejects_bad_input() -> None:

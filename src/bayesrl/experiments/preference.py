@@ -74,12 +74,13 @@ class PreferenceConfig:
     """EBC: candidate queries per selection; pairwise-gp: candidate pairs per EUBO step."""
     qbd_tries: int = 20
     """QBD: start states tried before falling back to the most disagreeing pair."""
-    sampler: Literal["smc", "nuts", "slice"] = "smc"
-    """PyMC sampler of each posterior update (smc, the default: see docs/decisions.md)."""
-    posterior_draws: int = 150
+    sampler: Literal["nutpie", "nuts", "slice", "smc"] = "nutpie"
+    """Sampler of each posterior update: nutpie (the default, NUTS on the compiled bank
+    gradient: see docs/decisions.md), or PyMC's nuts, slice or smc."""
+    posterior_draws: int = 500
     """Posterior draws per chain per update (SMC: particles per chain)."""
-    tune: int = 100
-    """NUTS/Slice tuning iterations per chain per update (unused by SMC)."""
+    tune: int = 300
+    """Tuning iterations per chain per update (unused by SMC)."""
     chains: int = 2
     """Chains per update (R-hat needs 2)."""
     bank_size: int = 16

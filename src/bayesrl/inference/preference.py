@@ -14,17 +14,22 @@ Metropolis correction is not exact. We make it deterministic instead:
   ``prior_fraction`` of the proposals from the prior (defensive importance sampling, so the
   bank covers where the prior is), the rest from the previous posterior sample. The bank
   thus follows the posterior as it concentrates (adaptive importance sampling).
-- **Compiles.** For NUTS and Slice the model is built once per learner with ``pm.Data`` for
-  the bank and the step (its compiled log-density and gradient) is reused, so a later update
-  is ``pm.set_data`` plus sampling. ``pm.sample_smc`` compiles its own functions on every
-  call.
+- **Compiles.** The default sampler compiles nothing per update: nutpie's NUTS (Rust)
+  calls the bank log-likelihood and gradient of
+  :func:`~bayesrl.models.preference.bank_log_likelihood_and_gradient`, two numba loops
+  compiled once per process (and cached on disk); its model is built once per learner and
+  each update passes the new bank by ``with_data``. For PyMC's NUTS and Slice the PyMC model
+  is built once per learner with ``pm.Data`` for the bank and the step (its compiled
+  log-density and gradient) is reused, so a later update is ``pm.set_data`` plus sampling.
+  ``pm.sample_smc`` compiles its own functions on every call.
 
 Samplers (``SamplerSettings.sampler``): the bank likelihood is smooth, so NUTS (HMC, as the
-thesis) applies; Slice and SMC (tempered importance sampling with independent
-Metropolis–Hastings moves, ``pm.sample_smc``) sample the same model. SMC is the default: on
-these posteriors it is faster than NUTS at equal or better accuracy against the sampler-free
-reference of :mod:`bayesrl.inference.preference_reference` (docs/decisions.md;
-``benchmarks/bench_preference.py`` prints the comparison).
+thesis) applies. ``nutpie`` is the default: at 10–100 mountain-car queries it reaches
+R-hat ≤ 1.01 and bulk ESS ≥ 400 with 2 chains x 500 draws, at the highest ESS per second of
+the candidates against the sampler-free reference of
+:mod:`bayesrl.inference.preference_reference` (docs/decisions.md;
+``benchmarks/bench_preference.py`` prints the comparison). PyMC's ``nuts``, ``slice`` and
+``smc`` sample the same model and stay selectable.
 
 MAP and mean policies (sec. 6.4.1): the MAP policy is the posterior draw of highest energy
 log P(D | θ) P(θ) under the current bank, as the thesis selects it; the posterior-mean policy
@@ -49,9 +54,12 @@ from bayesrl.models.preference import (
     PRIOR_MU,
     PRIOR_SIGMA,
     SIGMA_R,
+    PackedBank,
     PreferenceBank,
     TrajectoryPreferenceQuery,
+    bank_log_likelihood_and_gradient,
     log_likelihood,
+    pack_bank,
     preference_model,
     response_probability,
 )
@@ -62,20 +70,21 @@ from bayesrl.utils import FloatArray, check_positive_int
 class SamplerSettings:
     """How each posterior update samples (sec. 6.2.2)."""
 
-    draws: int = 150
-    """Posterior draws per chain kept per update."""
-    tune: int = 100
-    """Tuning (warm-up) iterations per chain per update."""
+    draws: int = 500
+    """Posterior draws per chain kept per update (SMC: particles per chain)."""
+    tune: int = 300
+    """Tuning (warm-up) iterations per chain per update (unused by SMC)."""
     chains: int = 2
     """Chains per update (run one after the other; R-hat needs at least 2)."""
     bank_size: int = 16
     """N, bank trajectories per query (one per proposal policy)."""
     prior_fraction: float = 0.25
     """Fraction of the bank's proposal policies drawn from the prior (defensive IS)."""
-    sampler: Literal["nuts", "slice", "smc"] = "smc"
-    """PyMC sampler: smc (the default, see docs/decisions.md), nuts or slice."""
+    sampler: Literal["nutpie", "nuts", "slice", "smc"] = "nutpie"
+    """nutpie (the default: nutpie's NUTS on the compiled bank gradient, see
+    docs/decisions.md), or PyMC's nuts, slice or smc on the PyMC model."""
     target_accept: float = 0.8
-    """NUTS target acceptance rate."""
+    """NUTS target acceptance rate (nutpie and PyMC's NUTS)."""
     max_treedepth: int = 7
     """NUTS tree-depth cap (at most 2**depth leapfrog steps per draw; PyMC's default is 10)."""
 
@@ -84,8 +93,10 @@ class SamplerSettings:
             check_positive_int(name, getattr(self, name))
         if not 0.0 <= self.prior_fraction <= 1.0:
             raise ValueError(f"prior_fraction must lie in [0, 1], got {self.prior_fraction!r}")
-        if self.sampler not in ("nuts", "slice", "smc"):
-            raise ValueError(f"sampler must be one of nuts, slice, smc, got {self.sampler!r}")
+        if self.sampler not in ("nutpie", "nuts", "slice", "smc"):
+            raise ValueError(
+                f"sampler must be one of nutpie, nuts, slice, smc, got {self.sampler!r}"
+            )
         if not 0.0 < self.target_accept < 1.0:
             raise ValueError(f"target_accept must lie in (0, 1), got {self.target_accept!r}")
 
@@ -148,6 +159,8 @@ class PreferencePosterior:
         self.energy = self.log_prior(self.samples)
         self._model: pm.Model | None = None
         self._step: Any = None
+        self._nutpie: Any = None
+        self._starts: FloatArray = self.samples[: self.settings.chains]
 
     @property
     def dim(self) -> int:
@@ -201,7 +214,11 @@ class PreferencePosterior:
         # two modes of a multimodal posterior would otherwise inflate R-hat for nothing.
         starts = self.samples[self.rng.choice(len(self.samples), self.settings.chains)]
         initvals = [{"theta": start} for start in starts]
-        if self.settings.sampler == "smc":
+        logp_draws = None
+        if self.settings.sampler == "nutpie":
+            idata = self._sample_nutpie(bank, starts, seed)
+            logp_draws = idata.sample_stats["logp"].values.reshape(-1)
+        elif self.settings.sampler == "smc":
             model = preference_model(
                 bank, self.spec.policy, self.prior_mu, self.prior_sigma, self.sigma_r
             )
@@ -241,9 +258,14 @@ class PreferencePosterior:
         theta = idata.posterior["theta"].values  # chains x draws x d
         self.samples = theta.reshape(-1, self.dim)
         self.bank, self.idata = bank, idata
-        self.energy = self.log_prior(self.samples) + self.log_likelihood(self.samples).sum(axis=1)
+        if logp_draws is not None:  # nutpie's log-density is the energy (prior normalised)
+            self.energy = np.asarray(logp_draws, dtype=np.float64)
+        else:
+            self.energy = self.log_prior(self.samples) + self.log_likelihood(self.samples).sum(
+                axis=1
+            )
         with quiet_pymc():
-            summary = az.summary(idata, var_names=["theta"], kind="diagnostics")
+            summary = az.summary(idata, var_names=["theta"], kind="diagnostics", round_to="none")
         divergences = (
             int(idata.sample_stats["diverging"].sum()) if "diverging" in idata.sample_stats else 0
         )
@@ -257,6 +279,69 @@ class PreferencePosterior:
         )
         self.history.append(diag)
         return diag
+
+    def _sample_nutpie(self, bank: PreferenceBank, starts: FloatArray, seed: int) -> Any:
+        """nutpie's NUTS on log P(θ) + :func:`bank_log_likelihood_and_gradient` (sec. 6.2.2).
+
+        What this adds over ``nutpie.compile_pymc_model``: the log-density and gradient are
+        the compiled loops of :mod:`bayesrl.models.preference` (numba, compiled once per
+        process and cached on disk), a few times cheaper per gradient than the PyTensor graph,
+        with nothing to recompile when the bank changes: the model is built once per learner
+        and every update passes the new bank by ``with_data``. Chains start at draws of the
+        previous posterior; the mass matrix is nutpie's low-rank-modified adaptation (the
+        posterior's correlated directions, e.g. a softmax's shift-invariant one, would
+        otherwise cost many leapfrog steps). One core: cells are the unit of parallelism.
+        """
+        import nutpie
+        from nutpie.compiled_pyfunc import from_pyfunc
+
+        packed = pack_bank(bank, self.spec.policy, self.sigma_r)
+        if self._nutpie is None:
+            d, mu, sigma = self.dim, self.prior_mu, self.prior_sigma
+            const = -d * math.log(sigma * math.sqrt(2 * math.pi))
+
+            def make_logp() -> Any:
+                def logp(x: FloatArray, bank: PackedBank) -> tuple[float, FloatArray]:
+                    ll, grad = bank_log_likelihood_and_gradient(x, bank)
+                    z = (x - mu) / sigma
+                    return ll + const - 0.5 * float(z @ z), grad - z / sigma
+
+                return logp
+
+            def make_expand(seed1: int, seed2: int, chain: int) -> Any:
+                def expand(x: FloatArray, bank: PackedBank) -> dict[str, FloatArray]:
+                    return {"theta": np.array(x, dtype=np.float64)}
+
+                return expand
+
+            def initial_point(seed: int) -> FloatArray:
+                return np.array(self._starts[int(seed) % len(self._starts)], dtype=np.float64)
+
+            self._nutpie = from_pyfunc(
+                d,
+                make_logp,
+                make_expand,
+                [np.dtype("float64")],
+                [(d,)],
+                ["theta"],
+                coords={"param": np.arange(d)},
+                dims={"theta": ("param",)},
+                shared_data={"bank": packed},
+                make_initial_point_fn=initial_point,
+            )
+        self._starts = starts
+        with quiet_pymc():
+            return nutpie.sample(
+                self._nutpie.with_data(bank=packed),
+                draws=self.settings.draws,
+                tune=self.settings.tune,
+                chains=self.settings.chains,
+                cores=1,
+                seed=seed,
+                progress_bar=False,
+                low_rank_modified_mass_matrix=True,
+                target_accept=self.settings.target_accept,
+            )
 
     def _compiled(self, bank: PreferenceBank) -> pm.Model:
         """The model with ``bank`` set; built and its step compiled on first use only."""

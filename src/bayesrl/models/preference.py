@@ -38,6 +38,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+import numba
 import numpy as np
 import pymc as pm
 from numpy.typing import NDArray
@@ -265,12 +266,45 @@ def bank_log_density(
         norm = _pytensor_logsumexp(logits).reshape((q, n, k))
         steps = xp.switch(xp.neq(mask, 0), norm, 0.0)
         return xp.dot(stats, theta) - xp.sum(steps, axis=-1)
-    lead = tuple(theta.shape[:-1])
-    w = theta.reshape((*lead, a, f))
-    logits = xp.matmul(phi.reshape((*((1,) * len(lead)), -1, f)), xp.swapaxes(w, -1, -2))
-    norm = special.logsumexp(np.asarray(logits), axis=-1).reshape((*lead, *mask.shape))
-    linear = xp.sum(stats * theta.reshape((*lead, 1, 1, theta.shape[-1])), axis=-1)
-    return linear - xp.sum(norm * mask, axis=-1)
+    if not xp.__name__.endswith("numpy"):
+        lead = tuple(theta.shape[:-1])
+        w = theta.reshape((*lead, a, f))
+        logits = xp.matmul(phi.reshape((*((1,) * len(lead)), -1, f)), xp.swapaxes(w, -1, -2))
+        norm = special.logsumexp(np.asarray(logits), axis=-1).reshape((*lead, *mask.shape))
+        linear = xp.sum(stats * theta.reshape((*lead, 1, 1, theta.shape[-1])), axis=-1)
+        return linear - xp.sum(norm * mask, axis=-1)
+    return _numpy_bank_log_density(np.asarray(theta, dtype=np.float64), phi, mask, stats, a)
+
+
+def _numpy_bank_log_density(
+    theta: FloatArray, phi: FloatArray, mask: Any, stats: FloatArray, n_actions: int
+) -> FloatArray:
+    """The numpy branch of :func:`bank_log_density` for ``theta`` ``... x d``.
+
+    One GEMM gives the logits of all P policies at every bank step (steps x P·A), the
+    normaliser is a max-shifted logsumexp over the A actions (log1p form for two actions),
+    and the masked sum over steps and the linear term θ · G are two more matrix products:
+    what makes batched evaluation of many policies (the samplers' proposals) cheap.
+    """
+    lead = theta.shape[:-1]
+    thetas = theta.reshape(-1, theta.shape[-1])
+    p, d = thetas.shape
+    q, n, k, f = phi.shape
+    logits = (phi.reshape(q * n * k, f) @ thetas.reshape(p * n_actions, f).T).reshape(
+        q * n * k, p, n_actions
+    )
+    if n_actions == 2:
+        gap = logits[..., 1] - logits[..., 0]
+        norm = np.maximum(logits[..., 0], logits[..., 1]) + np.log1p(np.exp(-np.abs(gap)))
+    else:
+        top = logits.max(axis=-1)
+        norm = top + np.log(np.exp(logits - top[..., None]).sum(axis=-1))
+    # Σ_t mask_t · norm_t per trajectory: (Q·N) x K x P against the mask, as a batched product.
+    steps = np.einsum(
+        "rkp,rk->rp", norm.reshape(q * n, k, p), np.asarray(mask, np.float64).reshape(q * n, k)
+    )
+    out = (stats.reshape(q * n, d) @ thetas.T - steps).T.reshape(p, q, n)
+    return out.reshape((*lead, q, n))
 
 
 def expected_dissimilarity(
@@ -385,3 +419,204 @@ def preference_model(
 
         pm.CustomDist("y_obs", f_star, logp=logp, random=random, observed=y, dims="query")
     return model
+
+
+# --- The bank log-likelihood and its gradient as compiled loops (for the NUTS of nutpie) ---
+
+_LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
+
+
+@dataclass(frozen=True)
+class PackedBank:
+    """A :class:`PreferenceBank` laid out for :func:`bank_log_likelihood_and_gradient`.
+
+    The policy terms are written relative to action 0: with v_b = θ_b − θ_0,
+    log P(ξ | θ) = G′ · θ − Σ_t mask_t · log(1 + Σ_{b≥1} exp(v_b · φ(s_t))), where G′ is
+    G (:func:`bank_action_statistics`) with Σ_t mask_t φ(s_t) subtracted from action 0's
+    block. Each step then needs A − 1 dot products instead of A (one for two actions).
+
+    Attributes:
+        phi: ``M x F`` features of the M = Q·N·K bank steps (C order).
+        mask: ``M`` real steps; masked steps are never read (a fallen bicycle's huge
+            features past an episode's end cannot produce inf or NaN).
+        stats: ``(Q·N) x d`` G′.
+        log_proposal, gap: ``Q x N`` log q(ξ*_n) and f(ξ_j, ξ*_n) − f(ξ_i, ξ*_n).
+        sign: ``Q`` (2y − 1)/σ_r.
+        k, n_actions: steps per trajectory and actions.
+    """
+
+    phi: FloatArray
+    mask: NDArray[np.bool_]
+    stats: FloatArray
+    log_proposal: FloatArray
+    gap: FloatArray
+    sign: FloatArray
+    k: int
+    n_actions: int
+
+
+def pack_bank(bank: PreferenceBank, policy: SoftmaxPolicy, sigma_r: float = SIGMA_R) -> PackedBank:
+    """Lay ``bank`` out for :func:`bank_log_likelihood_and_gradient` (once per update)."""
+    q, n, k, f = bank.phi.shape
+    mask = np.asarray(bank.mask, dtype=bool)
+    stats = np.array(bank.action_stats.reshape(q * n, policy.dim), dtype=np.float64)
+    stats[:, :f] -= (bank.phi * mask[..., None]).sum(axis=2).reshape(q * n, f)
+    return PackedBank(
+        phi=np.ascontiguousarray(bank.phi.reshape(q * n * k, f), dtype=np.float64),
+        mask=np.ascontiguousarray(mask.reshape(q * n * k)),
+        stats=np.ascontiguousarray(stats),
+        log_proposal=np.ascontiguousarray(bank.log_proposal, dtype=np.float64),
+        gap=np.ascontiguousarray(bank.dist_j - bank.dist_i, dtype=np.float64),
+        sign=(2.0 * np.asarray(bank.y, dtype=np.float64) - 1.0) / sigma_r,
+        k=k,
+        n_actions=policy.n_actions,
+    )
+
+
+@numba.njit(cache=True, nogil=True)
+def _bank_forward(
+    theta: Any,
+    phi: Any,
+    mask: Any,
+    stats: Any,
+    log_proposal: Any,
+    gap: Any,
+    k: int,
+    n_actions: int,
+    probs: Any,
+) -> tuple[Any, Any]:
+    """(D_j − D_i per query, the weights w̃ ``Q x N``); fills ``probs`` ``M x (A−1)``."""
+    q, n = log_proposal.shape
+    f = phi.shape[1]
+    d = theta.shape[0]
+    v = np.empty((n_actions - 1) * f)
+    for b in range(1, n_actions):
+        for j in range(f):
+            v[(b - 1) * f + j] = theta[b * f + j] - theta[j]
+    logits = np.empty(n_actions - 1)
+    w = np.empty((q, n))
+    dd = np.empty(q)
+    for qq in range(q):
+        top_w = -np.inf
+        for nn in range(n):
+            r = qq * n + nn
+            acc = 0.0
+            for j in range(d):
+                acc += stats[r, j] * theta[j]
+            for kk in range(k):
+                m = r * k + kk
+                if not mask[m]:
+                    continue
+                top = 0.0
+                for b in range(n_actions - 1):
+                    s = 0.0
+                    for j in range(f):
+                        s += phi[m, j] * v[b * f + j]
+                    logits[b] = s
+                    if s > top:
+                        top = s
+                tot = math.exp(-top)
+                for b in range(n_actions - 1):
+                    e = math.exp(logits[b] - top)
+                    probs[m, b] = e
+                    tot += e
+                for b in range(n_actions - 1):
+                    probs[m, b] /= tot
+                acc -= top + math.log(tot)
+            lw = acc - log_proposal[qq, nn]
+            w[qq, nn] = lw
+            if lw > top_w:
+                top_w = lw
+        tot_w = 0.0
+        for nn in range(n):
+            e = math.exp(w[qq, nn] - top_w)
+            w[qq, nn] = e
+            tot_w += e
+        s = 0.0
+        for nn in range(n):
+            w[qq, nn] /= tot_w
+            s += w[qq, nn] * gap[qq, nn]
+        dd[qq] = s
+    return dd, w
+
+
+@numba.njit(cache=True, nogil=True)
+def _bank_backward(
+    g: Any,
+    w: Any,
+    gap: Any,
+    dd: Any,
+    phi: Any,
+    mask: Any,
+    stats: Any,
+    probs: Any,
+    k: int,
+    n_actions: int,
+) -> Any:
+    """∂ Σ_q log Φ(z_q) / ∂θ given g_q = ∂ log Φ(z_q) / ∂(D_j − D_i)_q."""
+    q, n = w.shape
+    f = phi.shape[1]
+    d = stats.shape[1]
+    grad = np.zeros(d)
+    for qq in range(q):
+        for nn in range(n):
+            r = qq * n + nn
+            c = g[qq] * w[qq, nn] * (gap[qq, nn] - dd[qq])
+            for j in range(d):
+                grad[j] += c * stats[r, j]
+            for kk in range(k):
+                m = r * k + kk
+                if not mask[m]:
+                    continue
+                for b in range(n_actions - 1):
+                    cb = c * probs[m, b]
+                    for j in range(f):
+                        t = cb * phi[m, j]
+                        grad[(b + 1) * f + j] -= t
+                        grad[j] += t
+    return grad
+
+
+def bank_log_likelihood_and_gradient(
+    theta: FloatArray, packed: PackedBank
+) -> tuple[float, FloatArray]:
+    """Σ_q log P(y_q | ξ_i, ξ_j, θ) of :func:`log_likelihood` and its gradient in θ (sec. 6.2.2).
+
+    The same function as the PyMC graph of :func:`preference_model` (tested against its
+    compiled log-density and gradient), written as two compiled loops over the bank steps
+    with no intermediate arrays: at 50 queries of mountain car (8,000 bank steps) it is
+    several times cheaper than PyTensor's graph, and NUTS spends all its time here. The
+    chain rule: with z_q = (2y − 1)(D_j − D_i)/σ_r, D = Σ_n w̃_n f_n and w̃ = softmax(log P −
+    log q), ∂ log Φ(z_q)/∂ log P(ξ*_n | θ) = g_q w̃_n (Δf_n − ΔD_q) with g_q the inverse Mills
+    ratio times (2y − 1)/σ_r; ∂ log P/∂θ is G′ minus the policy's expected features.
+    log Φ is scipy's ``log_ndtr`` (stable far into the tail, as the bicycle needs).
+    """
+    theta = np.ascontiguousarray(theta, dtype=np.float64)
+    probs = np.empty((packed.phi.shape[0], max(packed.n_actions - 1, 1)))
+    dd, w = _bank_forward(
+        theta,
+        packed.phi,
+        packed.mask,
+        packed.stats,
+        packed.log_proposal,
+        packed.gap,
+        packed.k,
+        packed.n_actions,
+        probs,
+    )
+    z = packed.sign * dd
+    log_cdf = special.log_ndtr(z)
+    g = packed.sign * np.exp(-0.5 * z * z - _LOG_SQRT_2PI - log_cdf)
+    grad = _bank_backward(
+        g,
+        w,
+        packed.gap,
+        dd,
+        packed.phi,
+        packed.mask,
+        packed.stats,
+        probs,
+        packed.k,
+        packed.n_actions,
+    )
+    return float(log_cdf.sum()), grad

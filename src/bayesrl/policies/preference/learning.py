@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
+from numpy.typing import NDArray
 from tqdm.auto import tqdm
 
 from bayesrl.inference.preference import PreferencePosterior, UpdateDiagnostics
@@ -106,35 +107,18 @@ def pairwise_gp_learning(
     """The BoTorch peer: ``PairwiseGP`` utility over θ, next pair by analytic EUBO.
 
     Each query shows the expert K-step trajectories of two policies from a start state of
-    P̂0 (as Random/QBD/EBC do); the answer is a comparison of the two θ. The GP (probit
-    likelihood, Laplace approximation, inputs normalised to the prior's ±3σ box) is refitted
-    by ``fit_gpytorch_mll`` on ``PairwiseLaplaceMarginalLogLikelihood``; the next pair is the
-    best of ``n_candidates`` pairs (prior draws and the current best θ) under
-    ``AnalyticExpectedUtilityOfBestOption``. The recommended policy is the compared θ of
-    highest posterior-mean utility.
+    P̂0 (as Random/QBD/EBC do); the answer is a comparison of the two θ; each step is
+    :func:`pairwise_gp_step` (refit, recommend, next pair).
     """
-    import torch
-    from botorch.acquisition.preference import AnalyticExpectedUtilityOfBestOption
-    from botorch.fit import fit_gpytorch_mll
-    from botorch.models.pairwise_gp import PairwiseGP, PairwiseLaplaceMarginalLogLikelihood
-    from botorch.models.transforms.input import Normalize
-    from linear_operator.utils.warnings import NumericalWarning
-
     settings.validate()
     n_queries = check_positive_int("n_queries", n_queries)
     d = domain.policy.dim
-    box = 3.0 * settings.prior_sigma
-    bounds = torch.tensor([[settings.prior_mu - box] * d, [settings.prior_mu + box] * d])
     expert = AutomatedExpert(domain, settings.sigma_r, settings.expert_sims)
-
-    def prior(n: int) -> FloatArray:
-        return settings.prior_mu + settings.prior_sigma * rng.standard_normal((n, d))
-
     xs: list[FloatArray] = []
     comparisons: list[list[int]] = []
-    best = prior(1)[0]
+    best = settings.prior_mu + settings.prior_sigma * rng.standard_normal(d)
     yield PreferenceCheckpoint(0, best.copy(), None)
-    pair = prior(2)
+    pair = settings.prior_mu + settings.prior_sigma * rng.standard_normal((2, d))
     for n in tqdm(range(1, n_queries + 1), desc="pairwise-gp", leave=False, disable=not progress):
         t0 = time.perf_counter()
         start = domain.start_sampler(1, rng)
@@ -143,27 +127,70 @@ def pairwise_gp_learning(
         xs.extend(pair)
         i, j = len(xs) - 2, len(xs) - 1
         comparisons.append([i, j] if y == 1 else [j, i])
-        train_x = torch.tensor(np.stack(xs), dtype=torch.float64)
-        model = PairwiseGP(
-            train_x,
-            torch.tensor(comparisons, dtype=torch.long),
-            input_transform=Normalize(d, bounds=bounds.double()),
-        )
-        # Near-singular Laplace Hessians get jitter: expected, silenced for this block only.
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", NumericalWarning)
-            fit_gpytorch_mll(PairwiseLaplaceMarginalLogLikelihood(model.likelihood, model))
-            with torch.no_grad():
-                utility = model.posterior(train_x).mean.squeeze(-1).numpy()  # type: ignore[attr-defined]
-            best = xs[int(np.argmax(utility))]
-            t1 = time.perf_counter()
-            # Next pair: the incumbent against fresh prior draws, and random prior pairs.
-            cand = prior(2 * settings.n_candidates).reshape(settings.n_candidates, 2, d)
-            cand[: settings.n_candidates // 2, 0] = best
-            acq = AnalyticExpectedUtilityOfBestOption(pref_model=model)
-            with torch.no_grad():
-                values = acq(torch.tensor(cand, dtype=torch.float64)).numpy()
-        pair = cand[int(np.argmax(values))]
+        step = pairwise_gp_step(np.stack(xs), np.array(comparisons), settings, rng)
+        best, pair = step.best, step.next_pair
+        update_seconds = time.perf_counter() - t0 - step.select_seconds
         yield PreferenceCheckpoint(
-            n, np.array(best), None, time.perf_counter() - t1, t1 - t0, None, {}
+            n, np.array(best), None, step.select_seconds, update_seconds, None, {}
         )
+
+
+@dataclass(frozen=True)
+class PairwiseGPStep:
+    """One query of the BoTorch peer: the recommended θ, the next pair and their timings."""
+
+    best: FloatArray
+    next_pair: FloatArray
+    fit_seconds: float
+    select_seconds: float
+
+
+def pairwise_gp_step(
+    xs: FloatArray,
+    comparisons: NDArray[np.int64],
+    settings: QuerySettings,
+    rng: np.random.Generator,
+) -> PairwiseGPStep:
+    """Refit ``PairwiseGP`` on the compared θ ``xs`` and pick the next pair by analytic EUBO.
+
+    ``comparisons`` rows are (winner, loser) indices into ``xs``. The GP (probit
+    likelihood, Laplace approximation, inputs normalised to the prior's ±3σ box) is fitted
+    by ``fit_gpytorch_mll`` on ``PairwiseLaplaceMarginalLogLikelihood``; the recommendation
+    is the compared θ of highest posterior-mean utility; the next pair is the best of
+    ``n_candidates`` pairs (the incumbent against prior draws, and random prior pairs) under
+    ``AnalyticExpectedUtilityOfBestOption``. Used by :func:`pairwise_gp_learning` and timed
+    against a QBD query by ``benchmarks/bench_preference.py``.
+    """
+    import torch
+    from botorch.acquisition.preference import AnalyticExpectedUtilityOfBestOption
+    from botorch.fit import fit_gpytorch_mll
+    from botorch.models.pairwise_gp import PairwiseGP, PairwiseLaplaceMarginalLogLikelihood
+    from botorch.models.transforms.input import Normalize
+    from linear_operator.utils.warnings import NumericalWarning
+
+    t0 = time.perf_counter()
+    d = xs.shape[1]
+    box = 3.0 * settings.prior_sigma
+    bounds = torch.tensor([[settings.prior_mu - box] * d, [settings.prior_mu + box] * d])
+    train_x = torch.tensor(xs, dtype=torch.float64)
+    model = PairwiseGP(
+        train_x,
+        torch.tensor(comparisons, dtype=torch.long),
+        input_transform=Normalize(d, bounds=bounds.double()),
+    )
+    # Near-singular Laplace Hessians get jitter: expected, silenced for this block only.
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", NumericalWarning)
+        fit_gpytorch_mll(PairwiseLaplaceMarginalLogLikelihood(model.likelihood, model))
+        with torch.no_grad():
+            utility = model.posterior(train_x).mean.squeeze(-1).numpy()  # type: ignore[attr-defined]
+        best = np.array(xs[int(np.argmax(utility))])
+        t1 = time.perf_counter()
+        # Next pair: the incumbent against fresh prior draws, and random prior pairs.
+        c = settings.n_candidates
+        cand = settings.prior_mu + settings.prior_sigma * rng.standard_normal((c, 2, d))
+        cand[: c // 2, 0] = best
+        acq = AnalyticExpectedUtilityOfBestOption(pref_model=model)
+        with torch.no_grad():
+            values = acq(torch.tensor(cand, dtype=torch.float64)).numpy()
+    return PairwiseGPStep(best, cand[int(np.argmax(values))], t1 - t0, time.perf_counter() - t1)
