@@ -19,11 +19,21 @@ from bayesrl.experiments.runner import cell_rng, run_experiment
 from bayesrl.experiments.store import mean_interval
 
 FAST = {"env": "cartpole", "episodes": 24, "eval_every": 8, "eval_episodes": 3}
+#: BO cells at a small budget: a short horizon and a small L-BFGS-B budget.
+BO_FAST = {
+    **FAST,
+    "episodes": 6,
+    "eval_every": 2,
+    "horizon": 100,
+    "bo.acq.raw_samples": 32,
+    "bo.acq.restarts": 2,
+    "bo.acq.lbfgs_maxiter": 30,
+}
 
 
-def _run(out: Path, **kwargs) -> dict:
+def _run(out: Path, settings: dict | None = None, **kwargs) -> dict:
     experiment = get_experiment("policy-search")
-    config = apply_settings(experiment.default_config(), FAST)
+    config = apply_settings(experiment.default_config(), settings or FAST)
     options = {"algorithms": ["random-search", "cma-es"], "runs": 2, "seed": 7, "quiet": True}
     options.update(kwargs)
     return run_experiment(experiment, config, out=out, log=lambda _: None, **options).summary
@@ -110,6 +120,20 @@ def test_ray_backend_is_bit_identical_to_local(tmp_path: Path) -> None:
     assert (tmp_path / "local" / "curves.csv").read_text() == (
         tmp_path / "ray" / "curves.csv"
     ).read_text()
+
+
+def test_bo_cells_are_bit_identical_in_process_in_a_pool_and_on_ray(tmp_path: Path) -> None:
+    # The pool and Ray run each cell in a fresh process, whose torch generator starts in
+    # another state: the GP fits must not draw from it (see test_determinism.py).
+    options = {"algorithms": ["boa-bbk", "mboa"], "runs": 1, "settings": BO_FAST}
+    _run(tmp_path / "one", workers=1, **options)
+    reference = (tmp_path / "one" / "curves.csv").read_text()
+    assert len(reference.splitlines()) == 1 + 2 * 3
+    _run(tmp_path / "two", workers=2, **options)
+    assert (tmp_path / "two" / "curves.csv").read_text() == reference
+    pytest.importorskip("ray")
+    _run(tmp_path / "ray", backend="ray", workers=2, **options)
+    assert (tmp_path / "ray" / "curves.csv").read_text() == reference
 
 
 def test_sigkill_loses_only_cells_in_flight(tmp_path: Path) -> None:

@@ -7,6 +7,14 @@ the model-based mean, to its closed-form maximum-likelihood value before and aft
 fit (sec. 5.2.3): β = yᵀ(K + σ²I)⁻¹m / mᵀ(K + σ²I)⁻¹m. If every attempt fails while a
 behaviour kernel's α is free, α is kept at its starting value and the rest is refitted,
 with a ``RuntimeWarning``.
+
+Reproducibility: when an attempt fails, BoTorch's ``fit_gpytorch_mll`` retries from
+hyper-parameters drawn from their priors (``sample_all_priors``, e.g. the output scale's
+Gamma prior) with torch's *global* generator, which torch seeds afresh in every process.
+Two processes running the same BO cell then fit different GPs at the first retried fit and
+diverge from there. :func:`fit_return_gp` therefore takes a ``seed`` and runs the fit under
+``torch.random.fork_rng`` seeded with it (the caller's generator state is restored), so a
+fit is a function of its data, its starting hyper-parameters and the seed (docs/decisions.md).
 """
 
 from __future__ import annotations
@@ -42,8 +50,23 @@ def _fit(mll: ExactMarginalLogLikelihood) -> None:
         fit_gpytorch_mll(mll)
 
 
-def fit_return_gp(model: SingleTaskGP) -> SingleTaskGP:
-    """Fit ``model``'s free hyper-parameters (and β for a model-based mean) in place."""
+def fit_return_gp(model: SingleTaskGP, seed: int | None = None) -> SingleTaskGP:
+    """Fit ``model``'s free hyper-parameters (and β for a model-based mean) in place.
+
+    Args:
+        model: the return GP, e.g. from :func:`bayesrl.models.return_gp.return_gp`.
+        seed: seeds torch's generator for the fit's random restarts (BoTorch's retries
+            from prior samples), forked so the caller's state is untouched; None draws them
+            from torch's global generator, not reproducible across processes.
+    """
+    if seed is None:
+        return _fit_return_gp(model)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return _fit_return_gp(model)
+
+
+def _fit_return_gp(model: SingleTaskGP) -> SingleTaskGP:
     mean = model.mean_module
     if isinstance(mean, ModelBasedMean):
         _set_beta(model, mean)

@@ -69,6 +69,15 @@ class BOSettings:
     own: each KL from its own trajectories, the thesis's formula; with one episode per
     policy it makes the predictive variance negative at most candidates. See
     :class:`~bayesrl.models.return_gp.BehaviourKernel` and docs/decisions.md."""
+    bbk_divergence: Literal["rao-blackwell", "log-ratio"] = "rao-blackwell"
+    """Estimator of the KLs inside the behaviour kernel's D̂: rao-blackwell (ours) or log-ratio.
+
+    log-ratio: the thesis's importance-sampled log-ratios of whole trajectories (sec. 5.2.2).
+    rao-blackwell (the default): the same importance weights, each trajectory's log-ratio
+    replaced by its per-state KL sum, Σ_t KL(π_θ ‖ π_j)(s_t); non-negative, smooth at the
+    evaluated policies and of lower variance, so expected improvement is maximised in a
+    few dozen L-BFGS-B steps instead of crawling along the log-ratio's kinks. See
+    :func:`~bayesrl.models.divergence.new_policy_kl` and docs/decisions.md."""
     se_kernel: Literal["se", "se-ard", "linear-ard"] = "se"
     """Kernel of BOA/MBOA: se (fixed ρ), se-ard (fitted lengthscales), linear-ard (bicycle)."""
     acquisition: Literal["ei", "logei"] = "logei"
@@ -90,6 +99,11 @@ class BOSettings:
 
     def __post_init__(self) -> None:
         check_positive_int("initial_policies", self.initial_policies)
+        if self.bbk_divergence not in ("rao-blackwell", "log-ratio"):
+            raise ValueError(
+                f"bbk_divergence must be 'rao-blackwell' or 'log-ratio', got "
+                f"{self.bbk_divergence!r}"
+            )
         if self.bbk_gram not in ("importance", "own"):
             raise ValueError(f"bbk_gram must be 'importance' or 'own', got {self.bbk_gram!r}")
         if self.alpha_mode not in ("fixed", "median", "fitted"):
@@ -123,6 +137,7 @@ def behaviour_kernel_for(
         settings.alpha,
         fit_alpha=settings.alpha_mode == "fitted",
         gram_estimator=settings.bbk_gram,
+        divergence=settings.bbk_divergence,
     )
     if settings.alpha_mode != "fixed":
         median = kernel.median_distance()
@@ -147,7 +162,8 @@ def bayesian_optimisation(
     Args:
         problem: domain, policy class and episode budget.
         settings: kernel, mean, acquisition and optimiser settings.
-        rng: every random draw (initial policies, episodes, optimiser starts, roll-outs).
+        rng: every random draw (initial policies, episodes, optimiser starts, roll-outs,
+            and, through a spawned child, the seeds of the GP fits' restarts).
         behaviour_kernel: use the behaviour-based kernel instead of ``settings.se_kernel``.
         model_based: use MBOA's model-based mean β·m(θ) instead of the zero mean.
 
@@ -163,6 +179,9 @@ def bayesian_optimisation(
     values = trajectories[0].mean_returns(problem.gamma)
     yield from incumbent.observe(thetas, values)
     bank = TrajectoryBank.from_trajectories(trajectories[0], problem.core.features)
+    # Seeds of the GP fits' random restarts (torch draws, see fit_return_gp). A spawned child
+    # leaves ``rng``'s own stream untouched: every other draw is as before.
+    fit_seeds = rng.spawn(1)[0]
 
     while incumbent.remaining() > 0 and len(thetas) < settings.max_policies:
         train_x = torch.as_tensor(thetas, dtype=torch.float64)
@@ -197,7 +216,9 @@ def bayesian_optimisation(
                 )
 
             mean = ModelBasedMean(simulated)
-        model = fit_return_gp(return_gp(train_x, train_y, kernel, mean))
+        model = fit_return_gp(
+            return_gp(train_x, train_y, kernel, mean), seed=int(fit_seeds.integers(2**63 - 1))
+        )
         best = float(train_y.max())
         acq = (LogExpectedImprovement if settings.acquisition == "logei" else ExpectedImprovement)(
             model, best_f=best
