@@ -201,12 +201,16 @@ def test_initial_scales_match_the_conjugate_spreads() -> None:
     np.testing.assert_allclose(scales["class_mean"][1], expected)
     np.testing.assert_allclose(scales["class_mean"][4], prior.mean_scale**2)
     np.testing.assert_allclose(scales["class_var_log__"][0], polygamma(1, prior.var_shape + 2))
-    # Stick 0 of 12 tasks: Beta(1 + 4, 1 + 8); log-odds variance ψ′(5) + ψ′(9).
-    assert scales["stick_interval__"][0] == pytest.approx(polygamma(1, 5) + polygamma(1, 9))
+    # Stick 0 of 12 tasks: Beta(1 + 4, 1 + 8), log-odds variance ψ′(5) + ψ′(9), on log t by
+    # the delta method at v = 5/14, t = −log(1 − v).
+    v = 5 / 14
+    ratio = (v / -np.log1p(-v)) ** 2
+    expected_stick = ratio * (polygamma(1, 5) + polygamma(1, 9))
+    assert scales["stick_hazard_log__"][0] == pytest.approx(expected_stick)
     start = initial_values(y, truth, prior, 5)
     jittered = initial_values(y, truth, prior, 5, np.random.default_rng(0))
     z = (jittered["class_mean"] - start["class_mean"]) / np.sqrt(scales["class_mean"])
-    assert 0.5 < z.std() < 1.5 and np.all(jittered["stick"] == start["stick"])
+    assert 0.5 < z.std() < 1.5 and np.all(jittered["stick_hazard"] == start["stick_hazard"])
 
 
 def test_two_chains_on_well_separated_classes() -> None:
@@ -225,8 +229,8 @@ def test_two_chains_on_well_separated_classes() -> None:
     assert check.rhat["alpha"] <= 1.01 and check.divergences == 0, check
     co = coassignment_matrix(assignment_probabilities(idata, y))
     assert adjusted_rand_index(truth, _majority_partition(co)) == 1.0
-    # α | v is Gamma(a + K − 1, b − Σ log(1 − v)): the draws' mean matches the conditionals'.
-    v = idata.posterior["stick"].values
-    conditional_mean = (prior.alpha_shape + 5) / (prior.alpha_rate - np.log1p(-v).sum(-1))
+    # α | t is Gamma(a + K − 1, b + Σ t): the draws' mean matches the conditionals'.
+    t = idata.posterior["stick_hazard"].values
+    conditional_mean = (prior.alpha_shape + 5) / (prior.alpha_rate + t.sum(-1))
     alpha = idata.posterior["alpha"].values
     assert abs(alpha.mean() - conditional_mean.mean()) < 4 * alpha.std() / np.sqrt(alpha.size)

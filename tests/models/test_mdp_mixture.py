@@ -12,7 +12,7 @@ from scipy import integrate, stats
 from bayesrl.models.mdp_mixture import (
     ClassPrior,
     build_mdp_mixture,
-    collapsed_stick_logp,
+    collapsed_hazard_logp,
     concentration_posterior,
     diagonal_mixture_logp,
     stick_breaking,
@@ -20,41 +20,43 @@ from bayesrl.models.mdp_mixture import (
 
 
 def test_stick_breaking_weights() -> None:
-    w = stick_breaking(np.array([0.5, 0.5, 0.5])).eval()
+    w = stick_breaking(np.full(3, np.log(2.0))).eval()  # v = 1/2 each
     np.testing.assert_allclose(w, [0.5, 0.25, 0.125, 0.125])
+    far = stick_breaking(np.array([50.0, 1.0])).eval()  # 1 − v = e^−50 is not rounded to 0
+    np.testing.assert_allclose(far[1:] / np.exp(-50.0), [1 - np.exp(-1.0), np.exp(-1.0)])
 
 
-def test_collapsed_stick_prior_and_concentration_posterior_against_quadrature() -> None:
-    """α ~ Gamma(1.5, 0.7) integrated out of Π_k Beta(v_k; 1, α) numerically: the density of
-    the sticks, and the conditional mean and variance of α given them."""
-    v = np.array([0.2, 0.7, 0.05, 0.4])
+def test_collapsed_hazard_prior_and_concentration_posterior_against_quadrature() -> None:
+    """α ~ Gamma(1.5, 0.7) integrated out of Π_k Exponential(t_k; α) numerically: the density
+    of the hazards, and the conditional mean and variance of α given them."""
+    t = np.array([0.2, 1.7, 0.05, 0.4])
     shape, rate = 1.5, 0.7
 
     def joint(a: float, power: int = 0) -> float:
-        return float(
-            a**power * stats.gamma(shape, scale=1 / rate).pdf(a) * stats.beta(1, a).pdf(v).prod()
-        )
+        prior = stats.gamma(shape, scale=1 / rate).pdf(a)
+        return float(a**power * prior * stats.expon(scale=1 / a).pdf(t).prod())
 
     evidence = integrate.quad(joint, 0, np.inf)[0]
-    logp = collapsed_stick_logp(pt.as_tensor(v), shape, rate).eval()
+    logp = collapsed_hazard_logp(pt.as_tensor(t), shape, rate).eval()
     assert logp == pytest.approx(np.log(evidence), rel=1e-7)
-    post_shape, post_rate = concentration_posterior(v[None], shape, rate)
+    post_shape, post_rate = concentration_posterior(t[None], shape, rate)
     mean = integrate.quad(joint, 0, np.inf, args=(1,))[0] / evidence
     second = integrate.quad(joint, 0, np.inf, args=(2,))[0] / evidence
     assert post_shape[0] / post_rate[0] == pytest.approx(mean, rel=1e-7)
     assert post_shape[0] / post_rate[0] ** 2 == pytest.approx(second - mean**2, rel=1e-6)
 
 
-def test_model_density_is_the_collapsed_stick_prior_plus_g0_plus_the_mixture() -> None:
+def test_model_density_is_the_collapsed_hazard_prior_plus_g0_plus_the_mixture() -> None:
     """The marginal model's joint log density at a point, term by term with scipy."""
     prior = ClassPrior.from_niw(2, mean_loc=0.0, kappa=1.0, iw_scale=1.0, iw_dof=3.0)
     y = np.array([[0.1, -0.2], [1.0, 2.0], [0.3, 0.3]])
     model = build_mdp_mixture(y, prior, truncation=3)
-    v = np.array([0.6, 0.3])
+    t = np.array([0.9, 0.35])
+    v = -np.expm1(-t)
     mean = np.array([[0.0, 0.1], [1.0, 1.5], [-0.5, 0.2]])
     var = np.array([[0.5, 0.4], [0.8, 1.2], [0.3, 0.9]])
     point = {
-        "stick_interval__": np.log(v / (1 - v)),
+        "stick_hazard_log__": np.log(t),
         "class_mean": mean,
         "class_var_log__": np.log(var),
     }
@@ -70,7 +72,7 @@ def test_model_density_is_the_collapsed_stick_prior_plus_g0_plus_the_mixture() -
         stats.norm(prior.mean_loc, prior.mean_scale).logpdf(mean).sum()
         + stats.invgamma(prior.var_shape, scale=prior.var_rate).logpdf(var).sum()
     )
-    sticks = collapsed_stick_logp(pt.as_tensor(v), prior.alpha_shape, prior.alpha_rate).eval()
+    sticks = collapsed_hazard_logp(pt.as_tensor(t), prior.alpha_shape, prior.alpha_rate).eval()
     assert logp == pytest.approx(mixture + g0 + sticks)
 
 
@@ -94,7 +96,7 @@ def test_explicit_model_logp_against_scipy() -> None:
     y = np.array([[0.1, -0.2], [1.0, 2.0], [0.3, 0.3]])
     model = build_mdp_mixture(y, prior, truncation=3, assignments="explicit")
     assert {v.name for v in model.free_RVs} == {
-        "stick",
+        "stick_hazard",
         "class_mean",
         "class_var",
         "assignment",
@@ -152,10 +154,10 @@ def test_conjugate_case_recovers_the_analytic_posterior() -> None:
     known_var = np.array([0.3, 0.1])
     y = rng.normal([-1.0, 0.2], np.sqrt(known_var), size=(n, dim))
     model = build_mdp_mixture(y, prior, truncation=2)
-    # The first stick at 1 − 1e-12, not 1: the collapsed stick density is infinite at 1; the
-    # second class's weight 1e-12 moves the density by about 1e-12.
+    # The first stick's hazard at 30 (v = 1 − e^−30), not ∞: the second class's weight
+    # e^−30 moves the density by about 1e-13.
     conjugate = pm.do(
-        model, {"stick": np.array([1.0 - 1e-12]), "class_var": np.tile(known_var, (2, 1))}
+        model, {"stick_hazard": np.array([30.0]), "class_var": np.tile(known_var, (2, 1))}
     )
     with conjugate:
         idata = pm.sample(

@@ -96,7 +96,7 @@ def initial_values(
     remaining = 1.0 - np.concatenate([[0.0], np.cumsum(share)[:-1]])
     stick = np.clip(share[:-1] / remaining[:-1], 1e-3, 1 - 1e-3)
     assert mean.shape == (truncation, dim)
-    return {"class_mean": mean, "class_var": var, "stick": stick}
+    return {"class_mean": mean, "class_var": var, "stick_hazard": -np.log1p(-stick)}
 
 
 def initial_scales(
@@ -105,11 +105,13 @@ def initial_scales(
     """Approximate posterior variances on the sampler's space, given the start partition.
 
     Keyed by value variable: class means Var(μ_k | σ²_k = s²_k, n_k tasks) with s²_k the
-    class's sample variance (G0's E[σ²] for a single task), log-variances the log-Inv-Gamma
-    variance ψ′(a_d + n_k/2), stick log-odds the logit-Beta variance ψ′(1 + n_k) +
-    ψ′(1 + n_{>k}) (ψ′ the trigamma function; α at its prior mean 1). Empty classes get
-    G0's own spread. NUTS's diagonal mass matrix starts here instead of at the identity,
-    which the class means' posterior spread undercuts by two orders of magnitude.
+    class's sample variance (G0's E[σ²] for a single task); log-variances the log-Inv-Gamma
+    variance ψ′(a_d + n_k/2); stick hazards from v_k ~ Beta(1 + n_k, 1 + n_{>k}) (α at 1),
+    whose log-odds have variance ψ′(1 + n_k) + ψ′(1 + n_{>k}) (ψ′ the trigamma function),
+    times (d log t / d logit v)² = (v/t)² at the Beta mean for log t_k = log(−log(1 − v_k)).
+    Empty classes get G0's own spread. NUTS's diagonal mass matrix starts here instead of at
+    the identity, which the class means' posterior spread undercuts by two orders of
+    magnitude.
     """
     y = np.asarray(estimates, dtype=float)
     n = np.bincount(labels, minlength=truncation).astype(float)
@@ -120,16 +122,17 @@ def initial_scales(
     prior_var = np.asarray(prior.mean_scale, dtype=float) ** 2
     mean_var = 1.0 / (1.0 / prior_var + n[:, None] / np.maximum(within, 1e-12))
     log_var = polygamma(1, np.asarray(prior.var_shape, dtype=float)[None] + n[:, None] / 2)
-    later = n[::-1].cumsum()[::-1][1:]
-    stick = polygamma(1, 1.0 + n[:-1]) + polygamma(1, 1.0 + later)
-    return {"stick_interval__": stick, "class_mean": mean_var, "class_var_log__": log_var}
+    a, b = 1.0 + n[:-1], 1.0 + n[::-1].cumsum()[::-1][1:]
+    v = a / (a + b)
+    hazard = -np.log1p(-v)
+    log_hazard = (v / hazard) ** 2 * (polygamma(1, a) + polygamma(1, b))
+    return {"stick_hazard_log__": log_hazard, "class_mean": mean_var, "class_var_log__": log_var}
 
 
 def _unconstrained(values: dict[str, FloatArray]) -> dict[str, FloatArray]:
     """:func:`initial_values` on the sampler's space (the model's interval and log transforms)."""
-    v = values["stick"]
     return {
-        "stick_interval__": np.log(v) - np.log1p(-v),
+        "stick_hazard_log__": np.log(values["stick_hazard"]),
         "class_mean": values["class_mean"],
         "class_var_log__": np.log(values["class_var"]),
     }
@@ -174,10 +177,10 @@ class MixtureFitter:
     prior: ClassPrior
     truncation: int = 10
     assignments: Assignments = "marginal"
-    draws: int = 800
-    tune: int = 300
+    draws: int = 500
+    tune: int = 200
     chains: int = 2
-    target_accept: float = 0.9
+    target_accept: float = 0.8
     model: pm.Model | None = field(default=None, init=False, repr=False)
     last_wall_time: float = field(default=float("nan"), init=False)
     _step: Any = field(default=None, init=False, repr=False)
@@ -214,7 +217,7 @@ class MixtureFitter:
             for _ in range(self.chains)
         ]
         scales = initial_scales(estimates, labels, self.prior, self.truncation)
-        names = ["stick", "class_mean", "class_var"]
+        names = ["stick_hazard", "class_mean", "class_var"]
         start = time.perf_counter()
         with self.model:
             if self.assignments == "marginal":
@@ -232,7 +235,7 @@ class MixtureFitter:
             _start_potential(nuts, starts[0], scales)
             idata = pm.sample(
                 step=step,
-                var_names=names,
+                var_names=[*names, "stick"],
                 draws=self.draws,
                 tune=self.tune,
                 chains=self.chains,
@@ -243,7 +246,7 @@ class MixtureFitter:
                 compute_convergence_checks=False,
             )
         shape, rate = concentration_posterior(
-            _group(idata, "posterior")["stick"].values,
+            _group(idata, "posterior")["stick_hazard"].values,
             self.prior.alpha_shape,
             self.prior.alpha_rate,
         )
@@ -264,10 +267,17 @@ def _stack(idata: az.InferenceData, name: str) -> FloatArray:
 
 
 def class_weights(idata: az.InferenceData) -> FloatArray:
-    """π of every draw from its stick fractions (the model's stick-breaking): ``draws x K``."""
-    v = _stack(idata, "stick")
-    remaining = np.concatenate([np.ones((len(v), 1)), np.cumprod(1.0 - v, axis=1)], axis=1)
-    return np.asarray(np.concatenate([v, np.ones((len(v), 1))], axis=1) * remaining)
+    """π of every draw from its sticks (the model's stick-breaking): ``draws x K``.
+
+    From the hazards t = −log(1 − v) where the posterior has them (the remainders are then
+    exp(−Σt), exact where 1 − v would round to 0), else from the stick fractions v.
+    """
+    if "stick_hazard" in _group(idata, "posterior"):
+        t = _stack(idata, "stick_hazard")
+    else:
+        t = -np.log1p(-_stack(idata, "stick"))
+    remaining = np.exp(-np.concatenate([np.zeros((len(t), 1)), np.cumsum(t, axis=1)], axis=1))
+    return np.asarray(np.concatenate([-np.expm1(-t), np.ones((len(t), 1))], axis=1) * remaining)
 
 
 def assignment_probabilities(idata: az.InferenceData, estimates: FloatArray) -> FloatArray:

@@ -16,10 +16,11 @@ The generative model, declared in PyMC:
     \\hat M_i \\mid c_i = k \\sim N(\\mu_k, \\mathrm{diag}(\\sigma^2_k))
 
 a Dirichlet process truncated at K sticks (Ishwaran & James 2001) with G0 the product of the
-class mean and variance priors. The concentration α is integrated out of the stick prior in
-closed form (:func:`collapsed_stick_logp`; the Gamma prior is conjugate to Π_k Beta(v_k; 1, α)),
-so the sampler never meets the funnel between α and the empty classes' sticks; α is drawn
-afterwards from its exact conditional Gamma given the sticks (:func:`concentration_posterior`).
+class mean and variance priors. The sticks are sampled as hazards t_k = −log(1 − v_k)
+(Exponential(α) given α) and the concentration α is integrated out of their prior in closed
+form (:func:`collapsed_hazard_logp`; the Gamma prior is conjugate), so the sampler never
+meets the funnel between α and the empty classes' sticks; α is drawn afterwards from its
+exact conditional Gamma given the sticks (:func:`concentration_posterior`).
 Two declarations of the assignments c_i:
 
 - ``assignments="marginal"``: c_i summed out in closed form (a ``pm.CustomDist`` whose
@@ -165,54 +166,60 @@ class ClassPrior:
         return means, variances
 
 
-def collapsed_stick_logp(
-    v: pt.TensorVariable, alpha_shape: float, alpha_rate: float
+def collapsed_hazard_logp(
+    t: pt.TensorVariable, alpha_shape: float, alpha_rate: float
 ) -> pt.TensorVariable:
-    """log p(v) of the K − 1 sticks with α ~ Gamma(a, b) integrated out of Π_k Beta(v_k; 1, α).
+    """log p(t) of the K − 1 sticks' hazards t_k = −log(1 − v_k), α ~ Gamma(a, b) integrated out.
 
-    With S = Σ_k log(1 − v_k) ≤ 0, ∫ Gamma(α; a, b) Π_k α (1 − v_k)^(α−1) dα gives
+    Given α, v_k ~ Beta(1, α) is t_k ~ Exponential(α); the Gamma prior is conjugate, and
 
     .. math::
 
-        \\log p(v) = a \\log b − \\log Γ(a) + \\log Γ(a + K − 1)
-        − (a + K − 1) \\log(b − S) − S.
+        \\log p(t) = a \\log b − \\log Γ(a) + \\log Γ(a + K − 1)
+        − (a + K − 1) \\log\\Big(b + \\sum_k t_k\\Big),
+
+    a multivariate Lomax density. On log t its tails fall exponentially both ways, where the
+    log-odds of v have a polynomial upper tail (the density of v carries Π_k (1 − v_k)^(−1)).
 
     >>> from scipy import integrate, stats
-    >>> v = np.array([0.3, 0.6])
+    >>> t = np.array([0.3, 1.6])
     >>> exact = integrate.quad(
-    ...     lambda a: stats.gamma(2.0, scale=0.5).pdf(a) * stats.beta(1, a).pdf(v).prod(), 0, np.inf
+    ...     lambda a: stats.gamma(2.0, scale=0.5).pdf(a) * stats.expon(scale=1 / a).pdf(t).prod(),
+    ...     0,
+    ...     np.inf,
     ... )[0]
-    >>> bool(np.isclose(collapsed_stick_logp(pt.as_tensor(v), 2.0, 2.0).eval(), np.log(exact)))
+    >>> bool(np.isclose(collapsed_hazard_logp(pt.as_tensor(t), 2.0, 2.0).eval(), np.log(exact)))
     True
     """
-    n = v.shape[-1]
-    s = pt.sum(pt.log1p(-v), axis=-1)
-    shape = alpha_shape + n
+    shape = alpha_shape + t.shape[-1]
     return (
         alpha_shape * np.log(alpha_rate)
         - gammaln(alpha_shape)
         + pt.gammaln(shape)
-        - shape * pt.log(alpha_rate - s)
-        - s
+        - shape * pt.log(alpha_rate + pt.sum(t, axis=-1))
     )
 
 
 def concentration_posterior(
-    sticks: FloatArray, alpha_shape: float, alpha_rate: float
+    hazards: FloatArray, alpha_shape: float, alpha_rate: float
 ) -> tuple[FloatArray, FloatArray]:
-    """The Gamma(shape, rate) of α | v for each row of sticks (``... x K−1``).
+    """The Gamma(shape, rate) of α | t for each row of stick hazards (``... x K−1``).
 
-    Gamma(a, b) times Π_k α (1 − v_k)^(α−1) is Gamma(a + K − 1, b − Σ_k log(1 − v_k)).
+    Gamma(a, b) times Π_k α e^(−α t_k) is Gamma(a + K − 1, b + Σ_k t_k).
     """
-    v = np.asarray(sticks, dtype=float)
-    s = np.log1p(-v).sum(axis=-1)
-    return np.full(s.shape, alpha_shape + v.shape[-1]), alpha_rate - s
+    t = np.asarray(hazards, dtype=float)
+    return np.full(t.shape[:-1], alpha_shape + t.shape[-1]), alpha_rate + t.sum(axis=-1)
 
 
-def stick_breaking(v: pt.TensorVariable) -> pt.TensorVariable:
-    """π from K − 1 stick fractions v: π_k = v_k Π_{j<k}(1 − v_j), the last stick the rest."""
-    remaining = pt.concatenate([pt.ones(1), pt.cumprod(1.0 - v)])
-    return pt.concatenate([v, pt.ones(1)]) * remaining
+def stick_breaking(t: pt.TensorVariable) -> pt.TensorVariable:
+    """π from K − 1 stick hazards t_k = −log(1 − v_k): π_k = v_k Π_{j<k}(1 − v_j), the last
+    stick the rest.
+
+    The remainders Π_{j<k}(1 − v_j) are exp(−Σ_{j<k} t_j): formed from v, 1 − v rounds to 0
+    once t exceeds about 37, and the log-likelihood of every later class becomes −∞.
+    """
+    remaining = pt.exp(-pt.concatenate([pt.zeros(1), pt.cumsum(t)]))
+    return pt.concatenate([-pt.expm1(-t), pt.ones(1)]) * remaining
 
 
 def _drop_broadcast_axes(x: pt.TensorVariable, keep: int) -> pt.TensorVariable:
@@ -271,7 +278,7 @@ def build_mdp_mixture(
     >>> sorted(model.named_vars_to_dims["class_mean"])
     ['class', 'dim']
     >>> [v.name for v in model.free_RVs]
-    ['stick', 'class_mean', 'class_var']
+    ['stick_hazard', 'class_mean', 'class_var']
     """
     estimates = np.asarray(estimates, dtype=float)
     if estimates.ndim != 2 or estimates.shape[1] != prior.dim:
@@ -292,9 +299,13 @@ def build_mdp_mixture(
     }
     with pm.Model(coords=coords) as model:
         data = pm.Data("estimates", estimates, dims=("task", "dim"))
-        v = pm.Uniform("stick", 0.0, 1.0, dims="break")
-        pm.Potential("stick_prior", collapsed_stick_logp(v, prior.alpha_shape, prior.alpha_rate))
-        weights = pm.Deterministic("weights", stick_breaking(v), dims="class")
+        # Exponential(1) for the log transform; the potential swaps its −Σt for eq. p(t).
+        t = pm.Exponential("stick_hazard", 1.0, dims="break")
+        pm.Potential(
+            "stick_prior", collapsed_hazard_logp(t, prior.alpha_shape, prior.alpha_rate) + t.sum()
+        )
+        pm.Deterministic("stick", -pt.expm1(-t), dims="break")
+        weights = pm.Deterministic("weights", stick_breaking(t), dims="class")
         mean = pm.Normal(
             "class_mean", mu=prior.mean_loc, sigma=prior.mean_scale, dims=("class", "dim")
         )

@@ -270,8 +270,8 @@ class MTRLLearner:
     domain: int
     settings: AgentSettings
     truncation: int = 10
-    draws: int = 800
-    tune: int = 300
+    draws: int = 500
+    tune: int = 200
     chains: int = 2
     sampler: Assignments = "marginal"
     refit_every: int = 1
