@@ -12,16 +12,18 @@
    partition, side by side in this process. Per sampler, the second fit (the first
    compiles; the explicit step compiles on every fit, which its seconds include): accuracy
    (adjusted Rand index of Ψ̂ against the true classes, posterior mode of the occupied
-   classes), seconds, leapfrog steps, bulk ESS of α and ESS per second, the label-invariant
-   R-hats (:func:`~bayesrl.inference.mdp_mixture.convergence`) and the divergences.
+   classes), wall and CPU seconds, leapfrog steps after tuning, bulk ESS of α and ESS per
+   second, the label-invariant R-hats (:func:`~bayesrl.inference.mdp_mixture.convergence`)
+   and the divergences.
 3. The default fitter's compile time (model build + ``pm.NUTS``, which compiles logp and its
    gradient), then its refit time after compilation (``MixtureFitter.fit`` at its defaults)
    on 10, 50 and 200 tasks drawn from the generator (D = 40), with the label-invariant
    R-hats and divergences of each refit. Target: 50 tasks ≤ 5 s with R-hat ≤ 1.01 for α, the
    number of occupied classes and every task pair's co-assignment, and no divergence.
 
-Every timing prints the load average beside it (the machine is shared). The last line is the
-refit time at 50 tasks.
+Every timing prints the load average beside it (the machine is shared), and fits print the
+process's CPU seconds too: on a loaded machine wall time counts other jobs' turns on the
+cores. The last line is the refit's wall time at 50 tasks.
 
 Run: ``.venv/bin/python benchmarks/bench_mtrl.py``.
 """
@@ -62,15 +64,34 @@ def load() -> str:
     return f"load {os.getloadavg()[0]:.1f}"
 
 
+def timed_fit(
+    fitter: MixtureFitter, estimates: np.ndarray, seed: int
+) -> tuple[az.InferenceData, float]:
+    """``fitter.fit`` and the CPU seconds this process spent in it.
+
+    On a loaded machine wall time counts the other jobs' turns on the cores; the process's
+    CPU time is close to what the wall time is on a quiet one (PyMC samples single-threaded).
+    """
+    start = time.process_time()
+    idata = fitter.fit(estimates, seed)
+    return idata, time.process_time() - start
+
+
 def fit_summary(
-    fitter: MixtureFitter, idata: az.InferenceData, estimates: np.ndarray, seed: int
+    fitter: MixtureFitter,
+    idata: az.InferenceData,
+    cpu_seconds: float,
+    estimates: np.ndarray,
+    seed: int,
 ) -> dict[str, float]:
-    """Seconds, leapfrog steps, α's bulk ESS, the label-invariant R-hats, divergences."""
+    """Wall and CPU seconds, draw-phase leapfrog steps, α's bulk ESS per wall second, the
+    label-invariant R-hats, divergences."""
     check = convergence(idata, estimates, np.random.default_rng(seed))
     stats = idata["sample_stats"]
     steps = stats["n_steps"] if "n_steps" in stats else None
     return {
         "seconds": fitter.last_wall_time,
+        "cpu_seconds": cpu_seconds,
         "steps": float(steps.sum()) if steps is not None else float("nan"),
         "ess_alpha": check.ess_alpha,
         "ess_per_second": check.ess_alpha / fitter.last_wall_time,
@@ -93,14 +114,14 @@ def compare_samplers(
     for assignments in samplers:
         fitter = MixtureFitter(prior, assignments=assignments)
         fitter.fit(estimates, seed)  # compiles
-        idata = fitter.fit(estimates, seed + 1)
+        idata, cpu = timed_fit(fitter, estimates, seed + 1)
         probs = assignment_probabilities(idata, estimates)
         best = hpd_draw(idata)
         rng = np.random.default_rng(seed)
         out[assignments] = {
             "ari": adjusted_rand_index(truth, probs[best].argmax(-1)),
             "classes_found": float(posterior_mode(occupied_classes(probs, rng))),
-            **fit_summary(fitter, idata, estimates, seed),
+            **fit_summary(fitter, idata, cpu, estimates, seed),
             "load": os.getloadavg()[0],
         }
     return out
@@ -169,8 +190,8 @@ def refit_times() -> tuple[float, dict[int, dict[str, float]]]:
     fitter.fit(y[:10], seed=0)  # warm-up: the first pm.sample also builds the trace functions
     out = {}
     for n in (10, 200, 50):
-        idata = fitter.fit(y[:n], seed=n)
-        out[n] = {**fit_summary(fitter, idata, y[:n], n), "load": os.getloadavg()[0]}
+        idata, cpu = timed_fit(fitter, y[:n], n)
+        out[n] = {**fit_summary(fitter, idata, cpu, y[:n], n), "load": os.getloadavg()[0]}
     return compile_seconds, out
 
 
@@ -208,25 +229,31 @@ def main() -> None:
     )
     print(f"sampler comparison, 50 tasks of 4 classes, {budget}:")
     print(
-        f"{'sampler':<10}{'ARI':>6}{'classes':>8}{'s':>7}{'steps':>8}{'ESS(a)':>8}"
+        f"{'sampler':<10}{'ARI':>6}{'classes':>8}{'s':>7}{'cpu s':>7}{'steps':>8}{'ESS(a)':>8}"
         f"{'ESS/s':>7}{'Rh(a)':>8}{'Rh(K)':>8}{'Rh(co)':>8}{'div':>5}{'load':>6}"
     )
     for name, row in comparison.items():
         print(
             f"{name:<10}{row['ari']:>6.2f}{row['classes_found']:>8.0f}{row['seconds']:>7.1f}"
+            f"{row['cpu_seconds']:>7.1f}"
             f"{row['steps']:>8.0f}{row['ess_alpha']:>8.0f}{row['ess_per_second']:>7.1f}"
             f"{row['rhat_alpha']:>8.4f}{row['rhat_occupied_classes']:>8.4f}"
             f"{row['rhat_coassigned']:>8.4f}{row['divergences']:>5.0f}{row['load']:>6.1f}"
         )
-    ratio = comparison["marginal"]["ess_per_second"] / comparison["explicit"]["ess_per_second"]
-    print(f"marginal/explicit ESS(alpha) per second = {ratio:.2f}")
+    marginal, explicit = comparison["marginal"], comparison["explicit"]
+    ratio = marginal["ess_per_second"] / explicit["ess_per_second"]
+    cpu_ratio = (marginal["ess_alpha"] / marginal["cpu_seconds"]) / (
+        explicit["ess_alpha"] / explicit["cpu_seconds"]
+    )
+    print(f"marginal/explicit ESS(alpha) per second = {ratio:.2f} (per cpu second {cpu_ratio:.2f})")
     compile_seconds, refits = refit_times()
     print(f"compile (model + NUTS logp/gradient): {compile_seconds:.1f} s ({load()})")
     for n in sorted(refits):
         row = refits[n]
         print(
-            f"refit after compilation, {n:>3} tasks ({budget}): {row['seconds']:.1f} s, "
-            f"{row['steps']:.0f} leapfrog steps (load {row['load']:.1f}); {rhats(row)}"
+            f"refit after compilation, {n:>3} tasks ({budget}): {row['seconds']:.1f} s "
+            f"(cpu {row['cpu_seconds']:.1f} s, load {row['load']:.1f}), "
+            f"{row['steps']:.0f} leapfrog steps after tuning; {rhats(row)}"
         )
     print(f"bench_mtrl: decision ms on 30x30 = {decision:.2f}")
     print(f"bench_mtrl: refit seconds at 50 tasks = {refits[50]['seconds']:.2f}")

@@ -213,20 +213,19 @@ def test_initial_scales_match_the_conjugate_spreads() -> None:
     assert 0.5 < z.std() < 1.5 and np.all(jittered["stick_hazard"] == start["stick_hazard"])
 
 
-def test_two_chains_on_well_separated_classes() -> None:
-    """The default sampler, 2 chains, 12 tasks of 3 classes: α's R-hat ≤ 1.01, no divergence,
-    the classes recovered; α is added from its conditional Gamma given the sticks.
+def test_two_chains_converge_on_well_separated_classes() -> None:
+    """The default sampler, 2 chains, 12 tasks of 3 classes: label-invariant R-hat ≤ 1.01, no
+    divergence, the classes recovered; α is added from its conditional Gamma given the sticks.
 
-    At this size (seed 1, 300 draws) the occupied-class and co-assignment R-hats are 1.13
-    and 1.20: a class is split now and then and the chains disagree on how often, so only
-    α's is asserted here; the 50-task case is ``benchmarks/bench_mtrl.py``'s.
+    Seeds 1-3 gave max R-hats 1.006, 1.010 and 1.007 (a class is split now and then, so the
+    occupied classes and co-assignments vary within the chains); 1.01 holds at seed 1.
     """
     truth, y, prior = _three_classes(4)
     fitter = MixtureFitter(prior, truncation=6, draws=300, tune=200)
     idata = fitter.fit(y, seed=1)
     assert idata.posterior.sizes["chain"] == 2 and "alpha" in idata.posterior
     check = convergence(idata, y, np.random.default_rng(0))
-    assert check.rhat["alpha"] <= 1.01 and check.divergences == 0, check
+    assert check.converged(), check
     co = coassignment_matrix(assignment_probabilities(idata, y))
     assert adjusted_rand_index(truth, _majority_partition(co)) == 1.0
     # α | t is Gamma(a + K − 1, b + Σ t): the draws' mean matches the conditionals'.
