@@ -5,7 +5,7 @@ P̂0 and two prior policies) answered by the automated expert (seed 0), n = 10, 
 each n, side by side in this process:
 
 - the default posterior update (:class:`SamplerSettings`: nutpie's NUTS, 2 chains x 500
-  draws after 200 tuning iterations, a 16-trajectory bank per query): its R-hat (rank-
+  draws after 300 tuning iterations, a 16-trajectory bank per query): its R-hat (rank-
   normalised split R-hat, unrounded) and bulk ESS, the bars being 1.01 and 400;
 - one QBD query: ``qbd_query`` with the default :class:`QuerySettings` plus the posterior
   update with its answer (n + 1 queries);
@@ -26,7 +26,9 @@ on PyMC's model (``compile_pymc_model`` once, the bank by ``with_data``); PyMC's
 its compiled step reused through ``pm.set_data``; PyMC's SMC (``pm.sample_smc``, which
 compiles on every call). PyMC's JAX samplers (numpyro, blackjax) are not candidates:
 ``pymc.sampling.jax`` replaces shared variables by constants, so every update would be a
-new JIT compile.
+new JIT compile. PyMC's NUTS runs 250 draws after 200 tuning iterations (its ESS per second
+is what is compared; at the default 500 + 300 it alone would take minutes). Part 3: the
+default and SMC with 1000 particles again at 50 queries on one bank.
 
 The last line is the target cell: the QBD/PairwiseGP seconds-per-query ratio at 50 (bar 3).
 
@@ -198,9 +200,9 @@ def sampler_comparison() -> None:
     t0 = time.perf_counter()
     with nuts._model, quiet_pymc():
         pm.set_data({"y": bank.y})
-        idata = pm.sample(
-            draws=defaults.draws,
-            tune=defaults.tune,
+        idata = pm.sample(  # fewer draws than the others: its ESS/s is what is compared
+            draws=250,
+            tune=200,
             chains=2,
             cores=1,
             step=nuts._step,
@@ -249,9 +251,53 @@ def sampler_comparison() -> None:
         )
 
 
+def smc_against_default_at_50() -> None:
+    """The two fastest candidates at 10 queries again at 50: no reference (its ESS is too
+    small there), R-hat, bulk ESS and ESS/s on one bank."""
+    import pymc as pm
+
+    domain = make_domain("mountain-car")
+    rng = np.random.default_rng(7)
+    queries, ys, _ = answered(domain, 50, rng)
+    probe = PreferencePosterior(domain.bank_spec, rng=np.random.default_rng(8))
+    bank = build_bank(domain.bank_spec, queries, ys, probe.proposals(), np.random.default_rng(9))
+    print(
+        f"\nat 50 queries, one bank:\n{'sampler':<15}{'seconds':>9}{'R-hat':>8}{'ESS':>6}"
+        f"{'ESS/s':>8}{'div':>5}  load"
+    )
+    posterior = PreferencePosterior(domain.bank_spec, rng=np.random.default_rng(10))
+    t0 = time.perf_counter()
+    idata = posterior._sample_nutpie(bank, probe.samples[:2], 1)
+    seconds = time.perf_counter() - t0
+    r_hat, ess = _diagnostics(idata)
+    div = int(idata.sample_stats["diverging"].sum())
+    print(
+        f"{'nutpie-bank':<15}{seconds:>9.2f}{r_hat:>8.4f}{ess:>6.0f}{ess / seconds:>8.1f}"
+        f"{div:>5}  {load()}"
+    )
+    model = preference_model(bank, domain.policy)
+    t0 = time.perf_counter()
+    with model, quiet_pymc():
+        idata = pm.sample_smc(
+            draws=1000,
+            chains=2,
+            cores=1,
+            random_seed=1,
+            progressbar=False,
+            compute_convergence_checks=False,
+        )
+    seconds = time.perf_counter() - t0
+    r_hat, ess = _diagnostics(idata)
+    print(
+        f"{'pymc-smc-1000':<15}{seconds:>9.2f}{r_hat:>8.4f}{ess:>6.0f}{ess / seconds:>8.1f}"
+        f"{'':>5}  {load()}"
+    )
+
+
 def main() -> None:
     ratio_at_50, quality = time_per_query()
     sampler_comparison()
+    smc_against_default_at_50()
     ok = all(r <= BAR_R_HAT and e >= BAR_ESS for _, r, e in quality)
     print(
         "default posterior at 10/50/100 queries: "

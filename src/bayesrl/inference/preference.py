@@ -86,7 +86,8 @@ class SamplerSettings:
     target_accept: float = 0.8
     """NUTS target acceptance rate (nutpie and PyMC's NUTS)."""
     max_treedepth: int = 7
-    """NUTS tree-depth cap (at most 2**depth leapfrog steps per draw; PyMC's default is 10)."""
+    """NUTS tree-depth cap, nutpie's and PyMC's (at most 2**depth leapfrog steps per draw;
+    their default is 10)."""
 
     def validate(self) -> None:
         for name in ("draws", "tune", "chains", "bank_size", "max_treedepth"):
@@ -341,6 +342,7 @@ class PreferencePosterior:
                 progress_bar=False,
                 low_rank_modified_mass_matrix=True,
                 target_accept=self.settings.target_accept,
+                maxdepth=self.settings.max_treedepth,
             )
 
     def _compiled(self, bank: PreferenceBank) -> pm.Model:
