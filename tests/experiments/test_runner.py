@@ -9,6 +9,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -125,7 +126,7 @@ def test_ray_backend_is_bit_identical_to_local(tmp_path: Path) -> None:
 def test_bo_cells_are_bit_identical_in_process_in_a_pool_and_on_ray(tmp_path: Path) -> None:
     # The pool and Ray run each cell in a fresh process, whose torch generator starts in
     # another state: the GP fits must not draw from it (see test_determinism.py).
-    options = {"algorithms": ["boa-bbk", "mboa"], "runs": 1, "settings": BO_FAST}
+    options: dict[str, Any] = {"algorithms": ["boa-bbk", "mboa"], "runs": 1, "settings": BO_FAST}
     _run(tmp_path / "one", workers=1, **options)
     reference = (tmp_path / "one" / "curves.csv").read_text()
     assert len(reference.splitlines()) == 1 + 2 * 3

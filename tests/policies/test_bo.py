@@ -11,6 +11,7 @@ from gymnasium import spaces
 
 from bayesrl.envs import CartPoleCore
 from bayesrl.envs.core import BatchedCore, StepResult
+from bayesrl.inference.acquisition import AcquisitionSettings
 from bayesrl.models.policy import LinearGaussianPolicy, policy_for
 from bayesrl.policies.bo import BOSettings, boa, boa_bbk, mboa
 from bayesrl.policies.learners import PolicySearchProblem
@@ -77,8 +78,8 @@ def _recorded_fits(monkeypatch: pytest.MonkeyPatch) -> list[Any]:
     fitted: list[Any] = []
     real_fit = bo_module.fit_return_gp
 
-    def recording_fit(model: Any) -> Any:
-        fitted.append(real_fit(model))
+    def recording_fit(model: Any, seed: int | None = None) -> Any:
+        fitted.append(real_fit(model, seed=seed))
         return fitted[-1]
 
     monkeypatch.setattr(bo_module, "fit_return_gp", recording_fit)
@@ -185,6 +186,59 @@ def test_max_policies_stops_the_search_early() -> None:
         boa(problem, BOSettings(initial_policies=2, max_policies=5), np.random.default_rng(0))
     )
     assert [c.episodes for c in checkpoints] == [1, 2, 3, 4, 5]
+
+
+@pytest.mark.parametrize("learner", [boa, boa_bbk, mboa])
+def test_q_batches_are_distinct_policies_in_the_box(
+    learner: Any, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """q = 4 on cart-pole, 7 episodes: one random policy, then batches of 4 and of the 2
+    episodes left, each rolled out as one batch; checkpoints count every episode."""
+    core = CartPoleCore(max_steps=50)
+    problem = PolicySearchProblem(core, policy_for(core), episodes=7)
+    batches: list[np.ndarray] = []
+    real_run = PolicySearchProblem.run_policies
+
+    def recording_run(self: PolicySearchProblem, thetas: np.ndarray, rng: Any) -> Any:
+        batches.append(np.array(thetas))
+        return real_run(self, thetas, rng)
+
+    monkeypatch.setattr(PolicySearchProblem, "run_policies", recording_run)
+    fast = AcquisitionSettings(restarts=2, raw_samples=32, lbfgs_maxiter=30, cma_generations=8)
+    settings = BOSettings(q=4, rollouts=2, acq=fast)
+    checkpoints = list(learner(problem, settings, np.random.default_rng(3)))
+    assert [c.episodes for c in checkpoints] == list(range(1, 8))
+    assert [len(b) for b in batches] == [1, 4, 2]
+    for batch in batches[1:]:
+        assert np.all(np.abs(batch) <= 1.0)
+        gaps = np.abs(batch[:, None, :] - batch[None, :, :]).max(-1)
+        assert gaps[~np.eye(len(batch), dtype=bool)].min() > 1e-3  # distinct policies
+    # The incumbent is the best of all seven evaluated policies.
+    assert checkpoints[-1].info["incumbent_estimate"] == max(
+        c.info["incumbent_estimate"] for c in checkpoints
+    )
+
+
+def test_q_1_is_the_sequential_search() -> None:
+    core = OneShotCore()
+    policy = LinearGaussianPolicy(n_features=1, action_dim=2, noise_std=1e-3, low=-1.0, high=1.0)
+    problem = PolicySearchProblem(core, policy, episodes=5)
+    settings = BOSettings(initial_policies=2, rho=4.0)
+    default = [c.info for c in boa(problem, settings, np.random.default_rng(0))]
+    explicit = BOSettings(initial_policies=2, rho=4.0, q=1, q_mc_samples=7)
+    assert [c.info for c in boa(problem, explicit, np.random.default_rng(0))] == default
+
+
+def test_q_below_1_is_rejected_with_its_value() -> None:
+    from bayesrl.errors import ConfigError
+    from bayesrl.experiments.base import apply_settings
+    from bayesrl.experiments.registry import get_experiment
+
+    config = get_experiment("policy-search").default_config()
+    with pytest.raises(ConfigError, match="q must be a positive integer, got 0"):
+        apply_settings(config, {"bo.q": 0})
+    with pytest.raises(ValueError, match="got -2"):
+        BOSettings(q=-2)
 
 
 @pytest.mark.parametrize(

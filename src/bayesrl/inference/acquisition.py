@@ -9,6 +9,10 @@ Three optimisers behind one function, :func:`maximize_acquisition`:
 - ``"cma-es"`` — pycma's CMA-ES (Hansen 2006), the thesis's choice for the 100-dimensional
   bicycle; gradient-free, whole generations evaluated as one batch.
 
+:func:`maximize_batch_acquisition` does the same for a joint q-point acquisition (BoTorch's
+``qLogNoisyExpectedImprovement``): L-BFGS-B over the q × d batch, or the gradient-free
+optimisers over its flattening.
+
 ``"auto"`` picks L-BFGS-B when the model is differentiable, else CMA-ES. The thesis used
 DIRECT up to 15 dimensions ("DIRECT is poorly suited for problems with more than 15
 dimensions"), and ``"direct"`` remains available; but a non-differentiable model here is
@@ -161,3 +165,53 @@ def _maximize(
                 best_x, best_v = population[values.argmax()].copy(), float(values.max())
         return best_x, best_v
     raise ValueError(f"unknown acquisition optimizer {method!r}")
+
+
+def maximize_batch_acquisition(
+    acq: AcquisitionFunction,
+    dim: int,
+    q: int,
+    settings: AcquisitionSettings,
+    rng: np.random.Generator,
+    differentiable: bool = True,
+) -> tuple[np.ndarray, float]:
+    """argmax of a joint q-point ``acq`` over ([−1, 1]^dim)^q; returns (``q x dim``, value).
+
+    L-BFGS-B optimises the q points jointly (``optimize_acqf`` with ``q``); DIRECT and
+    CMA-ES search the flattened q·dim box, each point scored as one ``q x dim`` batch. All
+    randomness is drawn from ``rng``.
+    """
+    check_positive_int("q", q)
+    method = resolve_optimizer(settings, dim * q, differentiable)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Negative variance values detected")
+        warnings.filterwarnings("ignore", message="Optimization failed")
+        if method == "lbfgs":
+            bounds = torch.tensor([[-1.0] * dim, [1.0] * dim], dtype=torch.float64)
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(int(rng.integers(2**31 - 1)))
+                options: dict[str, bool | float | int | str] = (
+                    {} if settings.lbfgs_maxiter is None else {"maxiter": settings.lbfgs_maxiter}
+                )
+                candidate, value = optimize_acqf(
+                    acq,
+                    bounds=bounds,
+                    q=q,
+                    num_restarts=settings.restarts,
+                    raw_samples=settings.raw_samples,
+                    options=options,
+                )
+            assert value is not None
+            return candidate.detach().numpy().reshape(q, dim), float(value)
+
+        class _Flat(AcquisitionFunction):
+            """``acq`` of ``b x 1 x (q·dim)`` flattened batches (for DIRECT and CMA-ES)."""
+
+            def __init__(self) -> None:
+                super().__init__(model=acq.model)
+
+            def forward(self, x: torch.Tensor) -> torch.Tensor:
+                return acq(x.reshape(x.shape[0], q, dim))
+
+        flat, best = _maximize(_Flat(), dim * q, settings, rng, differentiable)
+        return flat.reshape(q, dim), best

@@ -6,12 +6,23 @@ Each iteration: fit the return GP to every (θ_i, η̂(θ_i), ξ_i) so far, choo
 ``episodes_per_policy`` episodes, append. MBOA (algorithm 11) refits the linear domain
 models on all trajectories and recomputes the model-based mean and β first.
 
+With ``q`` > 1 (ours, for parallel policy evaluation) each iteration proposes q policies,
+rolled out together (one batched roll-out of the q policies in the cell's process: cells
+are the runner's unit of parallelism). Parameter kernels (SE, ARD-linear, with or without
+MBOA's mean) give a joint posterior over untried policies and use BoTorch's
+``qLogNoisyExpectedImprovement``. The behaviour kernel has no covariance between two untried
+policies, so its batch is chosen greedily, q = 1 log EI at a time, each chosen θ fantasised
+before the next: its return believed at the posterior mean (the "kriging believer") and its
+trajectories taken to be those of the behaviourally nearest evaluated policy with the
+actions redrawn from π_θ (docs/decisions.md).
+
 The recommended policy is the incumbent, the evaluated θ with the highest η̂ — the
 thesis's η_max point that expected improvement is measured against.
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -19,13 +30,25 @@ from typing import Literal
 
 import numpy as np
 import torch
-from botorch.acquisition import ExpectedImprovement, LogExpectedImprovement
+from botorch.acquisition import (
+    ExpectedImprovement,
+    LogExpectedImprovement,
+    qLogNoisyExpectedImprovement,
+)
+from botorch.models import SingleTaskGP
+from botorch.sampling import SobolQMCNormalSampler
 from gpytorch.constraints import Interval
 from gpytorch.kernels import Kernel, ScaleKernel
 
-from bayesrl.inference.acquisition import AcquisitionSettings, maximize_acquisition
+from bayesrl.envs.rollout import Trajectories
+from bayesrl.inference.acquisition import (
+    AcquisitionSettings,
+    maximize_acquisition,
+    maximize_batch_acquisition,
+)
 from bayesrl.inference.linear_dynamics import fit_linear_dynamics, model_returns
 from bayesrl.inference.return_gp import fit_return_gp
+from bayesrl.models.divergence import new_policy_divergence
 from bayesrl.models.linear_dynamics import LinearDynamicsModel
 from bayesrl.models.policy import Policy
 from bayesrl.models.return_gp import (
@@ -94,6 +117,15 @@ class BOSettings:
 
     A GP fit costs O(n³) and the behaviour kernel O(n·E·T) per evaluation; the thesis's BO
     curves settle within a few hundred episodes."""
+    q: int = 1
+    """Policies proposed per BO iteration and rolled out together (ours; thesis: 1).
+
+    q > 1: qLogNEI over a joint q-batch for the parameter kernels (SE, ARD-linear, MBOA's
+    mean); for the behaviour kernel, greedy q = 1 log EI with each pick fantasised (its
+    return believed at the posterior mean, its trajectories the nearest evaluated policy's
+    states with actions redrawn). The q policies of an iteration are one batched roll-out."""
+    q_mc_samples: int = 128
+    """Quasi-Monte-Carlo samples of qLogNEI (q > 1 with a parameter kernel)."""
     acq: AcquisitionSettings = field(default_factory=AcquisitionSettings)
     """How expected improvement is maximised."""
 
@@ -113,7 +145,7 @@ class BOSettings:
         for name in ("rho", "alpha"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)!r}")
-        for name in ("rollouts", "max_policies"):
+        for name in ("rollouts", "max_policies", "q", "q_mc_samples"):
             check_positive_int(name, getattr(self, name))
 
 
@@ -182,6 +214,8 @@ def bayesian_optimisation(
     # Seeds of the GP fits' random restarts (torch draws, see fit_return_gp). A spawned child
     # leaves ``rng``'s own stream untouched: every other draw is as before.
     fit_seeds = rng.spawn(1)[0]
+    # (record, row) behind each evaluated policy, in bank order (fantasies copy their states).
+    sources: list[tuple[Trajectories, int]] = [(trajectories[0], i) for i in range(count)]
 
     while incumbent.remaining() > 0 and len(thetas) < settings.max_policies:
         train_x = torch.as_tensor(thetas, dtype=torch.float64)
@@ -219,22 +253,127 @@ def bayesian_optimisation(
         model = fit_return_gp(
             return_gp(train_x, train_y, kernel, mean), seed=int(fit_seeds.integers(2**63 - 1))
         )
-        best = float(train_y.max())
-        acq = (LogExpectedImprovement if settings.acquisition == "logei" else ExpectedImprovement)(
-            model, best_f=best
-        )
-        theta, _ = maximize_acquisition(acq, dim, settings.acq, rng, differentiable=not model_based)
-        new = problem.run_policies(theta[None], rng)
+        beta = mean.beta if mean is not None else None
+        count = min(settings.q, incumbent.remaining(), settings.max_policies - len(thetas))
+        if count == 1:
+            best = float(train_y.max())
+            acq = _expected_improvement(settings)(model, best_f=best)
+            theta, _ = maximize_acquisition(
+                acq, dim, settings.acq, rng, differentiable=not model_based
+            )
+            batch = theta[None]
+        elif behaviour_kernel:
+            batch = _kriging_believer_batch(
+                problem, settings, rng, fit_seeds, model, mean, thetas, values, bank, sources, count
+            )
+        else:
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(int(rng.integers(2**31 - 1)))
+                sampler = SobolQMCNormalSampler(
+                    torch.Size([settings.q_mc_samples]), seed=int(rng.integers(2**31 - 1))
+                )
+                q_acq = qLogNoisyExpectedImprovement(
+                    model, X_baseline=train_x, sampler=sampler, prune_baseline=False
+                )
+            batch, _ = maximize_batch_acquisition(
+                q_acq, dim, count, settings.acq, rng, differentiable=not model_based
+            )
+        new = problem.run_policies(batch, rng)
         value = new.mean_returns(problem.gamma)
-        thetas = np.vstack([thetas, theta[None]])
+        thetas = np.vstack([thetas, batch])
         values = np.concatenate([values, value])
         trajectories.append(new)
+        sources.extend((new, i) for i in range(len(batch)))
         bank.append(new, problem.core.features)
-        info = {"beta": mean.beta} if mean is not None else {}
-        for checkpoint in incumbent.observe(theta[None], value):
+        info = {"beta": beta} if beta is not None else {}
+        for checkpoint in incumbent.observe(batch, value):
             yield Checkpoint(
                 checkpoint.episodes, checkpoint.controller, {**(checkpoint.info or {}), **info}
             )
+
+
+def _expected_improvement(
+    settings: BOSettings,
+) -> type[LogExpectedImprovement] | type[ExpectedImprovement]:
+    return LogExpectedImprovement if settings.acquisition == "logei" else ExpectedImprovement
+
+
+def _kriging_believer_batch(
+    problem: PolicySearchProblem,
+    settings: BOSettings,
+    rng: np.random.Generator,
+    fit_seeds: np.random.Generator,
+    model: SingleTaskGP,
+    mean: ModelBasedMean | None,
+    thetas: np.ndarray,
+    values: np.ndarray,
+    bank: TrajectoryBank,
+    sources: list[tuple[Trajectories, int]],
+    count: int,
+) -> np.ndarray:
+    """``count`` policies for the behaviour kernel, chosen greedily with fantasies.
+
+    Each pick maximises q = 1 (log) EI; before the next, the GP is refitted with the pick
+    fantasised: its return believed at the posterior mean (kriging believer), its
+    trajectories those of the evaluated policy nearest in D̂ with the actions redrawn from
+    π_θ (the kernel compares a new θ with a policy through that policy's trajectories, and a
+    pick has none). The fantasies live in a copy of the bank, dropped afterwards.
+    """
+    dim = problem.policy.dim
+    fantasy_bank = copy.deepcopy(bank)
+    x, y = thetas, values
+    chosen: list[np.ndarray] = []
+    for j in range(count):
+        if j > 0:
+            kernel = ScaleKernel(behaviour_kernel_for(problem.policy, fantasy_bank, settings))
+            gp = return_gp(
+                torch.as_tensor(x, dtype=torch.float64),
+                torch.as_tensor(y, dtype=torch.float64)[:, None],
+                kernel,
+                mean,
+            )
+            model = fit_return_gp(gp, seed=int(fit_seeds.integers(2**63 - 1)))
+        acq = _expected_improvement(settings)(model, best_f=float(y.max()))
+        theta, _ = maximize_acquisition(acq, dim, settings.acq, rng, differentiable=mean is None)
+        chosen.append(theta)
+        if j + 1 == count:
+            break
+        tensor = torch.as_tensor(theta[None], dtype=torch.float64)
+        with torch.no_grad():
+            believed = float(model.posterior(tensor).mean.reshape(-1)[0])
+            nearest = int(new_policy_divergence(problem.policy, tensor, bank)[0].argmin())
+        record, row = sources[nearest]
+        fantasy_bank.append(
+            _fantasy_episodes(problem, record, row, theta, rng), problem.core.features
+        )
+        x = np.vstack([x, theta[None]])
+        y = np.append(y, believed)
+    return np.stack(chosen)
+
+
+def _fantasy_episodes(
+    problem: PolicySearchProblem,
+    record: Trajectories,
+    row: int,
+    theta: np.ndarray,
+    rng: np.random.Generator,
+) -> Trajectories:
+    """The episodes of ``record``'s policy ``row`` with their actions redrawn from π_θ."""
+    select = record.theta_index == row
+    observations, mask = record.observations[select], record.mask[select]
+    phi = np.asarray(problem.core.features(observations[:, :-1]), dtype=np.float64)
+    actions = problem.policy.sample(theta, phi, rng)
+    log_probs = np.where(mask, problem.policy.log_prob(theta, phi, actions), 0.0)
+    return Trajectories(
+        observations=observations,
+        actions=actions,
+        rewards=record.rewards[select],
+        log_probs=log_probs,
+        mask=mask,
+        terminated=record.terminated[select],
+        theta=theta[None],
+        theta_index=np.zeros(int(select.sum()), dtype=np.int64),
+    )
 
 
 def boa(
