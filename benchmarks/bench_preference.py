@@ -13,7 +13,8 @@ each n, side by side in this process:
   ``PairwiseGP`` on the n compared policy pairs, then analytic EUBO over ``n_candidates``
   pairs), the peer's whole query.
 
-Every timing is printed beside ``os.getloadavg()``; each is taken after a warm-up call of
+Both run on one core (torch single-threaded, as in every cell; nutpie's chains one after the
+other). Every timing is printed beside ``os.getloadavg()``; each is taken after a warm-up call of
 the same code (the one-off numba compile of the bank gradient happens in the first update).
 
 Part 2 — the sampler choice of :mod:`bayesrl.inference.preference`, on mountain car with 10
@@ -295,6 +296,9 @@ def smc_against_default_at_50() -> None:
 
 
 def main() -> None:
+    import torch
+
+    torch.set_num_threads(1)  # as in every cell (docs/decisions.md); the sampler uses one core
     ratio_at_50, quality = time_per_query()
     sampler_comparison()
     smc_against_default_at_50()
