@@ -24,9 +24,10 @@ Metropolis correction is not exact. We make it deterministic instead:
   ``pm.sample_smc`` compiles its own functions on every call.
 
 Samplers (``SamplerSettings.sampler``): the bank likelihood is smooth, so NUTS (HMC, as the
-thesis) applies. ``nutpie`` is the default: at 10–100 mountain-car queries it reaches
-R-hat ≤ 1.01 and bulk ESS ≥ 400 with 2 chains x 500 draws, at the highest ESS per second of
-the candidates against the sampler-free reference of
+thesis) applies. ``nutpie`` is the default: at 10–100 mountain-car queries, 2 chains x 500
+draws mostly reach R-hat ≤ 1.01 and bulk ESS ≥ 400 (not every 10-query update: the misses are
+in docs/decisions.md), at the highest ESS per second of the candidates that compile once,
+against the sampler-free reference of
 :mod:`bayesrl.inference.preference_reference` (docs/decisions.md;
 ``benchmarks/bench_preference.py`` prints the comparison). PyMC's ``nuts``, ``slice`` and
 ``smc`` sample the same model and stay selectable.
