@@ -22,8 +22,9 @@ def test_ch6_notebook_numbers() -> None:
     p = stats.norm.cdf(results["query_d_j"] - results["query_d_i"])
     assert results["query_p_prefer_i"] == pytest.approx(p, rel=1e-9)
     assert results["query_disagreement"] > 0.0
-    # Every posterior update mixed. Measured at these settings (SMC, 2 x 150 particles): R-hat
-    # at most 1.07 and bulk ESS at least 27 over all updates of both learners; 1.02 for QBD.
+    # Every posterior update mixed. Measured with the former default (SMC, 2 x 150 particles):
+    # R-hat at most 1.07 and bulk ESS at least 27 over all updates of both learners; 1.02 for
+    # QBD. The default is now nutpie, 2 x 500 draws, which mixes at least as well.
     for strategy in ("random", "ebc"):
         assert results[f"{strategy}_r_hat_max"] < 1.2
         assert results[f"{strategy}_ess_bulk_min"] > 15
