@@ -106,9 +106,19 @@ def test_resume_skips_finished_cells_and_changes_nothing(tmp_path: Path) -> None
     assert (fresh / "curves.csv").read_text() == (tmp_path / "curves.csv").read_text()
 
 
+#: BO cells too: the pool and Ray run each cell in a fresh process, whose torch generator
+#: starts in another state, so the GP fits must not draw from it (see test_determinism.py).
+WITH_BO: dict[str, Any] = {
+    "algorithms": ["random-search", "cma-es", "boa-bbk", "mboa"],
+    "runs": 1,
+    "settings": BO_FAST,
+}
+
+
 def test_local_one_and_two_workers_are_bit_identical(tmp_path: Path) -> None:
-    _run(tmp_path / "one", workers=1)
-    _run(tmp_path / "two", workers=2)
+    _run(tmp_path / "one", workers=1, **WITH_BO)
+    assert len((tmp_path / "one" / "curves.csv").read_text().splitlines()) == 1 + 4 * 3
+    _run(tmp_path / "two", workers=2, **WITH_BO)
     assert (tmp_path / "one" / "curves.csv").read_text() == (
         tmp_path / "two" / "curves.csv"
     ).read_text()
@@ -116,25 +126,11 @@ def test_local_one_and_two_workers_are_bit_identical(tmp_path: Path) -> None:
 
 def test_ray_backend_is_bit_identical_to_local(tmp_path: Path) -> None:
     pytest.importorskip("ray")
-    _run(tmp_path / "local")
-    _run(tmp_path / "ray", backend="ray", workers=2)
+    _run(tmp_path / "local", **WITH_BO)
+    _run(tmp_path / "ray", backend="ray", workers=2, **WITH_BO)
     assert (tmp_path / "local" / "curves.csv").read_text() == (
         tmp_path / "ray" / "curves.csv"
     ).read_text()
-
-
-def test_bo_cells_are_bit_identical_in_process_in_a_pool_and_on_ray(tmp_path: Path) -> None:
-    # The pool and Ray run each cell in a fresh process, whose torch generator starts in
-    # another state: the GP fits must not draw from it (see test_determinism.py).
-    options: dict[str, Any] = {"algorithms": ["boa-bbk", "mboa"], "runs": 1, "settings": BO_FAST}
-    _run(tmp_path / "one", workers=1, **options)
-    reference = (tmp_path / "one" / "curves.csv").read_text()
-    assert len(reference.splitlines()) == 1 + 2 * 3
-    _run(tmp_path / "two", workers=2, **options)
-    assert (tmp_path / "two" / "curves.csv").read_text() == reference
-    pytest.importorskip("ray")
-    _run(tmp_path / "ray", backend="ray", workers=2, **options)
-    assert (tmp_path / "ray" / "curves.csv").read_text() == reference
 
 
 def test_sigkill_loses_only_cells_in_flight(tmp_path: Path) -> None:
