@@ -504,7 +504,9 @@ def test_unknown_estimator_is_refused() -> None:
         new_policy_kl(POLICY, THETA_NEW, bank, estimator="exact")
 
 
-@pytest.mark.parametrize("env_id", ["bayesrl/MountainCar-v0", "bayesrl/Acrobot-v0"])
+@pytest.mark.parametrize(
+    "env_id", ["bayesrl/MountainCar-v0", "bayesrl/PlanarArm-v0", "bayesrl/Acrobot-v0"]
+)
 def test_per_state_kl_gradients_match_finite_differences(env_id: str, rng) -> None:
     """Both softmax forms (two actions: the Bernoulli one; three: the general one) under
     autograd, which L-BFGS-B relies on, against central finite differences."""

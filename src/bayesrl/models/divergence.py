@@ -56,7 +56,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from functools import partial
-from typing import cast
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -350,6 +350,51 @@ def _softmax_owner_statistics(
     return stats
 
 
+class _BinaryStepSums(torch.autograd.Function):
+    """Per trajectory Σ_t Σ_k softplus(z) and Σ_t Σ_k [σ(z)(z − z_q) − softplus(z)] for
+    z = Δ·φ_t (``b x K x F`` weight differences, M steps), with a closed-form backward.
+
+    d/dz of the two summands are σ(z) and σ(z)(1 − σ(z))(z − z_q), so the backward pass
+    needs only σ(z) and z − z_q from the forward pass and one product with the steps,
+    instead of autograd's chain of elementwise nodes over ``b x K x M`` arrays.
+    """
+
+    @staticmethod
+    def forward(
+        ctx: Any,
+        delta: torch.Tensor,
+        steps: torch.Tensor,
+        z_q: torch.Tensor,
+        step_owner: torch.Tensor,
+        n_trajectories: int,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        b, k, f = delta.shape
+        z = (delta.reshape(b * k, f) @ steps.T).reshape(b, k, -1)  # b x K x M
+        softplus = torch.nn.functional.softplus(z)
+        sigmoid = torch.sigmoid(z)
+        gap = z.sub_(z_q)  # z − z_q, in place
+        per_step = (sigmoid * gap).sub_(softplus)
+        zeros = torch.zeros((b, n_trajectories), dtype=torch.float64)
+        sums = (
+            zeros.index_add(1, step_owner, softplus.sum(dim=1) if k > 1 else softplus[:, 0]),
+            zeros.index_add(1, step_owner, per_step.sum(dim=1) if k > 1 else per_step[:, 0]),
+        )
+        ctx.save_for_backward(steps, step_owner, sigmoid, gap)
+        return sums
+
+    @staticmethod
+    def backward(
+        ctx: Any, grad_softplus: torch.Tensor, grad_forward: torch.Tensor
+    ) -> tuple[torch.Tensor | None, ...]:
+        steps, step_owner, sigmoid, gap = ctx.saved_tensors
+        per_softplus = grad_softplus[:, None, step_owner]  # b x 1 x M
+        per_forward = grad_forward[:, None, step_owner]
+        grad_z = sigmoid * (per_softplus + per_forward * (1.0 - sigmoid) * gap)  # b x K x M
+        b, k, m = grad_z.shape
+        grad_delta = (grad_z.reshape(b * k, m) @ steps).reshape(b, k, -1)
+        return grad_delta, None, None, None, None
+
+
 def _softmax_step_kl(
     policy: SoftmaxPolicy, bank: TrajectoryBank, theta: torch.Tensor
 ) -> torch.Tensor:
@@ -370,21 +415,13 @@ def _softmax_step_kl(
     if a == 2:
         # Σ_t ℓ_t = ⟨θ_{·,0}, Σ_t φ_t⟩ + Σ_t softplus(z_t), z the logit difference.
         w = theta.reshape(b, k, 2, f)
-        z = ((w[:, :, 1] - w[:, :, 0]).reshape(b * k, f) @ steps.T).reshape(b, k, -1)
-        z_q = (log_q[..., 1] - log_q[..., 0]).T  # K x M
-        softplus = torch.nn.functional.softplus(z)
-        if torch.is_grad_enabled() and theta.requires_grad:
-            forward_step = torch.sigmoid(z) * (z - z_q) - softplus
-        else:  # scoring many raw candidates: in place, three b x K x M buffers instead of five
-            sigmoid = torch.sigmoid(z)
-            forward_step = z.sub_(z_q).mul_(sigmoid).sub_(softplus)
+        z_q = (log_q[..., 1] - log_q[..., 0]).T.contiguous()  # K x M
+        softplus_sum, forward_sum = _BinaryStepSums.apply(
+            w[:, :, 1] - w[:, :, 0], steps, z_q, step_owner, bank.n_trajectories
+        )
         feature_sums, softplus_q = _binary_owner_sums(policy, bank)
-        partition = torch.einsum("bkf,nf->bn", w[:, :, 0], feature_sums) + zeros.index_add(
-            1, step_owner, softplus.sum(dim=1) if k > 1 else softplus[:, 0]
-        )
-        forward = softplus_q + zeros.index_add(
-            1, step_owner, forward_step.sum(dim=1) if k > 1 else forward_step[:, 0]
-        )
+        partition = torch.einsum("bkf,nf->bn", w[:, :, 0], feature_sums) + softplus_sum
+        forward = forward_sum + softplus_q
     else:
         logits = (theta.reshape(b * k * a, f) @ steps.T).reshape(b, k, a, -1)  # b x K x A x M
         shift = logits.detach().amax(dim=2, keepdim=True)

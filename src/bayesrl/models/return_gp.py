@@ -319,7 +319,9 @@ class BehaviourKernel(Kernel):
         """Index of the bank policy equal to each row of ``x`` (``... x n``), −1 if none.
 
         A hash of each row's bytes (+0.0 turns −0.0 into 0.0), looked up in a dict built once
-        per bank size; an elementwise comparison with every bank row is much slower.
+        per bank size; an elementwise comparison with every bank row is much slower. GPyTorch
+        asks for the training inputs followed by the test points: a leading block equal to
+        the bank's (distinct) policies is matched in one comparison.
         """
         n = self.bank.n_policies
         if self._index_cache is None or self._index_cache[0] != n:
@@ -327,8 +329,16 @@ class BehaviourKernel(Kernel):
             index = {row.tobytes(): i for i, row in reversed(list(enumerate(rows)))}
             self._index_cache = (n, index)
         index = self._index_cache[1]
-        flat = (x.detach().to(torch.float64).reshape(-1, x.shape[-1]) + 0.0).cpu().numpy()
-        found = [index.get(row.tobytes(), -1) for row in flat]
+        flat = x.detach().to(torch.float64).reshape(-1, x.shape[-1])
+        lead = 0
+        if (
+            flat.shape[0] >= n
+            and len(index) == n
+            and torch.equal(flat[:n], self.bank.theta.to(flat))
+        ):
+            lead = n
+        rest = (flat[lead:] + 0.0).cpu().numpy()
+        found = list(range(lead)) + [index.get(row.tobytes(), -1) for row in rest]
         return torch.tensor(found, dtype=torch.int64, device=x.device).reshape(x.shape[:-1])
 
     def forward(self, x1: Tensor, x2: Tensor, diag: bool = False, **params: Any) -> Tensor:
