@@ -96,8 +96,11 @@ def test_bbk_and_mboa_run_on_cartpole_and_report_beta(monkeypatch: pytest.Monkey
     mean at the evaluated policies within 0.5% of the return range, measured; a constant
     kernel gives one mean for all) and correlates most the two policies that both balance
     the pole (0.78, measured, against at most 0.35 for any other pair; a constant kernel
-    makes every pair 1). MBOA's β is the maximum of the GP's marginal likelihood in β
-    (measured 0.99, -0.09, 0.01, -0.25 over its four fits)."""
+    makes every pair 1) — measured with the thesis's log-ratio estimator, whose search finds
+    two balancing policies in these 6 episodes; the default Rao-Blackwellised one finds none
+    here, and its GP follows its data as closely (within 0.4%, measured). MBOA's β is the
+    maximum of the GP's marginal likelihood in β (measured 0.99, -0.09, 0.01, -0.25 over its
+    four fits)."""
     from gpytorch.mlls import ExactMarginalLogLikelihood
 
     from bayesrl.models.return_gp import BehaviourKernel, ModelBasedMean
@@ -106,6 +109,15 @@ def test_bbk_and_mboa_run_on_cartpole_and_report_beta(monkeypatch: pytest.Monkey
     core = CartPoleCore(max_steps=200)
     problem = PolicySearchProblem(core, policy_for(core), episodes=6)
     settings = BOSettings(initial_policies=2, rollouts=4)
+    list(boa_bbk(problem, settings, np.random.default_rng(0)))
+    assert len(fitted) == 4
+    for model in fitted:
+        with torch.no_grad():
+            mean = model.posterior(model.train_inputs[0]).mean.squeeze(-1)
+        y = _observed_returns(model)
+        assert (mean - y).abs().max() < 0.01 * (y.max() - y.min())
+    fitted.clear()
+    settings = BOSettings(initial_policies=2, rollouts=4, bbk_divergence="log-ratio")
     bbk = list(boa_bbk(problem, settings, np.random.default_rng(0)))
     assert [c.episodes for c in bbk] == list(range(1, 7))
     assert len(fitted) == 4  # one fit per policy after the two random ones
