@@ -177,7 +177,7 @@ class MixtureFitter:
     prior: ClassPrior
     truncation: int = 10
     assignments: Assignments = "marginal"
-    draws: int = 500
+    draws: int = 300
     tune: int = 200
     chains: int = 2
     target_accept: float = 0.8

@@ -270,7 +270,7 @@ class MTRLLearner:
     domain: int
     settings: AgentSettings
     truncation: int = 10
-    draws: int = 500
+    draws: int = 300
     tune: int = 200
     chains: int = 2
     sampler: Assignments = "marginal"
