@@ -415,11 +415,10 @@ def _softmax_step_kl(
     if a == 2:
         # Σ_t ℓ_t = ⟨θ_{·,0}, Σ_t φ_t⟩ + Σ_t softplus(z_t), z the logit difference.
         w = theta.reshape(b, k, 2, f)
-        z_q = (log_q[..., 1] - log_q[..., 0]).T.contiguous()  # K x M
+        z_q, feature_sums, softplus_q = _binary_owner_sums(policy, bank)
         softplus_sum, forward_sum = _BinaryStepSums.apply(
             w[:, :, 1] - w[:, :, 0], steps, z_q, step_owner, bank.n_trajectories
         )
-        feature_sums, softplus_q = _binary_owner_sums(policy, bank)
         partition = torch.einsum("bkf,nf->bn", w[:, :, 0], feature_sums) + softplus_sum
         forward = forward_sum + softplus_q
     else:
@@ -437,19 +436,23 @@ def _softmax_step_kl(
 
 def _binary_owner_sums(
     policy: SoftmaxPolicy, bank: TrajectoryBank
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per trajectory, ``N x F`` Σ_t φ_t and ``N`` Σ_t Σ_k softplus(z_q,t) (the behaviour
-    policy's logit differences), for the two-action form of :func:`_softmax_step_kl`."""
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """For the two-action form of :func:`_softmax_step_kl`, cached until the bank grows:
+    ``K x M`` z_q, the behaviour policy's logit differences at the real steps, and per
+    trajectory ``N x F`` Σ_t φ_t and ``N`` Σ_t Σ_k softplus(z_q,t)."""
     cached = getattr(bank, "_binary_cache", None)
     if cached is not None and cached[0] == bank.n_trajectories:
-        return cast(tuple[torch.Tensor, torch.Tensor], cached[1])
+        return cast(tuple[torch.Tensor, torch.Tensor, torch.Tensor], cached[1])
     _, steps, step_owner = _softmax_statistics(policy, bank)
     log_q = _softmax_owner_statistics(policy, bank)[2]
-    softplus_q = torch.nn.functional.softplus(log_q[..., 1] - log_q[..., 0]).sum(dim=-1)
+    z_q = (log_q[..., 1] - log_q[..., 0]).T.contiguous()  # K x M
     n = bank.n_trajectories
     stats = (
+        z_q,
         torch.zeros((n, policy.n_features), dtype=torch.float64).index_add(0, step_owner, steps),
-        torch.zeros(n, dtype=torch.float64).index_add(0, step_owner, softplus_q),
+        torch.zeros(n, dtype=torch.float64).index_add(
+            0, step_owner, torch.nn.functional.softplus(z_q).sum(dim=0)
+        ),
     )
     bank._binary_cache = (n, stats)  # type: ignore[attr-defined]
     return stats
