@@ -165,18 +165,10 @@ def loop_bank(data: Data, settings: BOSettings) -> TrajectoryBank:
     the new row and column, as in the loop.
     """
     full = data.bank
-    n = full.n_policies
-    keep = full.owner < n - 1
-    bank = TrajectoryBank(
-        features=full.features[keep],
-        actions=full.actions[keep],
-        mask=full.mask[keep],
-        owner=full.owner[keep],
-        theta=full.theta[: n - 1],
-        log_likelihood=full.log_likelihood[keep],
-    )
-    if n > 1:
-        one_sided_divergences(data.policy, bank, estimator=settings.bbk_divergence)
+    if full.n_policies < 2:
+        return full
+    bank = full.policies(0, full.n_policies - 1)
+    one_sided_divergences(data.policy, bank, estimator=settings.bbk_divergence)
     for name in ("features", "actions", "mask", "owner", "theta", "log_likelihood"):
         setattr(bank, name, getattr(full, name))
     return bank

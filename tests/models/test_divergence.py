@@ -544,3 +544,25 @@ def test_one_sided_divergences_grow_with_the_bank_as_if_computed_afresh(
         torch.testing.assert_close(grown, fresh, rtol=1e-10, atol=1e-10)  # diagonal: round-off
         torch.testing.assert_close(grown[:3, :3], first, rtol=0, atol=0)  # kept, not redone
     assert one_sided_divergences(policy, bank, estimator=estimator) is grown  # cached
+
+
+def test_a_policy_range_of_the_bank_keeps_its_trajectories_and_renumbers_them(rng) -> None:
+    core = make_core("bayesrl/MountainCar-v0", max_steps=20)
+    policy = policy_for(core)
+    bank = TrajectoryBank.from_trajectories(
+        rollout(core, policy, rng.normal(size=(4, policy.dim)), 2, rng), core.features
+    )
+    part = bank.policies(1, 3)
+    rows = (bank.owner == 1) | (bank.owner == 2)
+    assert part.n_policies == 2 and part.n_trajectories == int(rows.sum())
+    torch.testing.assert_close(part.theta, bank.theta[1:3], rtol=0, atol=0)
+    torch.testing.assert_close(part.features, bank.features[rows], rtol=0, atol=0)
+    assert torch.equal(part.owner, bank.owner[rows] - 1)
+    torch.testing.assert_close(
+        trajectory_log_likelihood(policy, bank.theta[1:3], part),
+        trajectory_log_likelihood(policy, bank.theta[1:3], bank)[:, rows],
+        rtol=0,
+        atol=1e-12,
+    )
+    with pytest.raises(ValueError, match=r"policies \[3, 3\) must be a non-empty range"):
+        bank.policies(3, 3)

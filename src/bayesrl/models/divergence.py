@@ -743,15 +743,7 @@ def one_sided_divergences(
     if cached is None or old >= n or not torch.equal(bank.theta[:old], _cached_theta(bank, old)):
         out = estimate(bank.theta, bank)
     else:
-        new = bank.owner >= old
-        newest = TrajectoryBank(
-            features=bank.features[new],
-            actions=bank.actions[new],
-            mask=bank.mask[new],
-            owner=bank.owner[new] - old,
-            theta=bank.theta[old:],
-            log_likelihood=bank.log_likelihood[new],
-        )
+        newest = bank.policies(old)
         out = torch.empty((n, n), dtype=torch.float64)
         out[:old, :old] = cached[2]
         out[:old, old:] = estimate(bank.theta[:old], newest)

@@ -109,6 +109,25 @@ class TrajectoryBank:
         """``n`` int64: E_i, the number of trajectories of each policy."""
         return torch.bincount(self.owner, minlength=self.n_policies)
 
+    def policies(self, start: int, stop: int | None = None) -> TrajectoryBank:
+        """A new bank of policies ``start`` … ``stop − 1`` (to the last by default) and their
+        trajectories, renumbered from 0; the steps keep this bank's padding."""
+        stop = self.n_policies if stop is None else stop
+        if not 0 <= start < stop <= self.n_policies:
+            raise ValueError(
+                f"policies [{start}, {stop}) must be a non-empty range within the bank's "
+                f"{self.n_policies}"
+            )
+        rows = (self.owner >= start) & (self.owner < stop)
+        return TrajectoryBank(
+            features=self.features[rows],
+            actions=self.actions[rows],
+            mask=self.mask[rows],
+            owner=self.owner[rows] - start,
+            theta=self.theta[start:stop],
+            log_likelihood=self.log_likelihood[rows],
+        )
+
     @classmethod
     def from_trajectories(
         cls, trajectories: Trajectories | Sequence[Trajectories], features: FeatureFn
