@@ -24,6 +24,8 @@ generation in one batched roll-out where DIRECT asks for one point at a time
 from __future__ import annotations
 
 import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Literal
 
@@ -100,14 +102,50 @@ def maximize_acquisition(
 
     All randomness (start points, CMA-ES) is drawn from ``rng``.
     """
+    with _expected_warnings_silenced():
+        return _maximize(acq, dim, settings, rng, differentiable)
+
+
+@contextmanager
+def _expected_warnings_silenced() -> Iterator[None]:
+    """Silence the optimisers' expected warnings.
+
+    Predictive variances a hair below zero — round-off at the data for any kernel, and the
+    behaviour kernel's estimated cross-covariances (see BehaviourKernel) — are clamped by
+    GPyTorch; L-BFGS-B then often stops "abnormally" on the kink and BoTorch retries from new
+    starts. Both are expected and would flood every BO iteration.
+    """
     with warnings.catch_warnings():
-        # Predictive variances a hair below zero — round-off at the data for any kernel, and
-        # the behaviour kernel's estimated cross-covariances (see BehaviourKernel) — are
-        # clamped by GPyTorch; L-BFGS-B then often stops "abnormally" on the kink and BoTorch
-        # retries from new starts. Both are expected and would flood every BO iteration.
         warnings.filterwarnings("ignore", message="Negative variance values detected")
         warnings.filterwarnings("ignore", message="Optimization failed")
-        return _maximize(acq, dim, settings, rng, differentiable)
+        yield
+
+
+def _lbfgs(
+    acq: AcquisitionFunction,
+    dim: int,
+    q: int,
+    settings: AcquisitionSettings,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, float]:
+    """BoTorch's multi-start L-BFGS-B over ([−1, 1]^dim)^q, its torch draws seeded from
+    ``rng`` under a forked generator: (``q x dim`` candidates, acquisition value)."""
+    bounds = torch.tensor([[-1.0] * dim, [1.0] * dim], dtype=torch.float64)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(int(rng.integers(2**31 - 1)))
+        options: dict[str, bool | float | int | str] = (
+            {} if settings.lbfgs_maxiter is None else {"maxiter": settings.lbfgs_maxiter}
+        )
+        candidate, value = optimize_acqf(
+            acq,
+            bounds=bounds,
+            q=q,
+            num_restarts=settings.restarts,
+            raw_samples=settings.raw_samples,
+            options=options,
+        )
+    assert value is not None  # return_acq_values defaults to True
+    return candidate.detach().numpy().reshape(q, dim), float(value)
 
 
 def _maximize(
@@ -118,7 +156,6 @@ def _maximize(
     differentiable: bool,
 ) -> tuple[np.ndarray, float]:
     method = resolve_optimizer(settings, dim, differentiable)
-    bounds = torch.tensor([[-1.0] * dim, [1.0] * dim], dtype=torch.float64)
 
     def batch_value(x: np.ndarray) -> np.ndarray:
         with torch.no_grad():
@@ -126,21 +163,8 @@ def _maximize(
             return acq(tensor).detach().numpy().astype(np.float64)
 
     if method == "lbfgs":
-        with torch.random.fork_rng():
-            torch.manual_seed(int(rng.integers(2**31 - 1)))
-            options: dict[str, bool | float | int | str] = (
-                {} if settings.lbfgs_maxiter is None else {"maxiter": settings.lbfgs_maxiter}
-            )
-            candidate, value = optimize_acqf(
-                acq,
-                bounds=bounds,
-                q=1,
-                num_restarts=settings.restarts,
-                raw_samples=settings.raw_samples,
-                options=options,
-            )
-        assert value is not None  # return_acq_values defaults to True
-        return candidate.detach().numpy().reshape(dim), float(value)
+        candidate, value = _lbfgs(acq, dim, 1, settings, rng)
+        return candidate.reshape(dim), value
     if method == "direct":
         result = direct(
             lambda x: -float(batch_value(x)[0]),
@@ -183,26 +207,9 @@ def maximize_batch_acquisition(
     """
     check_positive_int("q", q)
     method = resolve_optimizer(settings, dim * q, differentiable)
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message="Negative variance values detected")
-        warnings.filterwarnings("ignore", message="Optimization failed")
+    with _expected_warnings_silenced():
         if method == "lbfgs":
-            bounds = torch.tensor([[-1.0] * dim, [1.0] * dim], dtype=torch.float64)
-            with torch.random.fork_rng(devices=[]):
-                torch.manual_seed(int(rng.integers(2**31 - 1)))
-                options: dict[str, bool | float | int | str] = (
-                    {} if settings.lbfgs_maxiter is None else {"maxiter": settings.lbfgs_maxiter}
-                )
-                candidate, value = optimize_acqf(
-                    acq,
-                    bounds=bounds,
-                    q=q,
-                    num_restarts=settings.restarts,
-                    raw_samples=settings.raw_samples,
-                    options=options,
-                )
-            assert value is not None
-            return candidate.detach().numpy().reshape(q, dim), float(value)
+            return _lbfgs(acq, dim, q, settings, rng)
 
         class _Flat(AcquisitionFunction):
             """``acq`` of ``b x 1 x (q·dim)`` flattened batches (for DIRECT and CMA-ES)."""
