@@ -435,92 +435,93 @@ class PackedBank:
     G (:func:`bank_action_statistics`) with Σ_t mask_t φ(s_t) subtracted from action 0's
     block. Each step then needs A − 1 dot products instead of A (one for two actions).
 
+    Only the real steps are kept, trajectory after trajectory: a fallen bicycle's huge
+    features past an episode's end are never read, so they cannot produce inf or NaN.
+
     Attributes:
-        phi: ``M x F`` features of the M = Q·N·K bank steps (C order).
-        mask: ``M`` real steps; masked steps are never read (a fallen bicycle's huge
-            features past an episode's end cannot produce inf or NaN).
+        phi: ``M x F`` features of the M real bank steps (C order, trajectory r's steps
+            at rows ``offsets[r]:offsets[r + 1]``).
+        offsets: ``Q·N + 1`` where each trajectory's steps start.
+        step_trajectory: ``M`` the trajectory r = q·N + n of each step.
         stats: ``(Q·N) x d`` G′.
         log_proposal, gap: ``Q x N`` log q(ξ*_n) and f(ξ_j, ξ*_n) − f(ξ_i, ξ*_n).
         sign: ``Q`` (2y − 1)/σ_r.
-        k, n_actions: steps per trajectory and actions.
+        n_actions: actions.
     """
 
     phi: FloatArray
-    mask: NDArray[np.bool_]
+    offsets: NDArray[np.int64]
+    step_trajectory: NDArray[np.int64]
     stats: FloatArray
     log_proposal: FloatArray
     gap: FloatArray
     sign: FloatArray
-    k: int
     n_actions: int
 
 
 def pack_bank(bank: PreferenceBank, policy: SoftmaxPolicy, sigma_r: float = SIGMA_R) -> PackedBank:
     """Lay ``bank`` out for :func:`bank_log_likelihood_and_gradient` (once per update)."""
     q, n, k, f = bank.phi.shape
-    mask = np.asarray(bank.mask, dtype=bool)
+    mask = np.asarray(bank.mask, dtype=bool).reshape(q * n, k)
+    phi = np.asarray(bank.phi, dtype=np.float64).reshape(q * n, k, f)
     stats = np.array(bank.action_stats.reshape(q * n, policy.dim), dtype=np.float64)
-    stats[:, :f] -= (bank.phi * mask[..., None]).sum(axis=2).reshape(q * n, f)
+    stats[:, :f] -= np.where(mask[..., None], phi, 0.0).sum(axis=1)
+    lengths = mask.sum(axis=1)
     return PackedBank(
-        phi=np.ascontiguousarray(bank.phi.reshape(q * n * k, f), dtype=np.float64),
-        mask=np.ascontiguousarray(mask.reshape(q * n * k)),
+        phi=np.ascontiguousarray(phi[mask]),
+        offsets=np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64),
+        step_trajectory=np.repeat(np.arange(q * n, dtype=np.int64), lengths),
         stats=np.ascontiguousarray(stats),
         log_proposal=np.ascontiguousarray(bank.log_proposal, dtype=np.float64),
         gap=np.ascontiguousarray(bank.dist_j - bank.dist_i, dtype=np.float64),
         sign=(2.0 * np.asarray(bank.y, dtype=np.float64) - 1.0) / sigma_r,
-        k=k,
         n_actions=policy.n_actions,
     )
 
 
 @numba.njit(cache=True, nogil=True)
-def _bank_forward(
-    theta: Any,
-    phi: Any,
-    mask: Any,
-    stats: Any,
-    log_proposal: Any,
-    gap: Any,
-    k: int,
-    n_actions: int,
-    probs: Any,
+def _bank_weights(
+    logits: Any, offsets: Any, linear: Any, log_proposal: Any, gap: Any, probs: Any
 ) -> tuple[Any, Any]:
-    """(D_j − D_i per query, the weights w̃ ``Q x N``); fills ``probs`` ``M x (A−1)``."""
+    """(D_j − D_i per query, the weights w̃ ``Q x N``) from the steps' contrast logits.
+
+    ``logits`` ``M x (A−1)`` are v_b · φ(s_t); ``linear`` ``Q·N`` is G′ · θ. Fills ``probs``
+    with π_b(s_t), b ≥ 1, which the gradient needs. One pass over the steps: per step one
+    exponential and one logarithm per contrast (the max-shifted log-partition
+    log(1 + Σ_b e^{s_b}); log(1 + x) rather than log1p, whose extra accuracy for tiny x
+    is below what a sum over the bank can resolve, at twice the cost).
+    """
     q, n = log_proposal.shape
-    f = phi.shape[1]
-    d = theta.shape[0]
-    v = np.empty((n_actions - 1) * f)
-    for b in range(1, n_actions):
-        for j in range(f):
-            v[(b - 1) * f + j] = theta[b * f + j] - theta[j]
-    logits = np.empty(n_actions - 1)
+    c = logits.shape[1]
     w = np.empty((q, n))
     dd = np.empty(q)
     for qq in range(q):
         top_w = -np.inf
         for nn in range(n):
             r = qq * n + nn
-            acc = 0.0
-            for j in range(d):
-                acc += stats[r, j] * theta[j]
-            for kk in range(k):
-                m = r * k + kk
-                if not mask[m]:
+            acc = linear[r]
+            for m in range(offsets[r], offsets[r + 1]):
+                if c == 1:
+                    s = logits[m, 0]
+                    if s > 0.0:
+                        e = math.exp(-s)
+                        acc -= s + math.log(1.0 + e)
+                        probs[m, 0] = 1.0 / (1.0 + e)
+                    else:
+                        e = math.exp(s)
+                        acc -= math.log(1.0 + e)
+                        probs[m, 0] = e / (1.0 + e)
                     continue
                 top = 0.0
-                for b in range(n_actions - 1):
-                    s = 0.0
-                    for j in range(f):
-                        s += phi[m, j] * v[b * f + j]
-                    logits[b] = s
-                    if s > top:
-                        top = s
+                for b in range(c):
+                    if logits[m, b] > top:
+                        top = logits[m, b]
                 tot = math.exp(-top)
-                for b in range(n_actions - 1):
-                    e = math.exp(logits[b] - top)
+                for b in range(c):
+                    e = math.exp(logits[m, b] - top)
                     probs[m, b] = e
                     tot += e
-                for b in range(n_actions - 1):
+                for b in range(c):
                     probs[m, b] /= tot
                 acc -= top + math.log(tot)
             lw = acc - log_proposal[qq, nn]
@@ -540,51 +541,15 @@ def _bank_forward(
     return dd, w
 
 
-@numba.njit(cache=True, nogil=True)
-def _bank_backward(
-    g: Any,
-    w: Any,
-    gap: Any,
-    dd: Any,
-    phi: Any,
-    mask: Any,
-    stats: Any,
-    probs: Any,
-    k: int,
-    n_actions: int,
-) -> Any:
-    """∂ Σ_q log Φ(z_q) / ∂θ given g_q = ∂ log Φ(z_q) / ∂(D_j − D_i)_q."""
-    q, n = w.shape
-    f = phi.shape[1]
-    d = stats.shape[1]
-    grad = np.zeros(d)
-    for qq in range(q):
-        for nn in range(n):
-            r = qq * n + nn
-            c = g[qq] * w[qq, nn] * (gap[qq, nn] - dd[qq])
-            for j in range(d):
-                grad[j] += c * stats[r, j]
-            for kk in range(k):
-                m = r * k + kk
-                if not mask[m]:
-                    continue
-                for b in range(n_actions - 1):
-                    cb = c * probs[m, b]
-                    for j in range(f):
-                        t = cb * phi[m, j]
-                        grad[(b + 1) * f + j] -= t
-                        grad[j] += t
-    return grad
-
-
 def bank_log_likelihood_and_gradient(
     theta: FloatArray, packed: PackedBank
 ) -> tuple[float, FloatArray]:
     """Σ_q log P(y_q | ξ_i, ξ_j, θ) of :func:`log_likelihood` and its gradient in θ (sec. 6.2.2).
 
     The same function as the PyMC graph of :func:`preference_model` (tested against its
-    compiled log-density and gradient), written as two compiled loops over the bank steps
-    with no intermediate arrays: at 50 queries of mountain car (8,000 bank steps) it is
+    compiled log-density and gradient), written as one compiled loop over the bank steps
+    (the log-partitions and the weights) between matrix products (the contrast logits in,
+    the expected features out): at 50 queries of mountain car (8,000 bank steps) it is
     several times cheaper than PyTensor's graph, and NUTS spends all its time here. The
     chain rule: with z_q = (2y − 1)(D_j − D_i)/σ_r, D = Σ_n w̃_n f_n and w̃ = softmax(log P −
     log q), ∂ log Φ(z_q)/∂ log P(ξ*_n | θ) = g_q w̃_n (Δf_n − ΔD_q) with g_q the inverse Mills
@@ -592,31 +557,24 @@ def bank_log_likelihood_and_gradient(
     log Φ is scipy's ``log_ndtr`` (stable far into the tail, as the bicycle needs).
     """
     theta = np.ascontiguousarray(theta, dtype=np.float64)
-    probs = np.empty((packed.phi.shape[0], max(packed.n_actions - 1, 1)))
-    dd, w = _bank_forward(
-        theta,
-        packed.phi,
-        packed.mask,
-        packed.stats,
-        packed.log_proposal,
-        packed.gap,
-        packed.k,
-        packed.n_actions,
-        probs,
+    f = packed.phi.shape[1]
+    contrasts = theta.reshape(packed.n_actions, f)
+    contrasts = contrasts[1:] - contrasts[0]
+    logits = packed.phi @ contrasts.T
+    probs = np.empty_like(logits)
+    dd, w = _bank_weights(
+        logits, packed.offsets, packed.stats @ theta, packed.log_proposal, packed.gap, probs
     )
     z = packed.sign * dd
     log_cdf = special.log_ndtr(z)
     g = packed.sign * np.exp(-0.5 * z * z - _LOG_SQRT_2PI - log_cdf)
-    grad = _bank_backward(
-        g,
-        w,
-        packed.gap,
-        dd,
-        packed.phi,
-        packed.mask,
-        packed.stats,
-        probs,
-        packed.k,
-        packed.n_actions,
-    )
+    # ∂ Σ_q log Φ(z_q) / ∂ log P(ξ_r | θ), and through ∂ log P(ξ_r | θ)/∂θ (G′_r plus, per
+    # contrast b, the expected features Σ_t π_b(s_t) φ(s_t) added to action 0's block and
+    # taken from action b's) to θ: two matrix products over the steps.
+    per_trajectory = (g[:, None] * w * (packed.gap - dd[:, None])).reshape(-1)
+    grad = per_trajectory @ packed.stats
+    probs *= per_trajectory[packed.step_trajectory, None]
+    expected = probs.T @ packed.phi  # (A − 1) x F
+    grad[f:] -= expected.reshape(-1)
+    grad[:f] += expected.sum(axis=0)
     return float(log_cdf.sum()), grad
