@@ -350,13 +350,24 @@ def _softmax_owner_statistics(
     return stats
 
 
+#: Below this logit softplus(z) < 1e-300 and σ(z) would underflow: z is clamped to it.
+_LOGIT_FLOOR = -690.0
+
+
 class _BinaryStepSums(torch.autograd.Function):
     """Per trajectory Σ_t Σ_k softplus(z) and Σ_t Σ_k [σ(z)(z − z_q) − softplus(z)] for
     z = Δ·φ_t (``b x K x F`` weight differences, M steps), with a closed-form backward.
 
     d/dz of the two summands are σ(z) and σ(z)(1 − σ(z))(z − z_q), so the backward pass
     needs only σ(z) and z − z_q from the forward pass and one product with the steps,
-    instead of autograd's chain of elementwise nodes over ``b x K x M`` arrays.
+    instead of autograd's chain of elementwise nodes over ``M x b x K`` arrays.
+
+    Two layout choices, each measured (``benchmarks/bench_bo.py``): the steps lead
+    (``M x b x K``), so the per-trajectory sums are an ``index_add`` over the leading axis
+    (about 3.5x faster than over a trailing one); and softplus(z) = z − log σ(z) from the
+    σ(z) the KL needs anyway (torch's float64 softplus costs three times a sigmoid), with z
+    clamped at :data:`_LOGIT_FLOOR` so σ cannot underflow to 0 (below it softplus is
+    < 1e-300, and so is the clamp's error).
     """
 
     @staticmethod
@@ -369,29 +380,31 @@ class _BinaryStepSums(torch.autograd.Function):
         n_trajectories: int,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         b, k, f = delta.shape
-        z = (delta.reshape(b * k, f) @ steps.T).reshape(b, k, -1)  # b x K x M
-        softplus = torch.nn.functional.softplus(z)
-        sigmoid = torch.sigmoid(z)
-        gap = z.sub_(z_q)  # z − z_q, in place
-        per_step = (sigmoid * gap).sub_(softplus)
-        zeros = torch.zeros((b, n_trajectories), dtype=torch.float64)
-        sums = (
-            zeros.index_add(1, step_owner, softplus.sum(dim=1) if k > 1 else softplus[:, 0]),
-            zeros.index_add(1, step_owner, per_step.sum(dim=1) if k > 1 else per_step[:, 0]),
-        )
+        z = (steps @ delta.reshape(b * k, f).T).reshape(-1, b, k)  # M x b x K
+        gap = z - z_q[:, None, :]
+        sigmoid = torch.sigmoid(z.clamp_(min=_LOGIT_FLOOR))
+        softplus = z.sub_(torch.log(sigmoid))  # z − log σ(z), in place
+        weighted = sigmoid * gap
+        if k > 1:
+            softplus, weighted = softplus.sum(dim=2), weighted.sum(dim=2)
+        else:
+            softplus, weighted = softplus[:, :, 0], weighted[:, :, 0]
+        zeros = torch.zeros((n_trajectories, b), dtype=torch.float64)
+        softplus_sum = zeros.index_add(0, step_owner, softplus).T
+        weighted_sum = zeros.index_add(0, step_owner, weighted).T
         ctx.save_for_backward(steps, step_owner, sigmoid, gap)
-        return sums
+        return softplus_sum, weighted_sum - softplus_sum
 
     @staticmethod
     def backward(
         ctx: Any, grad_softplus: torch.Tensor, grad_forward: torch.Tensor
     ) -> tuple[torch.Tensor | None, ...]:
         steps, step_owner, sigmoid, gap = ctx.saved_tensors
-        per_softplus = grad_softplus[:, None, step_owner]  # b x 1 x M
-        per_forward = grad_forward[:, None, step_owner]
-        grad_z = sigmoid * (per_softplus + per_forward * (1.0 - sigmoid) * gap)  # b x K x M
-        b, k, m = grad_z.shape
-        grad_delta = (grad_z.reshape(b * k, m) @ steps).reshape(b, k, -1)
+        per_softplus = grad_softplus.T[step_owner][:, :, None]  # M x b x 1
+        per_forward = grad_forward.T[step_owner][:, :, None]
+        grad_z = sigmoid * (per_softplus + per_forward * (1.0 - sigmoid) * gap)  # M x b x K
+        m, b, k = grad_z.shape
+        grad_delta = (grad_z.reshape(m, b * k).T @ steps).reshape(b, k, -1)
         return grad_delta, None, None, None, None
 
 
@@ -404,7 +417,7 @@ def _softmax_step_kl(
     The log-likelihood and the reverse sum are linear statistics plus Σ_t ℓ_t(θ) (see
     :func:`_softmax_owner_statistics`); only the forward sum needs π_θ at every step. Two
     actions use the Bernoulli form KL = p(z − z_q) − softplus(z) + softplus(z_q) in the logit
-    differences z, z_q, on ``b x M x K`` instead of ``b x M x K x A`` elements.
+    differences z, z_q, on ``M x b x K`` instead of ``b x K x A x M`` elements.
     """
     linear, steps, step_owner = _softmax_statistics(policy, bank)
     expected, entropy, log_q = _softmax_owner_statistics(policy, bank)
@@ -438,20 +451,20 @@ def _binary_owner_sums(
     policy: SoftmaxPolicy, bank: TrajectoryBank
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """For the two-action form of :func:`_softmax_step_kl`, cached until the bank grows:
-    ``K x M`` z_q, the behaviour policy's logit differences at the real steps, and per
+    ``M x K`` z_q, the behaviour policy's logit differences at the real steps, and per
     trajectory ``N x F`` Σ_t φ_t and ``N`` Σ_t Σ_k softplus(z_q,t)."""
     cached = getattr(bank, "_binary_cache", None)
     if cached is not None and cached[0] == bank.n_trajectories:
         return cast(tuple[torch.Tensor, torch.Tensor, torch.Tensor], cached[1])
     _, steps, step_owner = _softmax_statistics(policy, bank)
     log_q = _softmax_owner_statistics(policy, bank)[2]
-    z_q = (log_q[..., 1] - log_q[..., 0]).T.contiguous()  # K x M
+    z_q = (log_q[..., 1] - log_q[..., 0]).contiguous()  # M x K
     n = bank.n_trajectories
     stats = (
         z_q,
         torch.zeros((n, policy.n_features), dtype=torch.float64).index_add(0, step_owner, steps),
         torch.zeros(n, dtype=torch.float64).index_add(
-            0, step_owner, torch.nn.functional.softplus(z_q).sum(dim=0)
+            0, step_owner, torch.nn.functional.softplus(z_q).sum(dim=1)
         ),
     )
     bank._binary_cache = (n, stats)  # type: ignore[attr-defined]
