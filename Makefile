@@ -9,7 +9,7 @@ CONSTRAINTS := constraints.txt
 PYTENSOR_BLAS := blas__ldflags=-lopenblas
 PYTEST_ARGS ?= -n 2
 
-.PHONY: install test demo lint bench clean
+.PHONY: install test demo lab notebooks lint bench clean
 
 install: $(STAMP)
 
@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml $(CONSTRAINTS) scripts/install_blas.sh
 	bash scripts/install_blas.sh
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -c $(CONSTRAINTS) -e '.[dev,distributed,baselines]'
+	$(BIN)/python -m pip install --quiet -c $(CONSTRAINTS) -e '.[dev,distributed,baselines,lab]'
 	$(BIN)/python scripts/write_pytensor_flags.py "$(PYTENSOR_BLAS)"
 	$(BIN)/python -c "import pytensor; assert 'openblas' in pytensor.config.blas__ldflags, pytensor.config.blas__ldflags"
 	touch $(STAMP)
@@ -27,6 +27,15 @@ test: install
 
 demo: install
 	$(BIN)/bayesrl demo
+
+# JupyterLab on the venv's interpreter, opened in notebooks/.
+lab: install
+	$(BIN)/jupyter lab --notebook-dir=notebooks
+
+# Re-execute every notebook in place at its default settings (slow: minutes to an hour each).
+notebooks: install
+	@for nb in notebooks/*.ipynb; do echo "== $$nb"; \
+	  env -u SMOKE_TEST $(BIN)/jupyter execute --inplace --timeout=-1 "$$nb" || exit 1; done
 
 lint: install
 	$(BIN)/ruff check src tests benchmarks scripts

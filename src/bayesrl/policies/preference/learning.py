@@ -1,7 +1,9 @@
 """The active preference learners of ch. 6: select a query, ask the expert, update; repeat.
 
 :func:`preference_learning` runs Random, QBD or EBC (:mod:`~bayesrl.policies.preference.queries`)
-against the PyMC posterior of :mod:`bayesrl.inference.preference`;
+against the PyMC posterior of :mod:`bayesrl.inference.preference`, through a
+:class:`PreferenceDialogue` that holds the learner between two answers (so that a person can
+answer too: :class:`~bayesrl.policies.preference.human.HumanExpert`);
 :func:`pairwise_gp_learning` is the peer a user might reach for, BoTorch's ``PairwiseGP``
 (probit preference likelihood, Chu & Ghahramani 2005) over policy parameters with the
 analytic EUBO acquisition (Lin et al. 2022), asking the same expert about the same kind of
@@ -50,6 +52,101 @@ class PreferenceCheckpoint:
     info: dict[str, float] = field(default_factory=dict)
 
 
+@dataclass
+class PreferenceDialogue:
+    """An active learner between two answers: its posterior, its data and the pending query.
+
+    The loop of sec. 6.3 (select a TPQ, ask the expert, refit P(θ* | D)) split where the
+    expert answers, so that an answer may arrive whenever it likes: :meth:`propose` selects
+    the next query, :meth:`answer` takes the expert's response to it and refits.
+    :func:`preference_learning` drives it with the automated expert, one call after the
+    other; :class:`~bayesrl.policies.preference.human.HumanExpert` with a person's button
+    clicks. Randomness is drawn from ``rng`` in the loop's order (selection, then the update),
+    so a dialogue given the same answers in the same order reproduces its state.
+
+    Args:
+        domain: the chapter-6 benchmark.
+        strategy: ``random``, ``qbd`` or ``ebc`` (:mod:`~bayesrl.policies.preference.queries`).
+        settings: query selection, expert and sampler settings.
+        rng: the learner's randomness (selection, banks, samplers' seeds).
+
+    Attributes:
+        posterior: the current P(θ* | D).
+        queries, responses: D, the answered queries and their y (1: ξ_i preferred).
+        checkpoint: the learner after the last answer (the prior before any).
+        pending: the query proposed and not answered yet (None when there is none).
+    """
+
+    domain: PreferenceDomain
+    strategy: Literal["random", "qbd", "ebc"]
+    settings: QuerySettings
+    rng: np.random.Generator
+    posterior: PreferencePosterior = field(init=False)
+    queries: list[TrajectoryPreferenceQuery] = field(init=False, default_factory=list)
+    responses: list[int] = field(init=False, default_factory=list)
+    checkpoint: PreferenceCheckpoint = field(init=False)
+    pending: TrajectoryPreferenceQuery | None = field(init=False, default=None)
+
+    def __post_init__(self) -> None:
+        if self.strategy not in SELECTORS:
+            raise ValueError(
+                f"strategy must be one of {', '.join(SELECTORS)}, got {self.strategy!r}"
+            )
+        self.settings.validate()
+        self.posterior = PreferencePosterior(
+            self.domain.bank_spec,
+            self.settings.prior_mu,
+            self.settings.prior_sigma,
+            self.settings.sigma_r,
+            self.settings.sampler,
+            self.rng,
+        )
+        self.checkpoint = PreferenceCheckpoint(
+            0, self.posterior.map_theta, self.posterior.mean_theta
+        )
+        self._select_seconds = 0.0
+        self._info: dict[str, float] = {}
+
+    def propose(self) -> TrajectoryPreferenceQuery:
+        """The query to answer next: selected now, or the pending one if not answered yet."""
+        if self.pending is None:
+            t0 = time.perf_counter()
+            self.pending, self._info = SELECTORS[self.strategy](
+                self.domain, self.posterior, self.settings, self.rng
+            )
+            self._select_seconds = time.perf_counter() - t0
+        return self.pending
+
+    def answer(self, y: int | None) -> PreferenceCheckpoint:
+        """Take the response to the pending query and refit P(θ* | D).
+
+        ``y`` is 1 if ξ_i is preferred, 0 if ξ_j is, None if the expert cannot tell: the
+        likelihood (eq. 6.1) has no outcome for a tie, so such a query is dropped, D and the
+        posterior stay as they are and the next :meth:`propose` selects a new query.
+        """
+        if self.pending is None:
+            raise RuntimeError("no query to answer: call propose() first")
+        if y is not None and y not in (0, 1):
+            raise ValueError(f"y must be 1 (ξ_i preferred), 0 (ξ_j preferred) or None, got {y!r}")
+        query, self.pending = self.pending, None
+        if y is None:
+            return self.checkpoint
+        t1 = time.perf_counter()
+        self.queries.append(query)
+        self.responses.append(int(y))
+        diag = self.posterior.update(self.queries, np.asarray(self.responses))
+        self.checkpoint = PreferenceCheckpoint(
+            len(self.queries),
+            self.posterior.map_theta,
+            self.posterior.mean_theta,
+            self._select_seconds,
+            time.perf_counter() - t1,
+            diag,
+            self._info,
+        )
+        return self.checkpoint
+
+
 def preference_learning(
     domain: PreferenceDomain,
     strategy: Literal["random", "qbd", "ebc"],
@@ -58,43 +155,18 @@ def preference_learning(
     rng: np.random.Generator,
     progress: bool = False,
 ) -> Iterator[PreferenceCheckpoint]:
-    """Active policy learning from TPQs: select, ask the expert, update; repeat.
+    """Active policy learning from TPQs: select, ask the automated expert, update; repeat.
 
     Yields a checkpoint before the first query (the prior) and after each answer.
     """
-    if strategy not in SELECTORS:
-        raise ValueError(f"strategy must be one of {', '.join(SELECTORS)}, got {strategy!r}")
-    settings.validate()
+    dialogue = PreferenceDialogue(domain, strategy, settings, rng)
     n_queries = check_positive_int("n_queries", n_queries)
-    select = SELECTORS[strategy]
-    posterior = PreferencePosterior(
-        domain.bank_spec,
-        settings.prior_mu,
-        settings.prior_sigma,
-        settings.sigma_r,
-        settings.sampler,
-        rng,
-    )
     expert = AutomatedExpert(domain, settings.sigma_r, settings.expert_sims)
-    queries: list[TrajectoryPreferenceQuery] = []
-    responses: list[int] = []
-    yield PreferenceCheckpoint(0, posterior.map_theta, posterior.mean_theta)
-    for n in tqdm(range(1, n_queries + 1), desc=strategy, leave=False, disable=not progress):
-        t0 = time.perf_counter()
-        query, info = select(domain, posterior, settings, rng)  # 1. choose the TPQ
-        t1 = time.perf_counter()
-        queries.append(query)
-        responses.append(expert.answer(query, rng))  # 2. ask the expert
-        diag = posterior.update(queries, np.asarray(responses))  # 3. refit P(θ* | D)
-        yield PreferenceCheckpoint(
-            n,
-            posterior.map_theta,
-            posterior.mean_theta,
-            t1 - t0,
-            time.perf_counter() - t1,
-            diag,
-            info,
-        )
+    yield dialogue.checkpoint
+    for _ in tqdm(range(n_queries), desc=strategy, leave=False, disable=not progress):
+        query = dialogue.propose()  # 1. choose the TPQ
+        y = expert.answer(query, rng)  # 2. ask the expert
+        yield dialogue.answer(y)  # 3. refit P(θ* | D)
 
 
 def pairwise_gp_learning(
