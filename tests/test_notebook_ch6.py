@@ -37,3 +37,10 @@ def test_ch6_notebook_numbers() -> None:
     assert results["qbd_posterior_r_hat_max"] < 1.2
     # After 8 QBD queries the MAP policy acts like the target on more of P̂0 (0.47 -> 0.89).
     assert results["agreement_qbd_map"] > results["agreement_prior_map"] + 0.25
+    # The person-in-the-loop section, with the automated expert standing in: every answer is
+    # on file, the file's y are the learner's data, and resuming from it rebuilds the posterior.
+    assert results["human_answers"] == 3
+    assert results["human_responses"] == results["human_file_y"]
+    assert set(results["human_file_y"]) <= {0, 1}
+    assert results["human_resume_identical"] is True
+    assert results["human_r_hat_max"] < 1.2

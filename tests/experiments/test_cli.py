@@ -9,7 +9,6 @@ from pathlib import Path
 
 import pytest
 
-from bayesrl.experiments import cli
 from bayesrl.experiments.cli import main
 
 FAST = [
@@ -159,23 +158,25 @@ def test_reproduce_quick_uses_the_figure_settings(tmp_path: Path, capsys, monkey
 
 
 def test_demo_writes_table_plots_and_report(tmp_path: Path, capsys, monkeypatch) -> None:
+    from bayesrl.experiments import demo
+
     monkeypatch.setattr(
-        cli,
+        demo,
         "DEMO_RUNS",
         (
-            (
+            demo.DemoRun(
                 "policy-search",
                 ("random-search", "cma-es"),
                 {"env": "cartpole", "episodes": 16, "eval_every": 8, "eval_episodes": 2},
-                1,
             ),
         ),
     )
     assert main(["demo", "--quiet", "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
     assert "bayesrl/CartPole-v0" in out and "cma-es" in out and "demo wall time" in out
-    assert (tmp_path / "policy-search-cartpole-random-search-cma-es" / "report.html").exists()
-    assert (tmp_path / "policy-search-cartpole-random-search-cma-es" / "curves.png").exists()
+    report = tmp_path / "policy-search" / "report.html"
+    assert report.exists() and (tmp_path / "policy-search" / "curves.png").exists()
+    assert out.rstrip().endswith(str(report))  # the demo ends with the reports' paths
 
 
 def test_console_script_is_installed() -> None:

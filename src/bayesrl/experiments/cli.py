@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -25,28 +24,6 @@ from bayesrl.experiments.store import ResultsStore
 
 #: Shorter episode caps for the demo's controller table where the thesis's are long.
 DEMO_MAX_STEPS = {"bayesrl/Bicycle-v0": 5000}
-
-#: The demo's quick runs: (experiment, algorithms, settings, runs).
-DEMO_RUNS: tuple[tuple[str, tuple[str, ...], dict[str, Any], int], ...] = (
-    (
-        "policy-search",
-        ("random-search", "cma-es", "olpomdp", "q-cmac", "lspi", "ppo"),
-        {"env": "cartpole", "episodes": 60, "eval_every": 10, "eval_episodes": 5},
-        4,
-    ),
-    (
-        "policy-search",
-        ("random-search", "cma-es", "olpomdp", "q-cmac", "ppo"),
-        {"env": "arm", "episodes": 100, "eval_every": 10, "eval_episodes": 5},
-        4,
-    ),
-    (
-        "policy-search",
-        ("boa-se", "mboa", "random-search"),
-        {"env": "cartpole", "episodes": 20, "eval_every": 5, "eval_episodes": 5},
-        2,
-    ),
-)
 
 
 class UsageError(Exception):
@@ -251,19 +228,9 @@ def controller_table(episodes: int, seed: int) -> str:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from bayesrl.reports.html import write_report
+    from bayesrl.experiments.demo import run_demo
 
-    start = time.perf_counter()
-    out = Path(args.out)
-    print("Reference controllers and random policies of the thesis's policy classes:")
-    print(controller_table(16, args.seed))
-    for name, algorithms, settings, runs in DEMO_RUNS:
-        target = out / f"{name}-{settings.get('env', 'default')}-{'-'.join(algorithms[:2])}"
-        print(f"\n{name} {settings} x {runs} runs:")
-        report = _run(name, list(algorithms), runs, args.seed, settings, target, args)
-        _print_report(report)
-        print(f"report: {write_report(target)}")
-    print(f"\ndemo wall time: {time.perf_counter() - start:.0f} s; results in {out}/")
+    run_demo(args)
     return 0
 
 
@@ -305,7 +272,7 @@ def build_parser() -> argparse.ArgumentParser:
     p_report = sub.add_parser("report", help="write DIR/report.html")
     p_report.add_argument("dir")
 
-    p_demo = sub.add_parser("demo", help="quick runs of the existing experiments, with report")
+    p_demo = sub.add_parser("demo", help="a small run of every experiment family, with reports")
     backend_options(p_demo)
     p_demo.set_defaults(out="bayesrl-demo")
     return parser

@@ -366,7 +366,7 @@ class HumanExpert:
         for button in self.buttons.values():
             button.disabled = self.done
         self._summary.value = self.summary_html()
-        self._map_image.value = figure_png(self._map_figure())
+        self._map_image.value = figure_png(self.map_figure())
         self._shown_at = time.monotonic()
 
     def summary_html(self) -> str:
@@ -400,7 +400,7 @@ class HumanExpert:
         body = "".join(f"<tr><td>{k}</td><td>{v}</td></tr>" for k, v in rows)
         return f"<table>{body}</table>"
 
-    def _map_figure(self) -> Any:
+    def map_figure(self) -> Any:
         """The current MAP policy's trajectory over the evaluation horizon from a fixed start."""
         traj = rollout_from(
             self.domain.core,
