@@ -31,11 +31,15 @@ def test_demo_settings_and_algorithms_are_valid() -> None:
 
 def test_demo_budgets_are_at_most_the_quick_figures() -> None:
     """Every budget key the demo sets is no larger than in any ``--quick`` figure of its
-    experiment, with one run per algorithm: the demo is the smallest thing we ship."""
+    experiment (on the same environment, where the figure names one), with one run per
+    algorithm: the demo is the smallest thing we ship."""
     for run in DEMO_RUNS:
         assert run.runs == 1
+        env = run.settings.get("env")
         quick = [
-            f.quick_settings for f in registry.figures().values() if f.experiment == run.experiment
+            f.quick_settings
+            for f in registry.figures().values()
+            if f.experiment == run.experiment and f.settings.get("env", env) == env
         ]
         assert quick, run.experiment
         compared = 0

@@ -116,15 +116,15 @@ def run_demo(args: argparse.Namespace, runs: tuple[DemoRun, ...] | None = None) 
     """
     from bayesrl.reports.html import write_report
 
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     out = Path(args.out)
     reports: list[Path] = []
-    times: list[tuple[str, float]] = []
+    times: list[tuple[str, float, float]] = []
     print("Reference controllers and random policies of the thesis's policy classes:")
     print(controller_table(16, args.seed))
-    times.append(("controllers", time.perf_counter() - start))
+    times.append(("controllers", time.perf_counter() - start, time.process_time() - cpu))
     for run in DEMO_RUNS if runs is None else runs:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         print(f"\n== {run.title or run.experiment}")
         print(f"{run.experiment} {dict(run.settings)} x {run.runs} run(s):")
         report = _run(
@@ -138,9 +138,13 @@ def run_demo(args: argparse.Namespace, runs: tuple[DemoRun, ...] | None = None) 
         )
         _print_report(report)
         reports.append(write_report(out / run.directory))
-        times.append((run.experiment, time.perf_counter() - t0))
-    print("\nwall time: " + ", ".join(f"{name} {secs:.0f} s" for name, secs in times))
-    print(f"demo wall time: {time.perf_counter() - start:.0f} s; reports:")
+        times.append((run.experiment, time.perf_counter() - t0, time.process_time() - c0))
+    # CPU time of this process too: on a shared machine the wall time says little.
+    print("\nwall (CPU) time: " + ", ".join(f"{n} {w:.0f} s ({c:.0f} s)" for n, w, c in times))
+    print(
+        f"demo wall time: {time.perf_counter() - start:.0f} s "
+        f"(CPU {time.process_time() - cpu:.0f} s); reports:"
+    )
     for path in reports:
         print(f"  {path}")
     return reports
