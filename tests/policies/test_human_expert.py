@@ -143,6 +143,9 @@ def test_bad_answers_and_other_sessions_are_refused(domain, tmp_path: Path) -> N
     path.write_text("\n".join([lines[0], json.dumps(record)]) + "\n")
     with pytest.raises(ValueError, match="line 2: the replayed query starts at"):
         HumanExpert.resume(path)
+    path.write_text("\n".join([lines[0], json.dumps({**record, "answer": "up"})]) + "\n")
+    with pytest.raises(ValueError, match="line 2: answer 'up' is not one of"):
+        HumanExpert.resume(path)
     (tmp_path / "other.jsonl").write_text('{"kind": "answer"}\n')
     with pytest.raises(ValueError, match="not a HumanExpert session file"):
         HumanExpert.resume(tmp_path / "other.jsonl")

@@ -203,6 +203,11 @@ class HumanExpert:
                 "to continue it or another path to start a new one"
             )
         for number, record in enumerate(answers, start=2):
+            if record.get("answer") not in ANSWERS:
+                raise ValueError(
+                    f"{self.path} line {number}: answer {record.get('answer')!r} is not one of "
+                    f"{', '.join(map(repr, ANSWERS))}"
+                )
             query = self.dialogue.propose()
             if not np.allclose(query.start, record["start"], rtol=1e-9, atol=1e-12):
                 raise ValueError(
