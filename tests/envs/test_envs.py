@@ -18,7 +18,7 @@ def _random_actions(env: gym.Env, n: int, seed: int) -> list:
 
 @pytest.mark.parametrize("env_id", ENV_IDS)
 def test_check_env(env_id: str) -> None:
-    check_env(gym.make(env_id).unwrapped, skip_render_check=True)
+    check_env(gym.make(env_id, render_mode="rgb_array").unwrapped)
 
 
 @pytest.mark.parametrize("env_id", ENV_IDS)
@@ -163,7 +163,8 @@ BAD_ACTIONS = [
     ("bayesrl/Acrobot-v0", 3, "out of range"),
     ("bayesrl/CartPole-v0", np.array([6.0]), "out of range"),
     ("bayesrl/CartPole-v0", np.array([np.nan]), "out of range"),
-    ("bayesrl/CartPole-v0", 1.0, "shape"),
+    ("bayesrl/CartPole-v0", np.array([[1.0]]), r"a scalar or an array of shape \(1,\)"),
+    ("bayesrl/CartPole-v0", 1.5, "out of range"),
     ("bayesrl/PlanarArm-v0", np.array([0, 1]), "shape"),
     ("bayesrl/PlanarArm-v0", np.array([0, 1, 2]), "out of range"),
     ("bayesrl/Bicycle-v0", 5, "out of range"),

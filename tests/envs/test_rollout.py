@@ -51,7 +51,7 @@ def test_replaying_actions_through_gymnasium_reproduces_the_episode(rng) -> None
     traj = rollout(core, policy, np.array([0.5, 1.0, 8.0, 1.5]), 1, rng)
     env = gym.make("bayesrl/CartPole-v0").unwrapped
     env.reset(seed=0)
-    env._state = np.append(traj.observations[0, 0], 0.0)[None]
+    env.state = np.append(traj.observations[0, 0], 0.0)
     for t in range(traj.lengths[0]):
         obs, reward, terminated, _, _ = env.step(policy.env_action(traj.actions[0, t]))
         np.testing.assert_allclose(obs, traj.observations[0, t + 1], atol=1e-12)

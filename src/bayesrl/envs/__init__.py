@@ -1,11 +1,13 @@
 """Gymnasium environments of the thesis's benchmarks, each over a batched numpy core.
 
-``import bayesrl`` registers them as ``bayesrl/<Name>-v0``; :func:`make_core` builds the
-batched core of the same environment for vectorised roll-outs.
+``import bayesrl`` registers them as ``bayesrl/<Name>-v0``, for ``gymnasium.make`` and, as
+native vector environments over the batched core, ``gymnasium.make_vec``; :func:`make_core`
+builds the batched core of the same environment for vectorised roll-outs.
 """
 
 from __future__ import annotations
 
+import functools
 import importlib
 from typing import Any
 
@@ -21,7 +23,7 @@ from bayesrl.envs.colored_maze import (
     MTRLTaskDistribution,
     TabularMaze,
 )
-from bayesrl.envs.core import BatchedCore, CoreEnv, StepResult
+from bayesrl.envs.core import BatchedCore, CoreEnv, CoreVectorEnv, StepResult
 from bayesrl.envs.mountain_car import MountainCarCore, MountainCarEnv, mountain_car_features
 from bayesrl.envs.planar_arm import PlanarArmCore, PlanarArmEnv, planar_arm_features
 
@@ -61,11 +63,30 @@ def make_core(env_id: str, **kwargs: Any) -> BatchedCore:
     return ENVIRONMENTS[env_id][1](**kwargs)
 
 
+def make_vector_env(
+    env_id: str, num_envs: int = 1, render_mode: str | None = None, **kwargs: Any
+) -> CoreVectorEnv:
+    """``num_envs`` systems of a registered environment as one native :class:`CoreVectorEnv`.
+
+    What ``gymnasium.make_vec(env_id, num_envs=N, **kwargs)`` calls (the ``vector_entry_point``
+    of every ``bayesrl/<Name>-v0``); ``kwargs`` are the environment's own arguments.
+
+    >>> envs = make_vector_env("bayesrl/MountainCar-v0", num_envs=4)
+    >>> envs.reset(seed=0)[0].shape
+    (4, 2)
+    """
+    return CoreVectorEnv(make_core(env_id, **kwargs), num_envs, render_mode)
+
+
 def register_envs() -> None:
     """Register every environment with Gymnasium (idempotent)."""
     for env_id, (env_cls, _) in ENVIRONMENTS.items():
         if env_id not in gym.registry:
-            gym.register(id=env_id, entry_point=f"{env_cls.__module__}:{env_cls.__name__}")
+            gym.register(
+                id=env_id,
+                entry_point=f"{env_cls.__module__}:{env_cls.__name__}",
+                vector_entry_point=functools.partial(make_vector_env, env_id),
+            )
 
 
 __all__ = [
@@ -85,6 +106,7 @@ __all__ = [
     "ColoredMazeCore",
     "ColoredMazeEnv",
     "CoreEnv",
+    "CoreVectorEnv",
     "MTRLTaskDistribution",
     "MountainCarCore",
     "MountainCarEnv",
@@ -96,6 +118,7 @@ __all__ = [
     "bicycle_features",
     "cartpole_features",
     "make_core",
+    "make_vector_env",
     "mountain_car_features",
     "planar_arm_features",
     "register_envs",

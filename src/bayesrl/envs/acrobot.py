@@ -2,13 +2,22 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any, ClassVar
 
 import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
-from bayesrl.envs.core import BatchedCore, Controller, CoreEnv, PreferenceTask, StepResult
+from bayesrl.envs.core import (
+    BatchedCore,
+    Controller,
+    CoreEnv,
+    PreferenceTask,
+    StepResult,
+    env_metadata,
+)
+from bayesrl.envs.rendering import Canvas
 from bayesrl.utils import FloatArray, check_choice, check_positive, check_positive_int
 
 DT = 0.2
@@ -22,6 +31,7 @@ GRAVITY = 9.8
 MAX_VEL_1 = 4 * np.pi
 MAX_VEL_2 = 9 * np.pi
 TORQUES = np.array([-1.0, 0.0, 1.0])
+_TORQUES_ONE = (-1.0, 0.0, 1.0)
 REWARD_MODES = ("swing-up", "handstand")
 
 
@@ -65,6 +75,40 @@ def _derivatives(s: FloatArray, torque: FloatArray) -> FloatArray:
     )
     ddtheta1 = -(d2 * ddtheta2 + phi1) / d1
     return np.stack([dtheta1, dtheta2, ddtheta1, ddtheta2], axis=-1)
+
+
+def _derivatives_one(
+    s: tuple[float, float, float, float], torque: float
+) -> tuple[float, float, float, float]:
+    """:func:`_derivatives` of one state in Python floats, the same operations in order."""
+    m1, m2, l1 = LINK_MASS_1, LINK_MASS_2, LINK_LENGTH_1
+    lc1, lc2, i1, i2, g = LINK_COM_POS_1, LINK_COM_POS_2, LINK_MOI, LINK_MOI, GRAVITY
+    theta1, theta2, dtheta1, dtheta2 = s
+    cos2, sin2 = math.cos(theta2), math.sin(theta2)
+    d1 = m1 * lc1**2 + m2 * (l1**2 + lc2**2 + 2 * l1 * lc2 * cos2) + i1 + i2
+    d2 = m2 * (lc2**2 + l1 * lc2 * cos2) + i2
+    phi2 = m2 * lc2 * g * math.cos(theta1 + theta2 - math.pi / 2.0)
+    phi1 = (
+        -m2 * l1 * lc2 * (dtheta2 * dtheta2) * sin2
+        - 2 * m2 * l1 * lc2 * dtheta2 * dtheta1 * sin2
+        + (m1 * lc1 + m2 * l1) * g * math.cos(theta1 - math.pi / 2)
+        + phi2
+    )
+    ddtheta2 = (torque + d2 / d1 * phi1 - m2 * l1 * lc2 * (dtheta1 * dtheta1) * sin2 - phi2) / (
+        m2 * lc2**2 + i2 - d2 * d2 / d1
+    )
+    ddtheta1 = -(d2 * ddtheta2 + phi1) / d1
+    return dtheta1, dtheta2, ddtheta1, ddtheta2
+
+
+def _wrap_one(x: float, low: float, high: float) -> float:
+    """:func:`_wrap` of one angle."""
+    diff = high - low
+    while x > high:
+        x = x - diff
+    while x < low:
+        x = x + diff
+    return x
 
 
 def _wrap(x: FloatArray, low: float, high: float) -> FloatArray:
@@ -154,6 +198,78 @@ class AcrobotCore(BatchedCore):
     def features(self, obs: FloatArray) -> FloatArray:
         return acrobot_features(obs)
 
+    # -- one system in Python floats: the same operations in the same order as ``step`` ----
+
+    render_fps: ClassVar[int] = 15  # Gymnasium's
+
+    def reset_one(self, rng: np.random.Generator) -> tuple[float, ...]:
+        return tuple(self.reset(1, rng)[0].tolist())
+
+    def step_one(
+        self, state: tuple[float, ...], action: Any, rng: np.random.Generator
+    ) -> tuple[tuple[float, ...], float, bool]:
+        torque = _TORQUES_ONE[action]
+        dt, dt2 = DT, DT / 2.0
+        s0, s1, s2, s3 = state
+        k1 = _derivatives_one((s0, s1, s2, s3), torque)
+        k2 = _derivatives_one(
+            (s0 + dt2 * k1[0], s1 + dt2 * k1[1], s2 + dt2 * k1[2], s3 + dt2 * k1[3]), torque
+        )
+        k3 = _derivatives_one(
+            (s0 + dt2 * k2[0], s1 + dt2 * k2[1], s2 + dt2 * k2[2], s3 + dt2 * k2[3]), torque
+        )
+        k4 = _derivatives_one(
+            (s0 + dt * k3[0], s1 + dt * k3[1], s2 + dt * k3[2], s3 + dt * k3[3]), torque
+        )
+        c = dt / 6.0
+        t1 = s0 + c * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
+        t2 = s1 + c * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
+        w1 = s2 + c * (k1[2] + 2 * k2[2] + 2 * k3[2] + k4[2])
+        w2 = s3 + c * (k1[3] + 2 * k2[3] + 2 * k3[3] + k4[3])
+        t1 = _wrap_one(t1, -math.pi, math.pi)
+        t2 = _wrap_one(t2, -math.pi, math.pi)
+        w1 = min(max(w1, -MAX_VEL_1), MAX_VEL_1)
+        w2 = min(max(w2, -MAX_VEL_2), MAX_VEL_2)
+        height = -math.cos(t1) - math.cos(t1 + t2)
+        if self.reward_mode == "swing-up":
+            return (t1, t2, w1, w2), -1.0, height > 1.0
+        across = math.sin(t1) + math.sin(t1 + t2)
+        up = height - 2.0
+        reward = -self.distance_penalty * math.sqrt(across * across + up * up)
+        return (t1, t2, w1, w2), reward, False
+
+    def observe_one(self, state: tuple[float, ...]) -> FloatArray:
+        return np.array(state)
+
+    def info_one(self, state: tuple[float, ...]) -> dict[str, Any]:
+        t1, t2 = state[0], state[1]
+        return {
+            "foot": np.array([math.sin(t1) + math.sin(t1 + t2), -math.cos(t1) - math.cos(t1 + t2)])
+        }
+
+    def state_row(self, state: tuple[float, ...]) -> FloatArray:
+        return np.array(state)
+
+    def from_row(self, row: FloatArray) -> tuple[float, ...]:
+        return tuple(np.asarray(row, dtype=np.float64).tolist())
+
+    def frame(self, state: FloatArray, path: FloatArray | None = None) -> NDArray[np.uint8]:
+        """Both links (blue) and joints (yellow) from the pivot, as Gymnasium draws them;
+        swing-up: the goal line at foot height 1; handstand: the target foot position (red)."""
+        canvas = Canvas(500, 500, scale=500 / 4.4)
+        if self.reward_mode == "swing-up":
+            canvas.line((-2.2, 1.0), (2.2, 1.0), (0, 0, 0), 2)
+        else:
+            canvas.circle((0.0, 2.0), 10, (220, 50, 50))
+        t1, t2 = float(state[0]), float(state[1])
+        elbow = (math.sin(t1), -math.cos(t1))
+        foot = (elbow[0] + math.sin(t1 + t2), elbow[1] - math.cos(t1 + t2))
+        for start, end in (((0.0, 0.0), elbow), (elbow, foot)):
+            canvas.bar(start, end, 0.2, (0, 204, 204))
+            canvas.circle(start, 10, (204, 204, 0))
+        canvas.circle(foot, 6, (0, 90, 90))
+        return canvas.to_array()
+
     def info(self, state: FloatArray) -> dict[str, FloatArray]:
         return {"foot": foot_position(state)}
 
@@ -216,15 +332,23 @@ class AcrobotEnv(CoreEnv):
     - ``max_steps`` (int, default 500): episode cap (Gymnasium's; the thesis gives none).
     - ``distance_penalty`` (float, default 1.0, ours): the handstand penalty per unit
       distance.
+    - ``render_mode`` (``None``, ``"rgb_array"`` or ``"human"``).
 
     The policy features φ(s) are :func:`acrobot_features`.
     """
 
+    metadata = env_metadata(AcrobotCore)
+
     def __init__(
-        self, reward_mode: str = "swing-up", max_steps: int = 500, distance_penalty: float = 1.0
+        self,
+        reward_mode: str = "swing-up",
+        max_steps: int = 500,
+        distance_penalty: float = 1.0,
+        render_mode: str | None = None,
     ) -> None:
         super().__init__(
             AcrobotCore(
                 reward_mode=reward_mode, max_steps=max_steps, distance_penalty=distance_penalty
-            )
+            ),
+            render_mode,
         )

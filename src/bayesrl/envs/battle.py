@@ -127,7 +127,7 @@ from gymnasium import spaces
 from numpy.typing import NDArray
 from tqdm.auto import tqdm
 
-from bayesrl.envs.core import BatchedCore, Controller, CoreEnv, StepResult
+from bayesrl.envs.core import BatchedCore, Controller, CoreEnv, StepResult, env_metadata
 from bayesrl.utils import (
     FloatArray,
     IntArray,
@@ -675,6 +675,12 @@ class BattleCore(BatchedCore):
 
     def info(self, state: FloatArray) -> dict[str, FloatArray]:
         return {"won": self.won(state).astype(np.float64)}
+
+    render_fps: ClassVar[int] = 4
+
+    def frame(self, state: FloatArray, path: FloatArray | None = None) -> NDArray[np.uint8]:
+        """:func:`render_battle` of one state."""
+        return render_battle(self, state)
 
     def reference_controller(self) -> Controller:
         """:func:`role_script`: the natural roles, as fixed orders from the observation."""
@@ -1259,21 +1265,17 @@ class BattleEnv(CoreEnv):
 
     ``map`` (1–5 or a :class:`BattleMap`), ``cycles_per_epoch`` (50), ``max_epochs`` (100),
     ``damage_weight``, ``kill_bonus``, ``win_bonus``, ``sight_radius`` (12), ``jitter``
-    (0.5), ``substep_cycles`` (5), ``render_mode`` (``None`` or ``"rgb_array"``). Set
-    :attr:`role_colors` (one RGB per friendly unit) to colour friendly units by role.
+    (0.5), ``substep_cycles`` (5), ``render_mode`` (``None``, ``"rgb_array"`` or
+    ``"human"``). Set :attr:`role_colors` (one RGB per friendly unit) to colour friendly units
+    by role.
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 4}  # noqa: RUF012
+    metadata = env_metadata(BattleCore)
 
     def __init__(self, render_mode: str | None = None, **kwargs: Any) -> None:
-        super().__init__(BattleCore(**kwargs))
-        if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        self.render_mode = render_mode
+        super().__init__(BattleCore(**kwargs), render_mode)
         self.role_colors: Sequence[tuple[int, int, int]] | None = None
 
-    def render(self) -> NDArray[np.uint8] | None:
-        if self.render_mode is None:
-            return None
+    def _frame(self) -> NDArray[np.uint8]:
         assert isinstance(self.core, BattleCore)
         return render_battle(self.core, self.state, self.role_colors)

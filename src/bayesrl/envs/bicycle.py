@@ -2,13 +2,22 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any, ClassVar
 
 import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
-from bayesrl.envs.core import BatchedCore, Controller, CoreEnv, PreferenceTask, StepResult
+from bayesrl.envs.core import (
+    BatchedCore,
+    Controller,
+    CoreEnv,
+    PreferenceTask,
+    StepResult,
+    env_metadata,
+)
+from bayesrl.envs.rendering import Canvas
 from bayesrl.utils import (
     FloatArray,
     check_choice,
@@ -73,6 +82,11 @@ def bicycle_features(obs: FloatArray, n_features: int = 20) -> FloatArray:
 
 def _wrap_angle(x: FloatArray) -> FloatArray:
     return (x + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def _sign(x: float) -> float:
+    """``np.sign`` of one float (0.0 at zero)."""
+    return 1.0 if x > 0 else (-1.0 if x < 0 else 0.0)
 
 
 def lean_correcting(obs: FloatArray, rng: np.random.Generator | None = None) -> NDArray[np.int64]:
@@ -143,6 +157,7 @@ class BicycleCore(BatchedCore):
         if goal_arr.shape != (2,) or not np.all(np.isfinite(goal_arr)):
             raise ValueError(f"goal must be a finite (x, y) pair, got {goal!r}")
         self.goal = goal_arr
+        self._goal_x, self._goal_y = float(goal_arr[0]), float(goal_arr[1])
         self.init_noise = check_nonnegative("init_noise", init_noise)
         if n_features not in FEATURE_SETS:
             raise ValueError(f"n_features must be 20 or 14, got {n_features!r}")
@@ -151,6 +166,7 @@ class BicycleCore(BatchedCore):
         self.actions = np.array(
             [[-1.0, 0.0], [1.0, 0.0], [0.0, -0.02], [0.0, 0.02], [0.0, 0.0]]
         ) * np.array([self.torque_scale, 1.0])
+        self._actions_one = [(float(t), float(d)) for t, d in self.actions]
         big = np.finfo(np.float64).max
         high = np.array([np.pi, big, MAX_HANDLEBAR, big, np.pi])
         self.observation_space = spaces.Box(low=-high, high=high, dtype=np.float64)
@@ -226,6 +242,137 @@ class BicycleCore(BatchedCore):
             axis=-1,
         )
         return StepResult(next_state, reward, fell)
+
+    # -- one system in Python floats: the same operations in the same order as ``step`` ----
+
+    render_fps: ClassVar[int] = 50  # every other step of dt = 0.01 s in real time
+
+    def reset_one(self, rng: np.random.Generator) -> tuple[float, ...]:
+        return tuple(self.reset(1, rng)[0].tolist())
+
+    def step_one(
+        self, state: tuple[float, ...], action: Any, rng: np.random.Generator
+    ) -> tuple[tuple[float, ...], float, bool]:
+        omega, omega_dot, theta, theta_dot, x_f, y_f, x_b, y_b, psi = state
+        torque, displacement = self._actions_one[action]
+        if self.displacement_noise > 0:
+            # rng.uniform(-1, 1) is -1 + 2·U: the same draw as the batched step's.
+            displacement = displacement + self.displacement_noise * (-1.0 + 2.0 * rng.random())
+
+        sin_t, tan_t = math.sin(theta), abs(math.tan(theta))
+        inv_r_f = abs(sin_t) / L
+        inv_r_b = tan_t / L
+        inv_r_cm = tan_t / math.sqrt((L - C) ** 2 * (tan_t * tan_t) + L**2)
+
+        phi = omega + math.atan(displacement / H)
+        omega_ddot = (
+            H * M * G * math.sin(phi)
+            - math.cos(phi)
+            * (
+                I_DC * SIGMA_DOT * theta_dot
+                + _sign(theta) * SPEED**2 * (M_D * R * (inv_r_f + inv_r_b) + M * H * inv_r_cm)
+            )
+        ) / I_BIKE
+        theta_ddot = (torque - I_DV * SIGMA_DOT * omega_dot) / I_DL
+
+        new_omega_dot = omega_dot + DT * omega_ddot
+        new_omega = omega + DT * new_omega_dot
+        new_theta_dot = theta_dot + DT * theta_ddot
+        new_theta = min(max(theta + DT * new_theta_dot, -MAX_HANDLEBAR), MAX_HANDLEBAR)
+
+        step_len = SPEED * DT
+        sin_nt = math.sin(new_theta)
+        front = (
+            psi
+            + new_theta
+            + _sign(psi + new_theta) * math.asin(min(step_len * abs(sin_nt) / (2 * L), 1.0))
+        )
+        back = psi + _sign(psi) * math.asin(min(step_len * abs(math.tan(new_theta)) / (2 * L), 1.0))
+        x_f = x_f - step_len * math.sin(front)
+        y_f = y_f + step_len * math.cos(front)
+        x_b = x_b - step_len * math.sin(back)
+        y_b = y_b + step_len * math.cos(back)
+        # numpy's hypot (the C library's), not math.hypot: the two differ in the last bit.
+        length = float(np.hypot(x_f - x_b, y_f - y_b))
+        x_b = x_f - (x_f - x_b) * L / length
+        y_b = y_f - (y_f - y_b) * L / length
+        new_psi = math.atan2(-(x_f - x_b), y_f - y_b)
+
+        fell = abs(new_omega) > FALL_ANGLE
+        if self.reward_mode == "squared-change":
+            change = omega - new_omega
+            reward = -(change * change)
+        else:
+            reward = -self.lean_penalty * abs(new_omega)
+        reward = reward - (self.fall_penalty if fell else 0.0)
+        next_state = (
+            new_omega, new_omega_dot, new_theta, new_theta_dot, x_f, y_f, x_b, y_b, new_psi
+        )  # fmt: skip
+        return next_state, reward, fell
+
+    def _goal_angle_one(self, state: tuple[float, ...]) -> float:
+        to_goal = math.atan2(-(self._goal_x - state[X_B]), self._goal_y - state[Y_B])
+        return (to_goal - state[PSI] + math.pi) % (2.0 * math.pi) - math.pi
+
+    def observe_one(self, state: tuple[float, ...]) -> FloatArray:
+        return np.array((*state[:4], self._goal_angle_one(state)))
+
+    def info_one(self, state: tuple[float, ...]) -> dict[str, Any]:
+        return {
+            "front_tyre": np.array(state[X_F : Y_F + 1]),
+            "back_tyre": np.array(state[X_B : Y_B + 1]),
+            "heading": np.float64(state[PSI]),
+        }
+
+    def state_row(self, state: tuple[float, ...]) -> FloatArray:
+        return np.array(state)
+
+    def from_row(self, row: FloatArray) -> tuple[float, ...]:
+        return tuple(np.asarray(row, dtype=np.float64).tolist())
+
+    def frame(self, state: FloatArray, path: FloatArray | None = None) -> NDArray[np.uint8]:
+        """The bicycle seen from above, and how far it has come.
+
+        Left, a 12 m square around the bicycle: the tracks of the front (orange) and back
+        (grey) tyres, the frame (black), the front wheel turned by the handlebar angle (red),
+        the direction of the goal (a green arrow) and the lean ω as a bar across the frame
+        (blue; full length at the fall angle). Right, the whole ride from the start (origin)
+        to the goal (green disc), with the back tyre's track (grey).
+        """
+        canvas = Canvas(800, 400, scale=400 / 12.0, origin=state[[X_B, Y_B]], anchor=(200, 200))
+        if path is not None and len(path) > 1:
+            canvas.polyline(path[:, [X_B, Y_B]], (150, 150, 150), 2)
+            canvas.polyline(path[:, [X_F, Y_F]], (240, 150, 40), 2)
+        back, front = state[[X_B, Y_B]], state[[X_F, Y_F]]
+        heading = front - back
+        heading = heading / np.hypot(*heading)
+        canvas.bar(back, front, 0.08, (0, 0, 0))
+        wheel = float(state[PSI] + state[THETA])
+        direction = np.array([-math.sin(wheel), math.cos(wheel)]) * 0.35
+        canvas.bar(front - direction, front + direction, 0.1, (210, 40, 40))
+        canvas.bar(back - heading * 0.35, back + heading * 0.35, 0.1, (60, 60, 60))
+        lean = float(state[OMEGA]) / FALL_ANGLE
+        side = np.array([heading[1], -heading[0]])
+        middle = (back + front) / 2
+        canvas.bar(middle, middle + side * 1.5 * lean, 0.12, (40, 80, 210))
+        to_goal = self.goal - back
+        to_goal = to_goal / max(float(np.hypot(*to_goal)), 1e-12)
+        canvas.bar(back + to_goal * 2.0, back + to_goal * 4.0, 0.12, (40, 160, 60))
+        canvas.rect_px(400, 0, 2, 400, (0, 0, 0))
+        # The overview: the start, the goal and the ride at one scale.
+        points = np.vstack([[0.0, 0.0], self.goal, state[[X_B, Y_B]]])
+        if path is not None:
+            points = np.vstack([points, path[:, [X_B, Y_B]]])
+        low, high = points.min(axis=0), points.max(axis=0)
+        span = max(float(np.max(high - low)), 1.0) * 1.15
+        overview = Canvas(400, 400, scale=400 / span, origin=(low + high) / 2)
+        overview.circle((0.0, 0.0), 4, (0, 0, 0))
+        overview.circle(self.goal, 10, (40, 160, 60))
+        if path is not None and len(path) > 1:
+            overview.polyline(path[:, [X_B, Y_B]], (150, 150, 150), 2)
+        overview.circle(state[[X_B, Y_B]], 5, (210, 40, 40))
+        canvas.surface.blit(overview.surface, (402, 0), (0, 0, 398, 400))
+        return canvas.to_array()
 
     def goal_angle(self, state: FloatArray) -> FloatArray:
         """Angle ψ from the heading to the direction of the goal, in [−π, π)."""
@@ -322,8 +469,10 @@ class BicycleEnv(CoreEnv):
     ``init_noise`` (0.0), ``n_features`` (20, or 14 for the balance-only basis).
 
     The policy features φ(s) are :func:`bicycle_features`. ``info`` carries the tyre
-    positions and the heading.
+    positions and the heading. ``render_mode`` is ``None``, ``"rgb_array"`` or ``"human"``.
     """
 
-    def __init__(self, **kwargs: Any) -> None:
-        super().__init__(BicycleCore(**kwargs))
+    metadata = env_metadata(BicycleCore)
+
+    def __init__(self, render_mode: str | None = None, **kwargs: Any) -> None:
+        super().__init__(BicycleCore(**kwargs), render_mode)

@@ -2,13 +2,22 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any, ClassVar
 
 import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
-from bayesrl.envs.core import BatchedCore, Controller, CoreEnv, PreferenceTask, StepResult
+from bayesrl.envs.core import (
+    BatchedCore,
+    Controller,
+    CoreEnv,
+    PreferenceTask,
+    StepResult,
+    env_metadata,
+)
+from bayesrl.envs.rendering import Canvas
 from bayesrl.utils import (
     FloatArray,
     check_choice,
@@ -135,6 +144,73 @@ class CartPoleCore(BatchedCore):
     def observe(self, state: FloatArray) -> FloatArray:
         return state[:, :4]
 
+    # -- one system in Python floats: the same operations in the same order as ``step`` ----
+
+    render_fps: ClassVar[int] = 50  # 1 / τ
+
+    def reset_one(self, rng: np.random.Generator) -> tuple[float, ...]:
+        return tuple(self.reset(1, rng)[0].tolist())
+
+    def step_one(
+        self, state: tuple[float, ...], action: Any, rng: np.random.Generator
+    ) -> tuple[tuple[float, ...], float, bool]:
+        x, x_dot, theta, theta_dot, t = state
+        if self.action_mode == "continuous":
+            force = self.force_bound * float(action[0])
+        else:
+            force = (action - 1.0) * self.force_bound
+        costheta, sintheta = math.cos(theta), math.sin(theta)
+        temp = (force + POLEMASS_LENGTH * (theta_dot * theta_dot) * sintheta) / TOTAL_MASS
+        thetaacc = (GRAVITY * sintheta - costheta * temp) / (
+            HALF_LENGTH * (4.0 / 3.0 - MASS_POLE * (costheta * costheta) / TOTAL_MASS)
+        )
+        xacc = temp - POLEMASS_LENGTH * thetaacc * costheta / TOTAL_MASS
+        x = x + TAU * x_dot
+        x_dot = x_dot + TAU * xacc
+        theta = theta + TAU * theta_dot
+        theta_dot = theta_dot + TAU * thetaacc
+        t = t + 1.0
+        failed = abs(x) > X_THRESHOLD or abs(theta) > THETA_THRESHOLD
+        cost = self.angle_cost * (theta * theta) + self.position_cost * (x * x)
+        if self.reward_mode == "balance":
+            reward = 1.0 - cost + (self.bonus if not failed and t == self.max_steps else 0.0)
+        else:
+            reward = -cost - (self.fall_penalty if failed else 0.0)
+        return (x, x_dot, theta, theta_dot, t), reward, failed
+
+    def observe_one(self, state: tuple[float, ...]) -> FloatArray:
+        return np.array(state[:4])
+
+    def info_one(self, state: tuple[float, ...]) -> dict[str, Any]:
+        return {}
+
+    def state_row(self, state: tuple[float, ...]) -> FloatArray:
+        return np.array(state)
+
+    def from_row(self, row: FloatArray) -> tuple[float, ...]:
+        return tuple(np.asarray(row, dtype=np.float64).tolist())
+
+    def frame(self, state: FloatArray, path: FloatArray | None = None) -> NDArray[np.uint8]:
+        """The cart (black) on its track, the pole (tan) on its axle (blue), Gymnasium's picture;
+        red marks at the ±2.4 m track bounds."""
+        canvas = Canvas(600, 400, scale=600 / (2.5 * X_THRESHOLD), origin=(0.0, 0.0))
+        cart_y = -0.5
+        canvas.line((-2 * X_THRESHOLD, cart_y - 0.15), (2 * X_THRESHOLD, cart_y - 0.15), (0, 0, 0))
+        for bound in (-X_THRESHOLD, X_THRESHOLD):
+            canvas.bar((bound, cart_y - 0.3), (bound, cart_y), 0.03, (200, 40, 40))
+        x, theta = float(state[0]), float(state[2])
+        w, h = 0.5, 0.3
+        canvas.polygon(
+            [(x - w / 2, cart_y - h / 2), (x - w / 2, cart_y + h / 2),
+             (x + w / 2, cart_y + h / 2), (x + w / 2, cart_y - h / 2)],
+            (0, 0, 0),
+        )  # fmt: skip
+        axle = (x, cart_y + h / 4)
+        tip = (x + 2 * HALF_LENGTH * math.sin(theta), axle[1] + 2 * HALF_LENGTH * math.cos(theta))
+        canvas.bar(axle, tip, 0.1, (202, 152, 101))
+        canvas.circle(axle, 5, (129, 132, 203))
+        return canvas.to_array()
+
     def terminal(self, obs: FloatArray) -> NDArray[np.bool_]:
         return np.asarray(
             (np.abs(obs[..., 0]) > X_THRESHOLD) | (np.abs(obs[..., 2]) > THETA_THRESHOLD)
@@ -218,8 +294,12 @@ class CartPoleEnv(CoreEnv):
     - ``angle_cost`` (float, default 1.0, ours), ``position_cost`` (float, default 0.1,
       ours), ``bonus`` (float, default 1000), ``fall_penalty`` (float, default 100, ours).
 
+    - ``render_mode`` (``None``, ``"rgb_array"`` or ``"human"``).
+
     The policy features φ(s) are :func:`cartpole_features`.
     """
 
-    def __init__(self, **kwargs: Any) -> None:
-        super().__init__(CartPoleCore(**kwargs))
+    metadata = env_metadata(CartPoleCore)
+
+    def __init__(self, render_mode: str | None = None, **kwargs: Any) -> None:
+        super().__init__(CartPoleCore(**kwargs), render_mode)

@@ -47,6 +47,7 @@ and the batched core shared by every environment of the library.
 
 from __future__ import annotations
 
+import colorsys
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Literal
@@ -58,7 +59,8 @@ from scipy import stats
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from bayesrl.envs.core import BatchedCore, Controller, CoreEnv, StepResult
+from bayesrl.envs.core import BatchedCore, Controller, CoreEnv, StepResult, env_metadata
+from bayesrl.envs.rendering import Canvas
 from bayesrl.utils import (
     FloatArray,
     IntArray,
@@ -234,6 +236,9 @@ class ColoredMazeCore(BatchedCore):
             goal=goal[0] * self.size + goal[1],
         )
         self._mean_reward = self.maze.expected_reward(w)
+        # The tables as Python lists for the single-system step.
+        self._next_one: list[list[int]] = self.maze.next_state.tolist()
+        self._mean_one: list[float] = self._mean_reward.tolist()
         self.n_features = dim
         self.observation_space = spaces.Box(0.0, float(self.size - 1), shape=(2,), dtype=np.float64)
         self.action_space = spaces.Discrete(4)
@@ -267,6 +272,71 @@ class ColoredMazeCore(BatchedCore):
     def reference_controller(self) -> Controller:
         """:func:`shortest_path_controller`: the least-cost path under the true weights."""
         return shortest_path_controller(self)
+
+    # -- one system: table look-ups on Python lists, the same draws as ``step`` -----------
+
+    render_fps: ClassVar[int] = 10
+
+    def reset_one(self, rng: np.random.Generator) -> tuple[float, float]:
+        row, col = self.reset(1, rng)[0].tolist()
+        return row, col
+
+    def step_one(
+        self, state: tuple[float, float], action: Any, rng: np.random.Generator
+    ) -> tuple[tuple[float, float], float, bool]:
+        size = self.size
+        nxt = self._next_one[int(state[0]) * size + int(state[1])][action]
+        noise = rng.standard_normal() if self.sigma > 0 else 0.0
+        reward = self._mean_one[nxt] + self.sigma * noise
+        row, col = divmod(nxt, size)
+        return (float(row), float(col)), reward, nxt == self.maze.goal
+
+    def observe_one(self, state: tuple[float, float]) -> FloatArray:
+        return np.array(state)
+
+    def info_one(self, state: tuple[float, float]) -> dict[str, Any]:
+        return {}
+
+    def state_row(self, state: tuple[float, float]) -> FloatArray:
+        return np.array(state)
+
+    def from_row(self, row: FloatArray) -> tuple[float, float]:
+        return tuple(np.asarray(row, dtype=np.float64).tolist())
+
+    def palette(self) -> list[tuple[int, int, int]]:
+        """One RGB colour per maze colour: hues evenly spaced around the colour wheel."""
+        n = self.n_colors
+        return [
+            tuple(round(255 * c) for c in colorsys.hsv_to_rgb(i / n, 0.45, 0.95))  # type: ignore[misc]
+            for i in range(n)
+        ]
+
+    def frame(self, state: FloatArray, path: FloatArray | None = None) -> NDArray[np.uint8]:
+        """The coloured cells (:meth:`palette`), the start (black ring), the goal (dark red
+        square), the agent's path (black line) and the agent (black disc)."""
+        cell = max(6, min(32, 640 // self.size))
+        side = cell * self.size
+        # World units are cells: (col, −row) puts row 0 on top.
+        canvas = Canvas(side, side, scale=cell, anchor=(0.0, 0.0))
+        palette = self.palette()
+        for (r, c), colour in np.ndenumerate(self.maze.colors):
+            canvas.rect_px(c * cell, r * cell, cell, cell, palette[colour])
+
+        def centre(row: float, col: float) -> tuple[float, float]:
+            return col + 0.5, -(row + 0.5)
+
+        start_r, start_c = divmod(self.maze.start, self.size)
+        goal_r, goal_c = divmod(self.maze.goal, self.size)
+        canvas.circle(centre(start_r, start_c), cell * 0.4, (0, 0, 0), filled=False)
+        inset = max(1, cell // 6)
+        canvas.rect_px(
+            goal_c * cell + inset, goal_r * cell + inset, cell - 2 * inset, cell - 2 * inset,
+            (140, 20, 20),
+        )  # fmt: skip
+        if path is not None and len(path) > 1:
+            canvas.polyline([centre(r, c) for r, c in path[:, :2]], (0, 0, 0), max(1, cell // 8))
+        canvas.circle(centre(float(state[0]), float(state[1])), cell * 0.3, (0, 0, 0))
+        return canvas.to_array()
 
 
 # ------------------------------------------------------------------ exact planning
@@ -366,10 +436,13 @@ class ColoredMazeEnv(CoreEnv):
     """Coloured maze (ch. 3): reach the goal at least colour cost, r ~ N(w·q(s′), σ²).
 
     ``bayesrl/ColoredMaze-v0``; the module docstring has the full specification.
+    ``render_mode`` is ``None``, ``"rgb_array"`` or ``"human"``.
     """
 
-    def __init__(self, **kwargs: Any) -> None:
-        super().__init__(ColoredMazeCore(**kwargs))
+    metadata = env_metadata(ColoredMazeCore)
+
+    def __init__(self, render_mode: str | None = None, **kwargs: Any) -> None:
+        super().__init__(ColoredMazeCore(**kwargs), render_mode)
 
 
 # ----------------------------------------------------------------------------- task generator

@@ -159,6 +159,56 @@ class BatchedCore(abc.ABC):
         """Extra per-system quantities for :class:`CoreEnv`'s ``info`` (none by default)."""
         return {}
 
+    # -- one system: the path CoreEnv steps. Cores with scalar dynamics override all five;
+    # the defaults run a batch of one and hold the state as a ``1 x state_dim`` array. -----
+
+    def reset_one(self, rng: np.random.Generator) -> Any:
+        """One start state in the core's single-system form (drawn as ``reset(1, rng)``)."""
+        return self.reset(1, rng)
+
+    def step_one(
+        self, state: Any, action: Any, rng: np.random.Generator
+    ) -> tuple[Any, float, bool]:
+        """``(next state, reward, terminated)`` of one system under one validated action.
+
+        The action is an ``int`` for a :class:`~gymnasium.spaces.Discrete` space and an array
+        of the action space's shape otherwise. An override must give exactly the numbers of
+        :meth:`step` on a batch of one, drawing the same random numbers.
+        """
+        result = self.step(state, np.asarray(action)[None], rng)
+        return result.state, float(result.reward[0]), bool(result.terminated[0])
+
+    def observe_one(self, state: Any) -> FloatArray:
+        """The observation ``obs_dim`` of one system's state."""
+        return np.array(self.observe(state)[0], dtype=self.observation_space.dtype)
+
+    def info_one(self, state: Any) -> dict[str, Any]:
+        """:meth:`info` of one system's state."""
+        return {k: v[0] for k, v in self.info(state).items()}
+
+    def state_row(self, state: Any) -> FloatArray:
+        """One system's state as a fresh ``state_dim`` array (the batched layout)."""
+        return np.array(state[0], dtype=np.float64)
+
+    def from_row(self, row: FloatArray) -> Any:
+        """The single-system form of a ``state_dim`` state: the inverse of :meth:`state_row`."""
+        return np.array(row, dtype=np.float64).reshape(1, -1)
+
+    # -- rendering ------------------------------------------------------------------------
+
+    #: Frames per second of the domain's animations (its time step, where it has one).
+    render_fps: ClassVar[int] = 30
+
+    def frame(self, state: FloatArray, path: FloatArray | None = None) -> NDArray[np.uint8]:
+        """A picture of one system: ``height x width x 3`` uint8 RGB.
+
+        Args:
+            state: one state, ``state_dim``.
+            path: the states of the episode so far, ``t x state_dim`` (the last is ``state``),
+                for domains that draw the way travelled (the maze, the bicycle's track).
+        """
+        raise NotImplementedError(f"{type(self).__name__} does not render")
+
     def validate_action(self, action: Any, n: int) -> NDArray[Any]:
         """Return ``action`` as an array for ``n`` systems, or raise ``ValueError``.
 
@@ -212,6 +262,7 @@ class CoreWrapper(BatchedCore):
         self.max_steps = core.max_steps if max_steps is None else max_steps
         self.observation_names = core.observation_names  # type: ignore[misc]
         self.name = core.name  # type: ignore[misc]
+        self.render_fps = core.render_fps  # type: ignore[misc]
 
     def reset(self, n: int, rng: np.random.Generator) -> FloatArray:
         return self.core.reset(n, rng)
@@ -249,6 +300,9 @@ class CoreWrapper(BatchedCore):
     def hand_model_features(self) -> Callable[[FloatArray, NDArray[Any]], FloatArray] | None:
         return self.core.hand_model_features()
 
+    def frame(self, state: FloatArray, path: FloatArray | None = None) -> NDArray[np.uint8]:
+        return self.core.frame(state, path)
+
 
 def _expected(space: spaces.Space[Any]) -> str:
     """What :meth:`BatchedCore.validate_action` expects of an action, for its messages."""
@@ -273,6 +327,100 @@ def _finite_box(core: BatchedCore, what: str) -> tuple[FloatArray, FloatArray]:
     )
 
 
+def _single_action_validator(space: spaces.Space[Any]) -> Callable[[Any], Any]:
+    """A fast check of one action for :class:`CoreEnv`, in the user's shapes.
+
+    Returns ``validate(action)``: an ``int`` for a Discrete space, a float64 array of the
+    space's shape for a Box (a scalar is accepted for shape ``(1,)``, as Gymnasium's own
+    one-dimensional continuous envs do), an int64 array for a MultiDiscrete space. Bad
+    actions raise ``ValueError`` naming the value and what was expected.
+    """
+    if isinstance(space, spaces.Discrete):
+        low, high = int(space.start), int(space.start + space.n)
+        expected = f"an integer in [{low}, {high - 1}]"
+
+        def discrete(action: Any) -> int:
+            # Python and numpy integers pass in two comparisons; the rest takes the long way.
+            if type(action) is int or (isinstance(action, np.integer)):
+                a = int(action)
+                if low <= a < high:
+                    return a
+                raise ValueError(f"action out of range: expected {expected}, got {a}")
+            arr = np.asarray(action)
+            if arr.shape != () or arr.dtype.kind not in "iu":
+                raise ValueError(
+                    f"action must be {expected} (integers of {space}), got {action!r} "
+                    f"of shape {arr.shape} and dtype {arr.dtype}"
+                )
+            return discrete(int(arr))
+
+        return discrete
+
+    if isinstance(space, spaces.Box):
+        shape = space.shape
+        low_b, high_b = space.low.astype(np.float64), space.high.astype(np.float64)
+        scalar_ok = shape == (1,)
+        lo, hi = (float(low_b[0]), float(high_b[0])) if scalar_ok else (0.0, 0.0)
+        accepted = (
+            "a scalar or an array of shape (1,)" if scalar_ok else f"an array of shape {shape}"
+        )
+        expected_box = f"finite floats in [{low_b.tolist()}, {high_b.tolist()}]"
+
+        def box(action: Any) -> FloatArray:
+            arr = np.asarray(action)
+            if arr.dtype.kind not in "iuf" or not (
+                arr.shape == shape or (scalar_ok and arr.shape == ())
+            ):
+                raise ValueError(
+                    f"action must be {accepted} of {expected_box}, got shape {arr.shape} "
+                    f"and dtype {arr.dtype}"
+                )
+            arr = arr.astype(np.float64, copy=False).reshape(shape)
+            if scalar_ok:
+                v = float(arr[0])
+                ok = lo <= v <= hi  # false for NaN
+            else:
+                ok = bool(np.all((arr >= low_b) & (arr <= high_b)))
+            if not ok:
+                raise ValueError(
+                    f"action out of range: expected {expected_box}, got {arr.tolist()}"
+                )
+            return arr
+
+        return box
+
+    if isinstance(space, spaces.MultiDiscrete):
+        nvec = space.nvec
+
+        def multi(action: Any) -> NDArray[np.int64]:
+            arr = np.asarray(action)
+            if arr.shape != nvec.shape or arr.dtype.kind not in "iu":
+                raise ValueError(
+                    f"action must be an array of shape {nvec.shape} of integers in [0, nvec-1] "
+                    f"with nvec={nvec.tolist()}, got shape {arr.shape} and dtype {arr.dtype}"
+                )
+            if np.any((arr < 0) | (arr >= nvec)):
+                raise ValueError(
+                    f"action out of range: expected integers in [0, nvec-1] with "
+                    f"nvec={nvec.tolist()}, got {arr.tolist()}"
+                )
+            return arr.astype(np.int64, copy=False)
+
+        return multi
+
+    raise TypeError(f"unsupported action space {space!r}")  # pragma: no cover
+
+
+#: The render modes of every environment: "human" opens a pygame window (where a display
+#: exists), "rgb_array" returns the frame.
+RENDER_MODES = ["human", "rgb_array"]
+
+
+def env_metadata(core_cls: type[BatchedCore]) -> dict[str, Any]:
+    """Gymnasium ``metadata`` of an environment over ``core_cls``: render modes and fps."""
+    return {"render_modes": RENDER_MODES, "render_fps": core_cls.render_fps}
+
+
 class CoreEnv(gym.Env[FloatArray, Any]):
     """One system of a :class:`BatchedCore` as a Gymnasium environment.
 
@@ -280,47 +428,227 @@ class CoreEnv(gym.Env[FloatArray, Any]):
     truncates at ``core.max_steps``. Randomness comes only from ``self.np_random``, so for the
     same seed the trajectory equals the batch-of-one trajectory of the core driven by
     ``numpy.random.default_rng(seed)``.
+
+    ``step`` runs the core's single-system path (:meth:`BatchedCore.step_one`: scalar Python
+    arithmetic where the domain provides it, the same numbers as the batched step) behind one
+    action check. Stepping on after ``terminated`` or ``truncated`` warns once, as Gymnasium's
+    classic-control environments do. ``render_mode="rgb_array"`` returns the domain's frame
+    (:meth:`BatchedCore.frame`), ``"human"`` shows it in a pygame window on every step.
     """
 
-    metadata = {"render_modes": []}  # noqa: RUF012 - Gymnasium's own convention
+    metadata = {"render_modes": RENDER_MODES, "render_fps": 30}  # noqa: RUF012 - Gymnasium's own
 
-    def __init__(self, core: BatchedCore) -> None:
+    def __init__(self, core: BatchedCore, render_mode: str | None = None) -> None:
+        if render_mode is not None and render_mode not in RENDER_MODES:
+            raise ValueError(
+                f"render_mode must be None or one of {RENDER_MODES}, got {render_mode!r}"
+            )
         self.core = core
         self.observation_space = core.observation_space  # type: ignore[assignment]
         self.action_space = core.action_space
-        self._state: FloatArray | None = None
+        self.metadata = {**type(self).metadata, "render_fps": core.render_fps}
+        self.render_mode = render_mode
+        self._state: Any = None
         self._t = 0
+        self._ended = False
+        self._warned = False
+        self._path: list[FloatArray] = []
+        self._window: Any = None
+        # Bound once: the hot path pays no attribute look-ups on the core.
+        self._validate = _single_action_validator(core.action_space)
+        self._step_one = core.step_one
+        self._observe_one = core.observe_one
+        self._info_one = core.info_one
+        self._max_steps = core.max_steps
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[FloatArray, dict[str, Any]]:
         super().reset(seed=seed)
-        self._state = self.core.reset(1, self.np_random)
+        self._state = self.core.reset_one(self.np_random)
         self._t = 0
-        return self._observation(), self._info()
+        self._ended = self._warned = False
+        if self.render_mode is not None:
+            self._path = [self.core.state_row(self._state)]
+            if self.render_mode == "human":
+                self.render()
+        return self._observe_one(self._state), self._info_one(self._state)
 
     def step(self, action: Any) -> tuple[FloatArray, float, bool, bool, dict[str, Any]]:
-        if self._state is None:
+        state = self._state
+        if state is None:
             raise RuntimeError("call reset() before step()")
-        batched = self.core.validate_action(np.asarray(action)[None], 1)
-        result = self.core.step(self._state, batched, self.np_random)
-        self._state = result.state
+        if self._ended and not self._warned:
+            self._warned = True
+            gym.logger.warn(
+                "You are calling 'step()' even though this environment has already returned "
+                "terminated = True or truncated = True. You should always call 'reset()' once "
+                "you receive it -- any further steps are undefined behavior."
+            )
+        state, reward, terminated = self._step_one(state, self._validate(action), self.np_random)
+        self._state = state
         self._t += 1
-        terminated = bool(result.terminated[0])
-        truncated = not terminated and self._t >= self.core.max_steps
-        return self._observation(), float(result.reward[0]), terminated, truncated, self._info()
+        truncated = not terminated and self._t >= self._max_steps
+        if terminated or truncated:
+            self._ended = True
+        if self.render_mode is not None:
+            self._path.append(self.core.state_row(state))
+            if self.render_mode == "human":
+                self.render()
+        return self._observe_one(state), reward, terminated, truncated, self._info_one(state)
+
+    def render(self) -> NDArray[np.uint8] | None:
+        """The current frame (``"rgb_array"``), or show it in a window (``"human"``)."""
+        if self.render_mode is None:
+            gym.logger.warn(
+                "You are calling render method without specifying any render mode, e.g. "
+                'gym.make("bayesrl/...", render_mode="rgb_array")'
+            )
+            return None
+        if self._state is None:
+            raise RuntimeError("call reset() before render()")
+        frame = self._frame()
+        if self.render_mode == "rgb_array":
+            return frame
+        from bayesrl.envs.rendering import Window
+
+        if self._window is None:
+            self._window = Window(frame.shape[1], frame.shape[0], self.metadata["render_fps"])
+        self._window.show(frame)
+        return None
+
+    def _frame(self) -> NDArray[np.uint8]:
+        return self.core.frame(self._path[-1], np.stack(self._path))
+
+    def close(self) -> None:
+        if self._window is not None:
+            self._window.close()
+            self._window = None
 
     @property
     def state(self) -> FloatArray:
         """The full internal state of the system (a copy), ``state_dim``."""
         if self._state is None:
             raise RuntimeError("call reset() first")
-        return self._state[0].copy()
+        return self.core.state_row(self._state)
+
+    @state.setter
+    def state(self, row: FloatArray) -> None:
+        """Put the system in state ``row`` (``state_dim``), as one may with Gymnasium's envs."""
+        if self._state is None:
+            raise RuntimeError("call reset() before setting the state")
+        arr = np.asarray(row, dtype=np.float64)
+        expected = self.core.state_row(self._state).shape
+        if arr.shape != expected:
+            raise ValueError(f"state must have shape {expected}, got {arr.shape}")
+        self._state = self.core.from_row(arr)
+        if self.render_mode is not None:
+            self._path = [self.core.state_row(self._state)]
+
+
+class CoreVectorEnv(gym.vector.VectorEnv[FloatArray, NDArray[Any], NDArray[Any]]):
+    """``num_envs`` systems of a :class:`BatchedCore` as a native Gymnasium ``VectorEnv``.
+
+    One batched core step per ``step`` (no sub-processes, no per-env Python loop); what
+    ``gymnasium.make_vec("bayesrl/<Name>-v0", num_envs=N)`` returns. Autoreset is Gymnasium
+    1.x's ``NEXT_STEP`` mode: the step after a sub-environment terminates or truncates resets
+    it, returns its first observation with reward 0 and both flags false, and ignores its
+    action. Randomness comes only from ``self.np_random``: a seeded reset draws the start
+    states as ``core.reset(N, numpy.random.default_rng(seed))``, each step advances every
+    system with ``core.step`` and then redraws the start states of the systems due for reset
+    with ``core.reset(k, rng)``, in row order.
+
+    ``info`` holds the core's per-system quantities (:meth:`BatchedCore.info`), each with its
+    ``"_name"`` mask, as Gymnasium's vector envs do. ``render_mode="rgb_array"`` renders a
+    tuple of one frame per sub-environment.
+
+    Args:
+        core: the domain.
+        num_envs: N, the number of systems.
+        render_mode: ``None`` or ``"rgb_array"``.
+    """
+
+    metadata = {  # noqa: RUF012 - Gymnasium's own convention
+        "render_modes": ["rgb_array"],
+        "render_fps": 30,
+        "autoreset_mode": gym.vector.AutoresetMode.NEXT_STEP,
+    }
+
+    def __init__(
+        self, core: BatchedCore, num_envs: int = 1, render_mode: str | None = None
+    ) -> None:
+        if isinstance(num_envs, bool) or not isinstance(num_envs, int | np.integer) or num_envs < 1:
+            raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.core = core
+        self.num_envs = int(num_envs)
+        self.render_mode = render_mode
+        self.metadata = {**type(self).metadata, "render_fps": core.render_fps}
+        self.single_observation_space = core.observation_space
+        self.single_action_space = core.action_space
+        self.observation_space = gym.vector.utils.batch_space(core.observation_space, self.num_envs)
+        self.action_space = gym.vector.utils.batch_space(core.action_space, self.num_envs)
+        self._state: FloatArray | None = None
+        self._t = np.zeros(self.num_envs, dtype=np.int64)
+        self._autoreset = np.zeros(self.num_envs, dtype=bool)
+        self._paths: list[list[FloatArray]] = []
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[FloatArray, dict[str, Any]]:
+        super().reset(seed=seed)
+        self._state = self.core.reset(self.num_envs, self.np_random)
+        self._t[:] = 0
+        self._autoreset[:] = False
+        if self.render_mode is not None:
+            self._paths = [[row.copy()] for row in self._state]
+        return self._observation(), self._info()
+
+    def step(
+        self, actions: Any
+    ) -> tuple[FloatArray, FloatArray, NDArray[np.bool_], NDArray[np.bool_], dict[str, Any]]:
+        if self._state is None:
+            raise RuntimeError("call reset() before step()")
+        result = self.core.step(
+            self._state, self.core.validate_action(actions, self.num_envs), self.np_random
+        )
+        state, reward, terminated = result.state, result.reward, result.terminated
+        self._t += 1
+        restart = self._autoreset
+        if restart.any():
+            state[restart] = self.core.reset(int(restart.sum()), self.np_random)
+            self._t[restart] = 0
+            reward = np.where(restart, 0.0, reward)
+            terminated = terminated & ~restart
+        truncated = ~terminated & ~restart & (self._t >= self.core.max_steps)
+        self._state = state
+        self._autoreset = terminated | truncated
+        if self.render_mode is not None:
+            for i, row in enumerate(state):
+                if restart[i]:
+                    self._paths[i] = []
+                self._paths[i].append(row.copy())
+        return self._observation(), reward, terminated, truncated, self._info()
+
+    def render(self) -> tuple[NDArray[np.uint8], ...] | None:
+        """One frame per sub-environment (``"rgb_array"``)."""
+        if self.render_mode is None:
+            gym.logger.warn("You are calling render method without specifying any render mode.")
+            return None
+        if self._state is None:
+            raise RuntimeError("call reset() before render()")
+        return tuple(self.core.frame(path[-1], np.stack(path)) for path in self._paths)
 
     def _observation(self) -> FloatArray:
         assert self._state is not None
-        return self.core.observe(self._state)[0].astype(self.observation_space.dtype)
+        # A copy: some cores observe their state array itself.
+        return self.core.observe(self._state).astype(self.single_observation_space.dtype)
 
     def _info(self) -> dict[str, Any]:
         assert self._state is not None
-        return {k: v[0] for k, v in self.core.info(self._state).items()}
+        info: dict[str, Any] = {}
+        for key, value in self.core.info(self._state).items():
+            info[key] = value
+            info[f"_{key}"] = np.ones(self.num_envs, dtype=bool)
+        return info

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -9,7 +10,15 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
-from bayesrl.envs.core import BatchedCore, Controller, CoreEnv, PreferenceTask, StepResult
+from bayesrl.envs.core import (
+    BatchedCore,
+    Controller,
+    CoreEnv,
+    PreferenceTask,
+    StepResult,
+    env_metadata,
+)
+from bayesrl.envs.rendering import Canvas
 from bayesrl.utils import FloatArray, check_positive_int
 
 MIN_POSITION = -1.2
@@ -117,6 +126,72 @@ class MountainCarCore(BatchedCore):
     def features(self, obs: FloatArray) -> FloatArray:
         return mountain_car_features(obs)
 
+    # -- one system in Python floats: the same operations in the same order as ``step`` ----
+
+    render_fps: ClassVar[int] = 30  # Gymnasium's
+
+    def reset_one(self, rng: np.random.Generator) -> tuple[float, float]:
+        x, v = self.reset(1, rng)[0].tolist()
+        return x, v
+
+    def step_one(
+        self, state: tuple[float, float], action: Any, rng: np.random.Generator
+    ) -> tuple[tuple[float, float], float, bool]:
+        x, v = state
+        push = 2.0 * action - 1.0
+        v = min(max(v + push * FORCE - GRAVITY * math.cos(3.0 * x), -MAX_SPEED), MAX_SPEED)
+        x = min(max(x + v, MIN_POSITION), MAX_POSITION)
+        if x == MIN_POSITION and v < 0.0:
+            v = 0.0
+        return (x, v), -1.0, x >= self.goal_position
+
+    def observe_one(self, state: tuple[float, float]) -> FloatArray:
+        return np.array(state)
+
+    def info_one(self, state: tuple[float, float]) -> dict[str, Any]:
+        return {}
+
+    def state_row(self, state: tuple[float, float]) -> FloatArray:
+        return np.array(state)
+
+    def from_row(self, row: FloatArray) -> tuple[float, float]:
+        return tuple(np.asarray(row, dtype=np.float64).tolist())
+
+    def frame(self, state: FloatArray, path: FloatArray | None = None) -> NDArray[np.uint8]:
+        """The valley y = 0.45·sin(3x) + 0.55, the car (black, grey wheels) tilted with the
+        slope, and the goal flag (yellow) at ``goal_position``, as Gymnasium draws them."""
+        scale = 600 / (MAX_POSITION - MIN_POSITION)
+        canvas = Canvas(600, 400, scale, origin=(MIN_POSITION, 0.0), anchor=(0.0, 400.0))
+
+        def height(x: float) -> float:
+            return 0.45 * math.sin(3 * x) + 0.55
+
+        hill = [(x, height(x)) for x in np.linspace(MIN_POSITION, MAX_POSITION, 100)]
+        canvas.polygon([(MIN_POSITION, 0.0), *hill, (MAX_POSITION, 0.0)], (200, 225, 180))
+        canvas.polyline(hill, (0, 0, 0), 2)
+        flag_x, flag_y = self.goal_position, height(self.goal_position)
+        canvas.line((flag_x, flag_y), (flag_x, flag_y + 0.1), (0, 0, 0), 2)
+        canvas.polygon(
+            [(flag_x, flag_y + 0.1), (flag_x, flag_y + 0.075), (flag_x + 0.05, flag_y + 0.0875)],
+            (204, 204, 0),
+        )
+        x = float(state[0])
+        angle = math.atan(1.35 * math.cos(3 * x))  # the slope dy/dx of the valley
+        c, s = math.cos(angle), math.sin(angle)
+        clearance = 10 / scale
+        base = np.array([x, height(x)]) + clearance * np.array([-s, c])
+
+        def body(u: float, w: float) -> tuple[float, float]:
+            return float(base[0] + c * u - s * w), float(base[1] + s * u + c * w)
+
+        half, tall = 20 / scale, 20 / scale
+        canvas.polygon(
+            [body(-half, 0), body(-half, tall), body(half, tall), body(half, 0)], (0, 0, 0)
+        )
+        for u in (-half * 0.6, half * 0.6):
+            canvas.circle(body(u, 0.0), 5, (128, 128, 128))
+        return canvas.to_array()
+
     def observation_box(self) -> tuple[FloatArray, FloatArray]:
         """The state bounds: x ∈ [−1.2, 0.6], v ∈ [−0.07, 0.07]."""
         return np.array([MIN_POSITION, -MAX_SPEED]), np.array([MAX_POSITION, MAX_SPEED])
@@ -171,9 +246,16 @@ class MountainCarEnv(CoreEnv):
 
     - ``max_steps`` (int, default 400): episode cap (thesis sec. 5.3.2).
     - ``goal_position`` (float, default 0.5): the goal line.
+    - ``render_mode`` (``None``, ``"rgb_array"`` or ``"human"``).
 
     The policy features φ(s) are :func:`mountain_car_features`.
     """
 
-    def __init__(self, max_steps: int = 400, goal_position: float = 0.5) -> None:
-        super().__init__(MountainCarCore(max_steps=max_steps, goal_position=goal_position))
+    metadata = env_metadata(MountainCarCore)
+
+    def __init__(
+        self, max_steps: int = 400, goal_position: float = 0.5, render_mode: str | None = None
+    ) -> None:
+        super().__init__(
+            MountainCarCore(max_steps=max_steps, goal_position=goal_position), render_mode
+        )

@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import itertools
+import math
 from typing import Any, ClassVar
 
 import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
-from bayesrl.envs.core import BatchedCore, Controller, CoreEnv, StepResult
+from bayesrl.envs.core import BatchedCore, Controller, CoreEnv, StepResult, env_metadata
+from bayesrl.envs.rendering import Canvas
 from bayesrl.utils import FloatArray, check_nonnegative, check_positive, check_positive_int
 
 N_LINKS = 3
@@ -83,6 +86,7 @@ class PlanarArmCore(BatchedCore):
         if np.linalg.norm(target_arr) > N_LINKS:
             raise ValueError(f"target must lie within reach (norm <= 3), got {target!r}")
         self.target = target_arr
+        self._target_x, self._target_y = float(target_arr[0]), float(target_arr[1])
         self.goal_radius = check_positive("goal_radius", goal_radius)
         self.goal_reward = check_nonnegative("goal_reward", goal_reward)
         self.dt = check_positive("dt", dt)
@@ -114,6 +118,74 @@ class PlanarArmCore(BatchedCore):
 
     def observe(self, state: FloatArray) -> FloatArray:
         return np.concatenate([state, tip_position(state[:, :3]) - self.target], axis=1)
+
+    # -- one system in Python floats: the same operations in the same order as ``step`` ----
+    # The single-system state is the 6 state variables plus the tip (x, y) they imply.
+
+    render_fps: ClassVar[int] = 20  # 1 / dt at the default dt
+
+    @staticmethod
+    def _tip_one(a1: float, a2: float, a3: float) -> tuple[float, float]:
+        b2 = a1 + a2
+        b3 = b2 + a3
+        return (
+            math.cos(a1) + math.cos(b2) + math.cos(b3),
+            math.sin(a1) + math.sin(b2) + math.sin(b3),
+        )
+
+    def reset_one(self, rng: np.random.Generator) -> tuple[float, ...]:
+        row = self.reset(1, rng)[0].tolist()
+        return (*row, *self._tip_one(row[0], row[1], row[2]))
+
+    def step_one(
+        self, state: tuple[float, ...], action: Any, rng: np.random.Generator
+    ) -> tuple[tuple[float, ...], float, bool]:
+        a1, a2, a3, v1, v2, v3 = state[:6]
+        u1, u2, u3 = action.tolist()
+        damping, dt, two_pi = self.damping, self.dt, 2 * math.pi
+        v1 = damping * v1 + dt * (2.0 * u1 - 1.0)
+        v2 = damping * v2 + dt * (2.0 * u2 - 1.0)
+        v3 = damping * v3 + dt * (2.0 * u3 - 1.0)
+        a1 = (a1 + dt * v1 + math.pi) % two_pi - math.pi
+        a2 = (a2 + dt * v2 + math.pi) % two_pi - math.pi
+        a3 = (a3 + dt * v3 + math.pi) % two_pi - math.pi
+        tx, ty = self._tip_one(a1, a2, a3)
+        dx, dy = tx - self._target_x, ty - self._target_y
+        distance = math.sqrt(dx * dx + dy * dy)
+        reached = distance <= self.goal_radius
+        reward = -distance + (self.goal_reward if reached else 0.0)
+        return (a1, a2, a3, v1, v2, v3, tx, ty), reward, reached
+
+    def observe_one(self, state: tuple[float, ...]) -> FloatArray:
+        return np.array((*state[:6], state[6] - self._target_x, state[7] - self._target_y))
+
+    def info_one(self, state: tuple[float, ...]) -> dict[str, Any]:
+        return {"tip": np.array(state[6:8])}
+
+    def state_row(self, state: tuple[float, ...]) -> FloatArray:
+        return np.array(state[:6])
+
+    def from_row(self, row: FloatArray) -> tuple[float, ...]:
+        values = np.asarray(row, dtype=np.float64).tolist()
+        return (*values, *self._tip_one(values[0], values[1], values[2]))
+
+    def frame(self, state: FloatArray, path: FloatArray | None = None) -> NDArray[np.uint8]:
+        """The arm from its base (grey links, yellow joints, blue tip) and the goal disc
+        (green) around the target, the tip's path in light blue."""
+        canvas = Canvas(500, 500, scale=500 / 6.6)
+        canvas.circle((0.0, 0.0), 3.0 * canvas.scale, (235, 235, 235))  # the reach
+        canvas.circle(self.target, max(4.0, self.goal_radius * canvas.scale), (60, 180, 75))
+        if path is not None and len(path) > 1:
+            canvas.polyline(tip_position(path[:, :3]), (150, 190, 240), 2)
+        absolute = np.cumsum(np.asarray(state[:3], dtype=float))
+        joints = np.concatenate(
+            [np.zeros((1, 2)), np.cumsum(np.stack([np.cos(absolute), np.sin(absolute)], 1), 0)]
+        )
+        for start, end in itertools.pairwise(joints):
+            canvas.bar(start, end, 0.12, (90, 90, 90))
+            canvas.circle(start, 7, (230, 190, 30))
+        canvas.circle(joints[-1], 6, (30, 80, 200))
+        return canvas.to_array()
 
     def features(self, obs: FloatArray) -> FloatArray:
         return planar_arm_features(obs)
@@ -179,9 +251,12 @@ class PlanarArmEnv(CoreEnv):
     - ``dt`` (float, default 0.05), ``damping`` (float, default 0.9) (ours).
     - ``max_steps`` (int, default 200).
     - ``init_noise`` (float, default 0.1, ours).
+    - ``render_mode`` (``None``, ``"rgb_array"`` or ``"human"``).
 
     The policy features φ(s) are :func:`planar_arm_features`.
     """
 
-    def __init__(self, **kwargs: Any) -> None:
-        super().__init__(PlanarArmCore(**kwargs))
+    metadata = env_metadata(PlanarArmCore)
+
+    def __init__(self, render_mode: str | None = None, **kwargs: Any) -> None:
+        super().__init__(PlanarArmCore(**kwargs), render_mode)
