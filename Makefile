@@ -8,6 +8,9 @@ CONSTRAINTS := constraints.txt
 # PyTensor links BLAS only when told where: Debian's OpenBLAS and this flag.
 PYTENSOR_BLAS := blas__ldflags=-lopenblas
 PYTEST_ARGS ?= -n 2
+# pip stays quiet (--quiet keeps its errors and warnings): no version or root-user notices.
+export PIP_DISABLE_PIP_VERSION_CHECK := 1
+export PIP_ROOT_USER_ACTION := ignore
 
 .PHONY: install test demo lint bench clean
 
@@ -17,7 +20,7 @@ $(STAMP): pyproject.toml $(CONSTRAINTS) scripts/install_blas.sh
 	bash scripts/install_blas.sh
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -c $(CONSTRAINTS) -e '.[dev,distributed,baselines]'
+	$(BIN)/python -m pip install --quiet -c $(CONSTRAINTS) -e '.[dev,distributed,baselines,render]'
 	$(BIN)/python scripts/write_pytensor_flags.py "$(PYTENSOR_BLAS)"
 	$(BIN)/python -c "import pytensor; assert 'openblas' in pytensor.config.blas__ldflags, pytensor.config.blas__ldflags"
 	touch $(STAMP)

@@ -13,5 +13,14 @@ sudo_cmd=""
 if [ "$(id -u)" -ne 0 ]; then
     sudo_cmd="sudo"
 fi
-$sudo_cmd apt-get update -qq
-DEBIAN_FRONTEND=noninteractive $sudo_cmd apt-get install -y -qq libopenblas-dev
+# Quiet when it works; on failure, everything apt and dpkg said goes to stderr.
+log=$(mktemp)
+trap 'rm -f "$log"' EXIT
+echo "install_blas: installing libopenblas-dev with apt-get"
+if ! { $sudo_cmd apt-get update -qq &&
+       DEBIAN_FRONTEND=noninteractive $sudo_cmd apt-get install -y -qq libopenblas-dev; } \
+       >"$log" 2>&1; then
+    cat "$log" >&2
+    echo "install_blas: apt-get failed (its output is above)" >&2
+    exit 1
+fi

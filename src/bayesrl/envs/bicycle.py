@@ -333,13 +333,19 @@ class BicycleCore(BatchedCore):
     def frame(self, state: FloatArray, path: FloatArray | None = None) -> NDArray[np.uint8]:
         """The bicycle seen from above, and how far it has come.
 
-        Left, a 12 m square around the bicycle: the tracks of the front (orange) and back
-        (grey) tyres, the frame (black), the front wheel turned by the handlebar angle (red),
-        the direction of the goal (a green arrow) and the lean ω as a bar across the frame
-        (blue; full length at the fall angle). Right, the whole ride from the start (origin)
-        to the goal (green disc), with the back tyre's track (grey).
+        Left, a 6 m square around the bicycle on a 1 m ground grid: the tracks of the front
+        (orange) and back (grey) tyres, the frame (black), the front wheel turned by the
+        handlebar angle (red), the direction of the goal (a green arrow) and the lean ω as a
+        bar across the frame (blue; full length at the fall angle). Right, the whole ride from
+        the start (origin) to the goal (green disc), with the back tyre's track (grey).
         """
-        canvas = Canvas(800, 400, scale=400 / 12.0, origin=state[[X_B, Y_B]], anchor=(200, 200))
+        canvas = Canvas(800, 400, scale=400 / 6.0, origin=state[[X_B, Y_B]], anchor=(200, 200))
+        # A 1 m ground grid, so that riding shows as the ground moving past.
+        cx, cy = float(state[X_B]), float(state[Y_B])
+        for k in range(-4, 5):
+            gx, gy = math.floor(cx) + k, math.floor(cy) + k
+            canvas.line((gx, cy - 4), (gx, cy + 4), (225, 225, 225))
+            canvas.line((cx - 4, gy), (cx + 4, gy), (225, 225, 225))
         if path is not None and len(path) > 1:
             canvas.polyline(path[:, [X_B, Y_B]], (150, 150, 150), 2)
             canvas.polyline(path[:, [X_F, Y_F]], (240, 150, 40), 2)

@@ -127,18 +127,19 @@ class CartPoleCore(BatchedCore):
             HALF_LENGTH * (4.0 / 3.0 - MASS_POLE * np.square(costheta) / TOTAL_MASS)
         )
         xacc = temp - POLEMASS_LENGTH * thetaacc * costheta / TOTAL_MASS
-        x = x + TAU * x_dot
-        x_dot = x_dot + TAU * xacc
-        theta = theta + TAU * theta_dot
-        theta_dot = theta_dot + TAU * thetaacc
-        t = t + 1.0
-        failed = self.terminal(np.stack([x, x_dot, theta, theta_dot], axis=-1))
+        # Written column by column into one array (no stacking copies).
+        next_state = np.empty_like(state)
+        x = np.add(x, TAU * x_dot, out=next_state[:, 0])
+        np.add(x_dot, TAU * xacc, out=next_state[:, 1])
+        theta = np.add(theta, TAU * theta_dot, out=next_state[:, 2])
+        np.add(theta_dot, TAU * thetaacc, out=next_state[:, 3])
+        t = np.add(t, 1.0, out=next_state[:, 4])
+        failed = (np.abs(x) > X_THRESHOLD) | (np.abs(theta) > THETA_THRESHOLD)  # terminal()
         cost = self.angle_cost * theta**2 + self.position_cost * x**2
         if self.reward_mode == "balance":
             reward = 1.0 - cost + np.where(~failed & (t == self.max_steps), self.bonus, 0.0)
         else:
             reward = -cost - np.where(failed, self.fall_penalty, 0.0)
-        next_state = np.stack([x, x_dot, theta, theta_dot, t], axis=-1)
         return StepResult(next_state, reward, failed)
 
     def observe(self, state: FloatArray) -> FloatArray:
