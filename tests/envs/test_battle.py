@@ -182,8 +182,10 @@ def test_check_env_with_rendering_and_seeded_determinism() -> None:
         env.action_space.seed(seed)
         out = [obs]
         for _ in range(20):
-            obs, reward, *_ = env.step(env.action_space.sample())
+            obs, reward, terminated, truncated, _ = env.step(env.action_space.sample())
             out.append(np.append(obs, reward))
+            if terminated or truncated:
+                obs, _ = env.reset()
         return out
 
     first, again, other = run(8), run(8), run(9)

@@ -100,14 +100,19 @@ def test_continuous_cartpole_takes_a_scalar_or_a_shape_1_action() -> None:
         env.step(float("nan"))
 
 
-def test_stepping_past_the_end_warns_once_per_episode() -> None:
-    env = gym.make("bayesrl/MountainCar-v0", max_steps=2).unwrapped
+def test_stepping_past_termination_warns_once_per_episode() -> None:
+    """As Gymnasium's classic-control envs: a warning on the first step after ``terminated``;
+    none past ``truncated`` (a time limit, after which the dynamics stay defined)."""
+    env = gym.make("bayesrl/MountainCar-v0", max_steps=2, goal_position=0.45).unwrapped
     env.reset(seed=0)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         env.step(1)
         assert env.step(1)[3]  # truncated
-    with pytest.warns(UserWarning, match="already returned terminated = True or truncated"):
+        env.step(1)  # silent past truncation
+        env.state = np.array([0.44, 0.02])
+        assert env.step(1)[2]  # terminated
+    with pytest.warns(UserWarning, match="already returned terminated = True"):
         env.step(1)
     with warnings.catch_warnings():
         warnings.simplefilter("error")

@@ -431,8 +431,10 @@ class CoreEnv(gym.Env[FloatArray, Any]):
 
     ``step`` runs the core's single-system path (:meth:`BatchedCore.step_one`: scalar Python
     arithmetic where the domain provides it, the same numbers as the batched step) behind one
-    action check. Stepping on after ``terminated`` or ``truncated`` warns once, as Gymnasium's
-    classic-control environments do. ``render_mode="rgb_array"`` returns the domain's frame
+    action check. Stepping on after ``terminated`` warns once per episode, as Gymnasium's
+    classic-control environments do; past ``truncated`` the dynamics stay defined and, as
+    with Gymnasium's ``TimeLimit``, stepping on is silent (the PPO baseline trains past the
+    core's cap). ``render_mode="rgb_array"`` returns the domain's frame
     (:meth:`BatchedCore.frame`), ``"human"`` shows it in a pygame window on every step.
     """
 
@@ -482,14 +484,14 @@ class CoreEnv(gym.Env[FloatArray, Any]):
             self._warned = True
             gym.logger.warn(
                 "You are calling 'step()' even though this environment has already returned "
-                "terminated = True or truncated = True. You should always call 'reset()' once "
-                "you receive it -- any further steps are undefined behavior."
+                "terminated = True. You should always call 'reset()' once you receive "
+                "'terminated = True' -- any further steps are undefined behavior."
             )
         state, reward, terminated = self._step_one(state, self._validate(action), self.np_random)
         self._state = state
         self._t += 1
         truncated = not terminated and self._t >= self._max_steps
-        if terminated or truncated:
+        if terminated:
             self._ended = True
         if self.render_mode is not None:
             self._path.append(self.core.state_row(state))
