@@ -1198,15 +1198,23 @@ def render_battle(
     h, w = round(core.map.height * scale), round(core.map.width * scale)
     image = np.empty((h, w, 3), dtype=np.uint8)
     image[:] = _GROUND
-    rows, cols = np.mgrid[0:h, 0:w]
     x, y = (p[0] * scale for p in core.positions(state))
     frac = (core.hp(state) / core.hp_max)[0]
-
-    def paint(shape: BoolArray, colour: tuple[int, int, int]) -> None:
-        image[shape] = colour
+    # Every shape of a unit lies within 1.2 tiles of its centre: paint in that window only.
+    margin = 1.5 * scale + 2
 
     for k, kind in enumerate(core.unit_types):
         cx, cy = x[k], y[k]
+        r0, r1 = max(0, math.floor(cy - margin)), min(h, math.ceil(cy + margin))
+        c0, c1 = max(0, math.floor(cx - margin)), min(w, math.ceil(cx + margin))
+        if r0 >= r1 or c0 >= c1:
+            continue
+        window = image[r0:r1, c0:c1]
+        rows, cols = np.mgrid[r0:r1, c0:c1]
+
+        def paint(shape: BoolArray, colour: tuple[int, int, int], window=window) -> None:
+            window[shape] = colour
+
         dx, dy = cols + 0.5 - cx, rows + 0.5 - cy
         if frac[k] <= 0:
             paint(dx**2 + dy**2 <= (0.2 * scale) ** 2, _DEAD)
