@@ -339,6 +339,8 @@ class BicycleCore(BatchedCore):
         bar across the frame (blue; full length at the fall angle). Right, the whole ride from
         the start (origin) to the goal (green disc), with the back tyre's track (grey).
         """
+        if path is not None and len(path) > 2000:  # at most ~2000 track points to draw
+            path = np.vstack([path[:: len(path) // 1000], path[-1:]])
         canvas = Canvas(800, 400, scale=400 / 6.0, origin=state[[X_B, Y_B]], anchor=(200, 200))
         # A 1 m ground grid, so that riding shows as the ground moving past.
         cx, cy = float(state[X_B]), float(state[Y_B])

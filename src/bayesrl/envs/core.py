@@ -411,6 +411,30 @@ def _single_action_validator(space: spaces.Space[Any]) -> Callable[[Any], Any]:
     raise TypeError(f"unsupported action space {space!r}")  # pragma: no cover
 
 
+class _Path:
+    """The states of the running episode, for frames that draw the way travelled.
+
+    Appends in amortised constant time into a doubling array, so rendering every step of a
+    long episode (the bicycle's 30,000) stays linear in its length.
+    """
+
+    def __init__(self, first: FloatArray) -> None:
+        self._rows = np.empty((64, len(first)))
+        self._rows[0] = first
+        self._n = 1
+
+    def append(self, row: FloatArray) -> None:
+        if self._n == len(self._rows):
+            self._rows = np.concatenate([self._rows, np.empty_like(self._rows)])
+        self._rows[self._n] = row
+        self._n += 1
+
+    def frame(self, core: BatchedCore) -> NDArray[np.uint8]:
+        """``core.frame`` of the last state, with the path so far."""
+        path = self._rows[: self._n]
+        return core.frame(path[-1], path)
+
+
 #: The render modes of every environment: "human" opens a pygame window (where a display
 #: exists), "rgb_array" returns the frame.
 RENDER_MODES = ["human", "rgb_array"]
@@ -454,7 +478,7 @@ class CoreEnv(gym.Env[FloatArray, Any]):
         self._t = 0
         self._ended = False
         self._warned = False
-        self._path: list[FloatArray] = []
+        self._path: _Path | None = None
         self._window: Any = None
         # Bound once: the hot path pays no attribute look-ups on the core.
         self._validate = _single_action_validator(core.action_space)
@@ -471,7 +495,7 @@ class CoreEnv(gym.Env[FloatArray, Any]):
         self._t = 0
         self._ended = self._warned = False
         if self.render_mode is not None:
-            self._path = [self.core.state_row(self._state)]
+            self._path = _Path(self.core.state_row(self._state))
             if self.render_mode == "human":
                 self.render()
         return self._observe_one(self._state), self._info_one(self._state)
@@ -493,7 +517,7 @@ class CoreEnv(gym.Env[FloatArray, Any]):
         truncated = not terminated and self._t >= self._max_steps
         if terminated:
             self._ended = True
-        if self.render_mode is not None:
+        if self._path is not None:
             self._path.append(self.core.state_row(state))
             if self.render_mode == "human":
                 self.render()
@@ -520,7 +544,8 @@ class CoreEnv(gym.Env[FloatArray, Any]):
         return None
 
     def _frame(self) -> NDArray[np.uint8]:
-        return self.core.frame(self._path[-1], np.stack(self._path))
+        assert self._path is not None
+        return self._path.frame(self.core)
 
     def close(self) -> None:
         if self._window is not None:
@@ -545,7 +570,7 @@ class CoreEnv(gym.Env[FloatArray, Any]):
             raise ValueError(f"state must have shape {expected}, got {arr.shape}")
         self._state = self.core.from_row(arr)
         if self.render_mode is not None:
-            self._path = [self.core.state_row(self._state)]
+            self._path = _Path(self.core.state_row(self._state))
 
 
 class CoreVectorEnv(gym.vector.VectorEnv[FloatArray, NDArray[Any], NDArray[Any]]):
@@ -594,7 +619,7 @@ class CoreVectorEnv(gym.vector.VectorEnv[FloatArray, NDArray[Any], NDArray[Any]]
         self._state: FloatArray | None = None
         self._t = np.zeros(self.num_envs, dtype=np.int64)
         self._autoreset = np.zeros(self.num_envs, dtype=bool)
-        self._paths: list[list[FloatArray]] = []
+        self._paths: list[_Path] = []
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -604,7 +629,7 @@ class CoreVectorEnv(gym.vector.VectorEnv[FloatArray, NDArray[Any], NDArray[Any]]
         self._t[:] = 0
         self._autoreset[:] = False
         if self.render_mode is not None:
-            self._paths = [[row.copy()] for row in self._state]
+            self._paths = [_Path(row) for row in self._state]
         return self._observation(), self._info()
 
     def step(
@@ -629,8 +654,9 @@ class CoreVectorEnv(gym.vector.VectorEnv[FloatArray, NDArray[Any], NDArray[Any]]
         if self.render_mode is not None:
             for i, row in enumerate(state):
                 if restart[i]:
-                    self._paths[i] = []
-                self._paths[i].append(row.copy())
+                    self._paths[i] = _Path(row)
+                else:
+                    self._paths[i].append(row)
         return self._observation(), reward, terminated, truncated, self._info()
 
     def render(self) -> tuple[NDArray[np.uint8], ...] | None:
@@ -640,7 +666,7 @@ class CoreVectorEnv(gym.vector.VectorEnv[FloatArray, NDArray[Any], NDArray[Any]]
             return None
         if self._state is None:
             raise RuntimeError("call reset() before render()")
-        return tuple(self.core.frame(path[-1], np.stack(path)) for path in self._paths)
+        return tuple(path.frame(self.core) for path in self._paths)
 
     def _observation(self) -> FloatArray:
         assert self._state is not None
