@@ -367,15 +367,23 @@ def _single_action_validator(space: spaces.Space[Any]) -> Callable[[Any], Any]:
         expected_box = f"finite floats in [{low_b.tolist()}, {high_b.tolist()}]"
 
         def box(action: Any) -> FloatArray:
-            arr = np.asarray(action)
-            if arr.dtype.kind not in "iuf" or not (
-                arr.shape == shape or (scalar_ok and arr.shape == ())
-            ):
-                raise ValueError(
-                    f"action must be {accepted} of {expected_box}, got shape {arr.shape} "
-                    f"and dtype {arr.dtype}"
-                )
-            arr = arr.astype(np.float64, copy=False).reshape(shape)
+            if scalar_ok and (type(action) is float or type(action) is int):
+                v = float(action)
+                if lo <= v <= hi:  # false for NaN
+                    return np.array((v,))
+                raise ValueError(f"action out of range: expected {expected_box}, got {[v]}")
+            if type(action) is np.ndarray and action.dtype == np.float64 and action.shape == shape:
+                arr = action  # what a policy returns: no conversion
+            else:
+                arr = np.asarray(action)
+                if arr.dtype.kind not in "iuf" or not (
+                    arr.shape == shape or (scalar_ok and arr.shape == ())
+                ):
+                    raise ValueError(
+                        f"action must be {accepted} of {expected_box}, got shape {arr.shape} "
+                        f"and dtype {arr.dtype}"
+                    )
+                arr = arr.astype(np.float64, copy=False).reshape(shape)
             if scalar_ok:
                 v = float(arr[0])
                 ok = lo <= v <= hi  # false for NaN
