@@ -656,7 +656,7 @@ class CoreVectorEnv(gym.vector.VectorEnv[FloatArray, NDArray[Any], NDArray[Any]]
             self._t[restart] = 0
             reward = np.where(restart, 0.0, reward)
             terminated = terminated & ~restart
-        truncated = ~terminated & ~restart & (self._t >= self.core.max_steps)
+        truncated = (self._t >= self.core.max_steps) & ~terminated  # reset rows have t = 0
         self._state = state
         self._autoreset = terminated | truncated
         if self.render_mode is not None:
