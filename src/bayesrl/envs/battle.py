@@ -127,7 +127,7 @@ from gymnasium import spaces
 from numpy.typing import NDArray
 from tqdm.auto import tqdm
 
-from bayesrl.envs.core import BatchedCore, Controller, CoreEnv, StepResult
+from bayesrl.envs.core import BatchedCore, Controller, CoreEnv, StepResult, env_metadata
 from bayesrl.utils import (
     FloatArray,
     IntArray,
@@ -676,6 +676,12 @@ class BattleCore(BatchedCore):
     def info(self, state: FloatArray) -> dict[str, FloatArray]:
         return {"won": self.won(state).astype(np.float64)}
 
+    render_fps: ClassVar[int] = 4
+
+    def frame(self, state: FloatArray, path: FloatArray | None = None) -> NDArray[np.uint8]:
+        """:func:`render_battle` of one state."""
+        return render_battle(self, state)
+
     def reference_controller(self) -> Controller:
         """:func:`role_script`: the natural roles, as fixed orders from the observation."""
 
@@ -1192,15 +1198,23 @@ def render_battle(
     h, w = round(core.map.height * scale), round(core.map.width * scale)
     image = np.empty((h, w, 3), dtype=np.uint8)
     image[:] = _GROUND
-    rows, cols = np.mgrid[0:h, 0:w]
     x, y = (p[0] * scale for p in core.positions(state))
     frac = (core.hp(state) / core.hp_max)[0]
-
-    def paint(shape: BoolArray, colour: tuple[int, int, int]) -> None:
-        image[shape] = colour
+    # Every shape of a unit lies within 1.2 tiles of its centre: paint in that window only.
+    margin = 1.5 * scale + 2
 
     for k, kind in enumerate(core.unit_types):
         cx, cy = x[k], y[k]
+        r0, r1 = max(0, math.floor(cy - margin)), min(h, math.ceil(cy + margin))
+        c0, c1 = max(0, math.floor(cx - margin)), min(w, math.ceil(cx + margin))
+        if r0 >= r1 or c0 >= c1:
+            continue
+        window = image[r0:r1, c0:c1]
+        rows, cols = np.mgrid[r0:r1, c0:c1]
+
+        def paint(shape: BoolArray, colour: tuple[int, int, int], window=window) -> None:
+            window[shape] = colour
+
         dx, dy = cols + 0.5 - cx, rows + 0.5 - cy
         if frac[k] <= 0:
             paint(dx**2 + dy**2 <= (0.2 * scale) ** 2, _DEAD)
@@ -1259,21 +1273,17 @@ class BattleEnv(CoreEnv):
 
     ``map`` (1–5 or a :class:`BattleMap`), ``cycles_per_epoch`` (50), ``max_epochs`` (100),
     ``damage_weight``, ``kill_bonus``, ``win_bonus``, ``sight_radius`` (12), ``jitter``
-    (0.5), ``substep_cycles`` (5), ``render_mode`` (``None`` or ``"rgb_array"``). Set
-    :attr:`role_colors` (one RGB per friendly unit) to colour friendly units by role.
+    (0.5), ``substep_cycles`` (5), ``render_mode`` (``None``, ``"rgb_array"`` or
+    ``"human"``). Set :attr:`role_colors` (one RGB per friendly unit) to colour friendly units
+    by role.
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 4}  # noqa: RUF012
+    metadata = env_metadata(BattleCore)
 
     def __init__(self, render_mode: str | None = None, **kwargs: Any) -> None:
-        super().__init__(BattleCore(**kwargs))
-        if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        self.render_mode = render_mode
+        super().__init__(BattleCore(**kwargs), render_mode)
         self.role_colors: Sequence[tuple[int, int, int]] | None = None
 
-    def render(self) -> NDArray[np.uint8] | None:
-        if self.render_mode is None:
-            return None
+    def _frame(self) -> NDArray[np.uint8]:
         assert isinstance(self.core, BattleCore)
         return render_battle(self.core, self.state, self.role_colors)
