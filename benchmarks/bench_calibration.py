@@ -20,7 +20,8 @@ Per quantity: the χ² (``--bins`` bins) and KS p-values of the rank uniformity 
 Bonferroni-corrected over the quantity's components, for the sampler as it is and for the
 same draws shifted by one posterior sd (the negative control); the number of simulations,
 wall time and load average. Rank histograms (pooled over components, with the 99% band of
-the bin counts of independent uniform ranks) are saved under ``--out`` (one PNG per model).
+the bin counts of independent uniform ranks) are saved under ``--out`` (one PNG per model),
+with the truths and thinned draws (one ``.npz`` per model) for further analysis.
 
 Run: ``.venv/bin/python benchmarks/bench_calibration.py`` (``--quick`` for a smoke run).
 """
@@ -116,7 +117,10 @@ def report(model: str, sims: Simulations, bins: int, out: Path) -> None:
     path = out / f"sbc_{model}.png"
     fig.savefig(path, dpi=110)
     plt.close(fig)
-    print(f"  histograms: {path}")
+    arrays = {f"truth_{k}": v for k, v in sims.truths.items()}
+    arrays.update({f"draws_{k}": v for k, v in sims.draws.items()})
+    np.savez_compressed(out / f"sbc_{model}.npz", **arrays)
+    print(f"  histograms: {path} (truths and thinned draws: {path.with_suffix('.npz')})")
 
 
 def mixture(args: argparse.Namespace) -> Simulations:
