@@ -70,6 +70,18 @@ def load() -> str:
     return "load " + "/".join(f"{x:.1f}" for x in os.getloadavg())
 
 
+def progress(model: str) -> Any:
+    start = time.perf_counter()
+
+    def tick(done: int) -> None:
+        if done % 10 == 0:
+            print(
+                f"  {model}: {done} done, {time.perf_counter() - start:.0f} s, {load()}", flush=True
+            )
+
+    return tick
+
+
 def report(model: str, sims: Simulations, bins: int, out: Path) -> None:
     """Print the p-values of every quantity (sampler as is, and shifted by 1 sd); save PNG."""
     ranks = sims.ranks()
@@ -134,6 +146,7 @@ def mixture(args: argparse.Namespace) -> Simulations:
         args.mixture_sims,
         args.draws,
         seed=args.seed,
+        progress=progress("mixture"),
     )
 
 
@@ -159,6 +172,7 @@ def preference(args: argparse.Namespace) -> Simulations:
         args.preference_sims,
         args.draws,
         seed=args.seed,
+        progress=progress("preference"),
     )
 
 
