@@ -183,7 +183,7 @@ def main() -> None:
     parser.add_argument("--preference-sims", type=int, default=100)
     parser.add_argument("--draws", type=int, default=99, help="L, thinned draws per fit")
     parser.add_argument("--bins", type=int, default=10)
-    parser.add_argument("--tasks", type=int, default=8)
+    parser.add_argument("--tasks", type=int, default=6)
     parser.add_argument("--dim", type=int, default=2)
     parser.add_argument("--queries", type=int, default=10)
     parser.add_argument("--expert-sims", type=int, default=64)
