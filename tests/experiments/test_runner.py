@@ -17,7 +17,7 @@ import pytest
 from bayesrl.experiments.base import apply_settings
 from bayesrl.experiments.registry import get_experiment
 from bayesrl.experiments.runner import cell_rng, run_experiment
-from bayesrl.experiments.store import mean_interval
+from bayesrl.reports.statistics import iqm, stratified_bootstrap_interval
 
 FAST = {"env": "cartpole", "episodes": 24, "eval_every": 8, "eval_episodes": 3}
 #: BO cells at a small budget: a short horizon and a small L-BFGS-B budget.
@@ -53,9 +53,12 @@ def test_outputs_and_their_shape(tmp_path: Path) -> None:
     rows = [line.split(",") for line in lines[1:]]
     values = [float(r[4]) for r in rows if r[1] == "cma-es" and r[3] == "24.0"]
     assert len(values) == 2
-    mean, low, high = mean_interval(values)
-    assert curve[-1]["mean"] == pytest.approx(mean)
+    assert curve[-1]["mean"] == pytest.approx(np.mean(values))
+    assert curve[-1]["iqm"] == pytest.approx(iqm(values))
+    low, high = stratified_bootstrap_interval(values)
     assert (curve[-1]["ci95_low"], curve[-1]["ci95_high"]) == pytest.approx((low, high))
+    assert min(values) <= low <= high <= max(values)
+    assert "stratified-bootstrap" in summary["algorithms"]["cma-es"]["interval"]
     assert set(summary["wall_time_per_cell"]) == {
         "random-search/run0",
         "random-search/run1",
@@ -65,15 +68,6 @@ def test_outputs_and_their_shape(tmp_path: Path) -> None:
     assert summary["versions"]["numpy"] == np.__version__
     assert "incumbent" in summary["value_definition"]
     assert summary["headline"]["threshold"] == 1000.0
-
-
-def test_mean_interval_by_hand() -> None:
-    mean, low, high = mean_interval([1.0, 2.0, 3.0])
-    # t_{0.975, 2} = 4.302653, sd = 1, n = 3
-    assert mean == 2.0
-    assert high - mean == pytest.approx(4.302653 / np.sqrt(3), rel=1e-6)
-    assert mean - low == pytest.approx(high - mean)
-    assert mean_interval([5.0]) == (5.0, 5.0, 5.0)
 
 
 def test_cell_seeds_come_from_seed_sequence_spawn() -> None:

@@ -123,7 +123,7 @@ def _print_report(report: RunReport) -> None:
 def _results_table(summary: dict[str, Any]) -> str:
     headline = summary.get("headline", {})
     lines = [
-        f"{'algorithm':<16}{'runs':>5}{'final mean':>13}{'95% interval':>22}"
+        f"{'algorithm':<16}{'runs':>5}{'final mean':>13}{'final IQM':>12}{'95% interval':>22}"
         f"{'solved at (median)':>21}{'solved runs':>13}"
     ]
     for alg, stats in summary["algorithms"].items():
@@ -132,12 +132,14 @@ def _results_table(summary: dict[str, Any]) -> str:
         h = headline.get(alg, {})
         solved = h.get("median_episodes_to_threshold")
         frac = h.get("fraction_reaching_threshold")
+        iqm = last.get("iqm")
         lines.append(
             f"{alg:<16}{len(stats['runs']):>5}{last['mean']:>13.1f}"
-            f"{interval:>22}"
+            f"{('' if iqm is None else format(iqm, '.1f')):>12}{interval:>22}"
             f"{('never' if solved is None else format(solved, '.0f')):>21}"
             f"{('' if frac is None else format(frac, '.0%')):>13}"
         )
+    lines.append("(interval: the IQM's stratified-bootstrap 95% interval across runs)")
     if "threshold" in headline:
         lines.append(f"(solved = value >= {headline['threshold']}; x = {summary['x_label']})")
     return "\n".join(lines)

@@ -6,7 +6,7 @@ Layout of ``OUT/``::
     cells/<alg>__run<r>.json one per finished (algorithm, run) cell: curve, metrics, timing
     posteriors/<alg>__run<r>__<name>.nc   ArviZ InferenceData of that cell, as NetCDF
     curves.csv               tidy: experiment,algorithm,run,x,value
-    summary.json             config, versions, commit, timings, per-x mean and 95% interval
+    summary.json             config, versions, commit, timings, per-x mean, IQM and its 95% interval
     curves.png               learning curves
 
 A cell's JSON is written last and atomically (temporary file, fsync, rename), so a run
@@ -26,10 +26,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy import stats
 
 from bayesrl.errors import ConfigError
 from bayesrl.experiments.base import CellResult, Experiment
+from bayesrl.reports.statistics import INTERVAL_METHOD, point_statistics
 from bayesrl.utils import atomic_path, atomic_write
 
 MANIFEST = "manifest.json"
@@ -207,27 +207,15 @@ def group_by_algorithm(cells: Iterable[StoredCell]) -> dict[str, list[StoredCell
     return groups
 
 
-def mean_interval(values: Sequence[float], level: float = 0.95) -> tuple[float, float, float]:
-    """Mean and the Student-t ``level`` interval of the mean; a single value has width 0."""
-    arr = np.asarray(values, dtype=np.float64)
-    mean = float(arr.mean())
-    if arr.size < 2:
-        return mean, mean, mean
-    half = float(stats.t.ppf(0.5 + level / 2, arr.size - 1) * arr.std(ddof=1) / math.sqrt(arr.size))
-    return mean, mean - half, mean + half
-
-
 def curve_statistics(cells: Sequence[StoredCell]) -> dict[str, Any]:
-    """Per x: number of runs, mean and 95% interval of ``value`` across runs."""
+    """Per x across runs: number of runs, mean, interquartile mean and the IQM's
+    stratified-bootstrap 95% interval (:mod:`bayesrl.reports.statistics`)."""
     by_x: dict[float, list[float]] = {}
     for cell in cells:
         for x, v in cell.rows:
             by_x.setdefault(x, []).append(v)
-    points = []
-    for x in sorted(by_x):
-        mean, low, high = mean_interval(by_x[x])
-        points.append({"x": x, "n": len(by_x[x]), "mean": mean, "ci95_low": low, "ci95_high": high})
-    return {"runs": sorted(c.run for c in cells), "curve": points}
+    points = [{"x": x, **point_statistics(by_x[x])} for x in sorted(by_x)]
+    return {"runs": sorted(c.run for c in cells), "interval": INTERVAL_METHOD, "curve": points}
 
 
 def package_versions() -> dict[str, str | None]:

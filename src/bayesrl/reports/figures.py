@@ -15,7 +15,9 @@ from bayesrl.utils import atomic_path
 
 
 def plot_learning_curves(summary: Mapping[str, Any], path: Path | str) -> Path:
-    """Mean learning curve per algorithm with its 95% interval band (thesis figs. 5.4–5.8).
+    """Interquartile-mean learning curve per algorithm with the IQM's stratified-bootstrap
+    95% interval as a band (thesis figs. 5.4–5.8 plot means; :mod:`bayesrl.reports.statistics`
+    says why the IQM). Summaries written before the IQM existed plot their mean.
 
     Args:
         summary: the ``summary.json`` content (``algorithms.<name>.curve`` points).
@@ -27,8 +29,8 @@ def plot_learning_curves(summary: Mapping[str, Any], path: Path | str) -> Path:
         if not curve:
             continue
         x = [p["x"] for p in curve]
-        mean = [p["mean"] for p in curve]
-        (line,) = ax.plot(x, mean, label=f"{name} ({len(stats['runs'])} runs)", lw=1.8)
+        centre = [p.get("iqm", p["mean"]) for p in curve]
+        (line,) = ax.plot(x, centre, label=f"{name} ({len(stats['runs'])} runs)", lw=1.8)
         ax.fill_between(
             x,
             [p["ci95_low"] for p in curve],
@@ -41,7 +43,8 @@ def plot_learning_curves(summary: Mapping[str, Any], path: Path | str) -> Path:
     env = f" — {config['env']}" if "env" in config else ""
     ax.set_title(f"{summary['experiment']}{env}")
     ax.set_xlabel(summary["x_label"])
-    ax.set_ylabel(summary["value_label"])
+    iqm = any("iqm" in p for stats in summary["algorithms"].values() for p in stats["curve"])
+    ax.set_ylabel(summary["value_label"] + (" (IQM, 95% CI)" if iqm else ""))
     ax.grid(alpha=0.3)
     if ax.get_legend_handles_labels()[0]:
         ax.legend(frameon=False, fontsize=8)

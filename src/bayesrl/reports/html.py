@@ -96,17 +96,23 @@ def _summary_html(summary: pd.DataFrame) -> str:
     return f"<table><tr>{header}</tr>{''.join(rows)}</table>"
 
 
+#: Headline keys that repeat the table's final mean (same number, another name).
+_FINAL_VALUE_KEYS = frozenset({"curve_last", "final_value_mean"})
+
+
 def _results_table(summary: dict[str, Any]) -> str:
+    """Per algorithm: runs, the final curve point's mean and IQM with the IQM's one 95%
+    interval, then the headline metrics (those repeating the final mean left out)."""
     headline = summary.get("headline", {})
     metric_names: list[str] = sorted(
         {
             k
             for alg in summary["algorithms"]
             for k in headline.get(alg, {})
-            if isinstance(headline.get(alg), dict)
+            if isinstance(headline.get(alg), dict) and k not in _FINAL_VALUE_KEYS
         }
     )
-    head = ["algorithm", "runs", "final mean", "95% interval", *metric_names]
+    head = ["algorithm", "runs", "final mean", "final IQM", "95% interval (IQM)", *metric_names]
     rows = []
     for alg, stats in summary["algorithms"].items():
         last = stats["curve"][-1] if stats["curve"] else None
@@ -114,6 +120,7 @@ def _results_table(summary: dict[str, Any]) -> str:
             alg,
             str(len(stats["runs"])),
             "" if last is None else f"{last['mean']:.2f}",
+            "" if last is None or "iqm" not in last else f"{last['iqm']:.2f}",
             "" if last is None else f"[{last['ci95_low']:.2f}, {last['ci95_high']:.2f}]",
         ]
         for m in metric_names:
