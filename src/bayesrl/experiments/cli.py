@@ -1,4 +1,4 @@
-"""The ``bayesrl`` command line: list, show, run, reproduce, summarise, report, demo.
+"""The ``bayesrl`` command line: list, show, run, reproduce, summarise, report, claims, demo.
 
 Exit codes: 0 on success; 2 on bad input (unknown experiment, algorithm, figure or key, a
 value of the wrong type or out of range, an ``--out`` holding another config's results),
@@ -223,6 +223,29 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_claims(args: argparse.Namespace) -> int:
+    """Evaluate every thesis claim on the results in DIR ... (default: the repository's
+    results/); print the table, or write it as Markdown with --markdown PATH."""
+    from bayesrl.experiments.claims import (
+        default_results_dir,
+        evaluate_claims,
+        render_markdown,
+        render_text,
+    )
+
+    dirs = [Path(d) for d in args.dirs] or [default_results_dir()]
+    results = evaluate_claims(dirs)
+    if args.markdown:
+        command = "bayesrl claims --markdown " + args.markdown
+        if args.dirs:
+            command = f"bayesrl claims {' '.join(args.dirs)} --markdown {args.markdown}"
+        Path(args.markdown).write_text(render_markdown(results, command))
+        print(f"wrote {args.markdown}")
+    else:
+        print(render_text(results))
+    return 0
+
+
 def controller_table(episodes: int, seed: int) -> str:
     """Mean ± sd return of each control domain's reference controller and of random policies.
 
@@ -307,6 +330,12 @@ def build_parser() -> argparse.ArgumentParser:
     p_report = sub.add_parser("report", help="write DIR/report.html")
     p_report.add_argument("dir")
 
+    p_claims = sub.add_parser(
+        "claims", help="every thesis claim, evaluated on the results found, with a verdict"
+    )
+    p_claims.add_argument("dirs", nargs="*", metavar="DIR", help="default: the repo's results/")
+    p_claims.add_argument("--markdown", metavar="PATH", help="write the table as Markdown")
+
     p_demo = sub.add_parser("demo", help="quick runs of the existing experiments, with report")
     backend_options(p_demo)
     p_demo.set_defaults(out="bayesrl-demo")
@@ -320,6 +349,7 @@ COMMANDS = {
     "reproduce": cmd_reproduce,
     "summarise": cmd_summarise,
     "report": cmd_report,
+    "claims": cmd_claims,
     "demo": cmd_demo,
 }
 

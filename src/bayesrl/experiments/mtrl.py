@@ -35,6 +35,16 @@ from bayesrl.experiments.base import (
     in_range,
     positive_int,
 )
+from bayesrl.experiments.claims import (
+    Check,
+    Claim,
+    NotBelowAtEveryX,
+    cost_at,
+    final,
+    metric,
+    per_run,
+)
+from bayesrl.experiments.store import StoredCell
 from bayesrl.inference.mdp_mixture import (
     adjusted_rand_index,
     assignment_probabilities,
@@ -346,5 +356,88 @@ FIGURES = (
         runs=10,
         quick_settings={**_QUICK_FIT, "train_tasks": 8, "test_tasks": 10, "eval_every": 2},
         quick_runs=2,
+    ),
+)
+
+_F34, _F35, _F36 = "fig3.4", "fig3.5", "fig3.6"
+_HB, _UN = "hb-mtrl", "uninformed"
+
+
+def _true_classes_found(cell: StoredCell) -> float | None:
+    found, truth = cell.metrics.get("classes_found"), cell.metrics.get("classes_in_training")
+    return None if found is None or truth is None else float(found == truth)
+
+
+CLAIMS = (
+    Claim(
+        id="3a",
+        section="sec. 3.6",
+        thesis=(
+            "After experience in 16 training MDPs the agent finds an optimal least cost "
+            "solution in approximately 100 steps [...] In contrast, more than 2500 steps are "
+            "required for the uninformed algorithm to reach the same level of performance."
+        ),
+        metric="steps on a test MDP until the first episode within 2% of the least-cost path",
+        predicate="IQM <= 200 steps for hb-mtrl; >= 2500 for uninformed",
+        checks=(
+            Check(metric(_F34, _HB, "steps_to_optimal", "steps to optimal"), "<=", 200.0),
+            Check(metric(_F34, _UN, "steps_to_optimal", "steps to optimal"), ">=", 2500.0),
+        ),
+    ),
+    Claim(
+        id="3b",
+        section="sec. 3.6",
+        thesis=(
+            "The curves also indicate that the algorithm avoids negative transfer. Exploring "
+            "according to the estimated posterior leads to consistently improved performance."
+        ),
+        metric="total reward per test episode (fig. 3.4's curves)",
+        predicate="hb-mtrl not below uninformed at any episode; its final value better",
+        checks=(
+            NotBelowAtEveryX(_F34, _HB, _UN),
+            Check(final(_F34, _HB), "better", final(_F34, _UN)),
+        ),
+    ),
+    Claim(
+        id="3c",
+        section="sec. 3.6",
+        thesis="We also observed that the inference procedure finds the true number of "
+        "underlying classes.",
+        metric="per run, 1 if the posterior mode of occupied classes equals the true classes "
+        "among the training tasks",
+        predicate="IQM over runs >= 0.8",
+        checks=(
+            Check(per_run(_F34, _HB, "true class count found", _true_classes_found), ">=", 0.8),
+        ),
+    ),
+    Claim(
+        id="3d",
+        section="sec. 3.6",
+        thesis="The observed improvement in average total reward during the first episode is "
+        "dramatic. The cost of exploration is reduced by almost a full magnitude after ten tasks.",
+        metric="cost (minus the total reward) of the first test episode after 10 training MDPs, "
+        "domain 2, 20x20",
+        predicate="hb-mtrl's cost <= uninformed's / 8",
+        checks=(Check(cost_at(_F35, _HB, 10), "<=", cost_at(_F35, _UN, 10), 1 / 8),),
+    ),
+    Claim(
+        id="3e",
+        section="sec. 3.6",
+        thesis="This intelligent search process is much more efficient than the nearly "
+        "exhaustive search performed by the uninformed agent. This is particularly true in "
+        "larger maps (Figure 3.6).",
+        metric="first-episode cost after 10 training MDPs, domain 2, 30x30",
+        predicate="hb-mtrl's cost <= uninformed's / 8 at 30x30",
+        checks=(Check(cost_at(_F36, _HB, 10), "<=", cost_at(_F36, _UN, 10), 1 / 8),),
+    ),
+    Claim(
+        id="3f",
+        section="sec. 3.6",
+        thesis="The algorithm is also observed to avoid any significant level of negative "
+        "transfer. The ability to propose new classes prevents the past task experience from "
+        "overwhelming the information in the current observation set.",
+        metric="first-episode total reward against training MDPs seen (figs. 3.5, 3.6)",
+        predicate="hb-mtrl not below uninformed at any x, 20x20 and 30x30",
+        checks=(NotBelowAtEveryX(_F35, _HB, _UN), NotBelowAtEveryX(_F36, _HB, _UN)),
     ),
 )

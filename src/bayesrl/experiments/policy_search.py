@@ -22,6 +22,7 @@ from bayesrl.envs.core import BatchedCore
 from bayesrl.envs.rollout import evaluate
 from bayesrl.errors import ConfigError
 from bayesrl.experiments.base import CellResult, Experiment, Figure, in_range, positive_int
+from bayesrl.experiments.claims import Check, Claim, at, final, improvement, solved_at
 from bayesrl.models.policy import policy_for
 from bayesrl.policies.baselines.direct_search import (
     CMAESSettings,
@@ -324,5 +325,166 @@ FIGURES = (
         runs=20,
         quick_settings={**_QUICK, "episodes": 30, "horizon": 2000, "eval_episodes": 2},
         quick_runs=4,
+    ),
+)
+
+_MC, _AC, _CP, _ARM, _BI = "fig5.4", "fig5.5", "fig5.6", "fig5.7", "fig5.8"
+
+CLAIMS = (
+    Claim(
+        id="5a",
+        section="sec. 5.3.2",
+        thesis="Visual inspection of the performance of BOA shows that many of the selected "
+        "policies, which are unrelated according to the squared exponential kernel, produce "
+        "similar action sequences [...] This redundant search is completely avoided when "
+        "generalization is controlled by the BBK.",
+        metric="mountain car: return after 200 episodes",
+        predicate="boa-bbk better than boa-se",
+        checks=(Check(final(_MC, "boa-bbk"), "better", final(_MC, "boa-se")),),
+    ),
+    Claim(
+        id="5b",
+        section="sec. 5.3.2",
+        thesis="Once accurate domain models are available MBOA immediately finds an optimal "
+        "policy. [...] With poor models, the performance of the MBOA algorithm degrades. [...] "
+        "the performance of MBOA is no longer better than the performance of standard BOA with "
+        "the model-free BBK.",
+        metric="mountain car: episodes until the goal is reached within 200 steps; final return",
+        predicate="mboa-hand solved within 10 episodes (median); mboa not better than boa-bbk",
+        checks=(
+            Check(solved_at(_MC, "mboa-hand"), "<=", 10.0),
+            Check(final(_MC, "boa-bbk"), "not below", final(_MC, "mboa")),
+        ),
+    ),
+    Claim(
+        id="5c",
+        section="sec. 5.3.2",
+        thesis="We show the performance of this combination, using the BBK as the kernel "
+        "function for the MBOA algorithm, labeled Combined [...] The results are comparable to "
+        "the case where MBOA has access to high quality domain models.",
+        metric="mountain car: return after 200 episodes",
+        predicate="mboa-bbk comparable to mboa-hand",
+        checks=(Check(final(_MC, "mboa-bbk"), "comparable", final(_MC, "mboa-hand")),),
+    ),
+    Claim(
+        id="5d",
+        section="sec. 5.3.2",
+        thesis="we have excluded the other model-free methods from the graph because they fail "
+        "to improve within 200 episodes",
+        metric="mountain car: last minus first curve value of each run",
+        predicate="IQM improvement <= 10 for olpomdp and q-cmac",
+        checks=(
+            Check(improvement(_MC, "olpomdp"), "<=", 10.0),
+            Check(improvement(_MC, "q-cmac"), "<=", 10.0),
+        ),
+    ),
+    Claim(
+        id="5e",
+        section="sec. 5.3.3",
+        thesis="MBOA is able to compensate for the domain model errors and exhibits the best "
+        "performance [...] the behavior based kernel does outperform BOA with squared "
+        "exponential kernel and it is competitive with the performance of MBOA.",
+        metric="acrobot: return after 200 episodes",
+        predicate="mboa not below any other method; boa-bbk better than boa-se and comparable "
+        "to mboa",
+        checks=(
+            *(
+                Check(final(_AC, "mboa"), "not below", final(_AC, other))
+                for other in ("boa-se", "boa-bbk", "dyna-q", "mboa-bbk", "cma-es", "olpomdp")
+            ),
+            Check(final(_AC, "boa-bbk"), "better", final(_AC, "boa-se")),
+            Check(final(_AC, "boa-bbk"), "comparable", final(_AC, "mboa")),
+        ),
+    ),
+    Claim(
+        id="5f",
+        section="sec. 5.3.3",
+        thesis="We were unable to construct accurate linear domain models for this task. "
+        "Consequently, the DYNA-Q algorithm is unable to find a good policy. [...] combining "
+        "the BBK with MBOA does not yield improved performance. The performance is comparable "
+        "to MBOA.",
+        metric="acrobot: return after 200 episodes",
+        predicate="dyna-q worse than mboa; mboa-bbk comparable to mboa",
+        checks=(
+            Check(final(_AC, "dyna-q"), "worse", final(_AC, "mboa")),
+            Check(final(_AC, "mboa-bbk"), "comparable", final(_AC, "mboa")),
+        ),
+    ),
+    Claim(
+        id="5g",
+        section="sec. 5.3.4",
+        thesis="MBOA effectively employs the models to rapidly identify the optimal policy. "
+        "[...] BOA consistently identifies a policy which balances the pole for the full 1000 "
+        "steps. Q-Learning and OLPOMDP require at least 1250 episodes before similar "
+        "performance is achieved.",
+        metric="cart-pole: median episodes until the curve balances the pole for 1000 steps",
+        predicate="<= 30 for mboa and boa-bbk; >= 1250 for q-cmac and olpomdp",
+        checks=(
+            Check(solved_at(_CP, "mboa"), "<=", 30.0),
+            Check(solved_at(_CP, "boa-bbk"), "<=", 30.0),
+            Check(solved_at(_CP, "q-cmac"), ">=", 1250.0),
+            Check(solved_at(_CP, "olpomdp"), ">=", 1250.0),
+        ),
+    ),
+    Claim(
+        id="5h",
+        section="sec. 5.3.4",
+        thesis="LSPI converges faster but cannot match the performance of either the BOA or "
+        "MBOA algorithm. [...] After 30 episodes the DYNA-Q algorithm has found a solution "
+        "comparable to that of MBOA.",
+        metric="cart-pole: return after 1500 episodes; return at 30 episodes",
+        predicate="lspi worse than boa-bbk and mboa; dyna-q comparable to mboa at x=30",
+        checks=(
+            Check(final(_CP, "lspi"), "worse", final(_CP, "boa-bbk")),
+            Check(final(_CP, "lspi"), "worse", final(_CP, "mboa")),
+            Check(at(_CP, "dyna-q", 30), "comparable", at(_CP, "mboa", 30)),
+        ),
+    ),
+    Claim(
+        id="5i",
+        section="sec. 5.3.5",
+        thesis="The generalization of the divergence-based kernel, BOA(BBK), is particularly "
+        "powerful in this case. [...] The agent fixes on an optimal policy almost immediately. "
+        "[...] The other model-free alternatives require 1000 episodes before converging to "
+        "the same result.",
+        metric="planar arm: median episodes until the solved return",
+        predicate="<= 50 for boa-bbk and mboa; >= 1000 for olpomdp, q-cmac and cma-es",
+        checks=(
+            Check(solved_at(_ARM, "boa-bbk"), "<=", 50.0),
+            Check(solved_at(_ARM, "mboa"), "<=", 50.0),
+            *(
+                Check(solved_at(_ARM, other), ">=", 1000.0)
+                for other in ("olpomdp", "q-cmac", "cma-es")
+            ),
+        ),
+    ),
+    Claim(
+        id="5j",
+        section="sec. 5.3.5",
+        thesis="DYNA-Q found a policy comparable to the MBOA algorithm, but required more "
+        "experience.",
+        metric="planar arm: final return; episodes until the solved return",
+        predicate="dyna-q's final return comparable to mboa's; its median episodes >= mboa's",
+        checks=(
+            Check(final(_ARM, "dyna-q"), "comparable", final(_ARM, "mboa")),
+            Check(solved_at(_ARM, "dyna-q"), ">=", solved_at(_ARM, "mboa")),
+        ),
+    ),
+    Claim(
+        id="5k",
+        section="sec. 5.3.6",
+        thesis="All other implementations, including MBOA combined with the BBK, show no "
+        "improvement in 300 episodes. [...] By contrast, after 300 episodes MBOA has found a "
+        "balancing policy.",
+        metric="bicycle: discounted return after 300 episodes (a fall costs 10); improvement",
+        predicate="mboa's final return >= -1 (no fall); improvement <= 1 for boa-bbk, mboa-bbk "
+        "and dyna-q",
+        checks=(
+            Check(final(_BI, "mboa"), ">=", THRESHOLDS["bicycle"]),
+            *(
+                Check(improvement(_BI, other), "<=", 1.0)
+                for other in ("boa-bbk", "mboa-bbk", "dyna-q")
+            ),
+        ),
     ),
 )

@@ -21,6 +21,7 @@ import numpy as np
 
 from bayesrl.errors import ConfigError
 from bayesrl.experiments.base import CellResult, Experiment, Figure, in_range, positive_int
+from bayesrl.experiments.claims import Check, Claim, at, final, metric, normalised
 from bayesrl.inference.preference import SamplerSettings
 from bayesrl.models.preference import PRIOR_SIGMA
 from bayesrl.policies.preference.domains import (
@@ -293,5 +294,104 @@ FIGURES = (
             "tune": 60,
         },
         quick_runs=1,
+    ),
+)
+
+_P1, _P2, _P500 = "fig6.1", "fig6.2", "claim6b-random500"
+_PANELS = {"acrobot": _P1, "mountain-car": _P1, "cartpole": _P2, "bicycle": _P2}
+
+#: Runs behind claims that no figure shows (``bayesrl claims`` reads them from results/).
+CLAIM_RUNS = (
+    Figure(
+        id=_P500,
+        title="mountain car K=10: 500 Random queries (claim 6b)",
+        experiment="preference",
+        algorithms=("random@mountain-car",),
+        settings={"n_queries": 500, "eval_every": 50, "K": 10},
+        runs=20,
+        quick_settings=_QUICK,
+        quick_runs=1,
+    ),
+)
+
+CLAIMS = (
+    Claim(
+        id="6a",
+        section="sec. 6.4.2",
+        thesis="In all domains the learning algorithm successfully learns the target policy. "
+        "This is true independent of the query selection procedure used.",
+        metric="normalised return of the MAP policy after the last query: 0 = the prior's "
+        "random policies, 1 = the expert's target policy",
+        predicate="IQM >= 0.8 for random, qbd and ebc on each of the four domains",
+        checks=tuple(
+            Check(normalised(fig, f"{alg}@{env}"), ">=", 0.8)
+            for env, fig in _PANELS.items()
+            for alg in ("random", "qbd", "ebc")
+        ),
+    ),
+    Claim(
+        id="6b",
+        section="sec. 6.4.2",
+        thesis="In the Mountain Car domain more than 500 Random queries were needed to match "
+        "the performance of 50 EBC queries.",
+        metric="mountain car: MAP return after x queries",
+        predicate="random after 100 queries (fig. 6.1) and after 500 (its own run) worse than "
+        "ebc after 50",
+        checks=(
+            Check(final(_P1, "random@mountain-car"), "worse", at(_P1, "ebc@mountain-car", 50)),
+            Check(final(_P500, "random@mountain-car"), "worse", at(_P1, "ebc@mountain-car", 50)),
+        ),
+    ),
+    Claim(
+        id="6c",
+        section="sec. 6.4.2",
+        thesis="The value of the query selection procedures is particularly high in the "
+        "Mountain Car and Cart Pole domains.",
+        metric="MAP return after 50 queries",
+        predicate="qbd and ebc better than random after 50 queries on mountain car and cart-pole",
+        checks=tuple(
+            Check(at(fig, f"{alg}@{env}", 50), "better", at(fig, f"random@{env}", 50))
+            for env, fig in (("mountain-car", _P1), ("cartpole", _P2))
+            for alg in ("qbd", "ebc")
+        ),
+    ),
+    Claim(
+        id="6d",
+        section="sec. 6.4.2",
+        thesis="In Acrobot all of the query selection procedure quickly converge to the target "
+        "policy (only 25 queries are needed for Random to identify the target).",
+        metric="acrobot: normalised MAP return after 30 queries (the first curve point past 25)",
+        predicate="IQM >= 0.9 for random, qbd and ebc",
+        checks=tuple(
+            Check(normalised(_P1, f"{alg}@acrobot", 30), ">=", 0.9)
+            for alg in ("random", "qbd", "ebc")
+        ),
+    ),
+    Claim(
+        id="6e",
+        section="sec. 6.4.2",
+        thesis="Finally, comparing the active learning strategies, we see that EBC has a slight "
+        "advantage over QBD in all domains other than Bicycle. [...] The price that EBC pays "
+        "for the improved performance is in computation time, as it is about an order of "
+        "magnitude slower.",
+        metric="final MAP return; seconds per query (selection + posterior update)",
+        predicate="ebc not below qbd on acrobot, mountain car and cart-pole; ebc's seconds per "
+        "query >= 5 × qbd's",
+        checks=(
+            *(
+                Check(final(fig, f"ebc@{env}"), "not below", final(fig, f"qbd@{env}"))
+                for env, fig in _PANELS.items()
+                if env != "bicycle"
+            ),
+            *(
+                Check(
+                    metric(fig, f"ebc@{env}", "seconds_per_query"),
+                    ">=",
+                    metric(fig, f"qbd@{env}", "seconds_per_query"),
+                    5.0,
+                )
+                for env, fig in _PANELS.items()
+            ),
+        ),
     ),
 )

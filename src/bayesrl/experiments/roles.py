@@ -50,6 +50,8 @@ from bayesrl.experiments.base import (
     headline_entry,
     positive_int,
 )
+from bayesrl.experiments.claims import Check, Claim, final, metric, per_run
+from bayesrl.experiments.store import StoredCell
 from bayesrl.inference.role_prior import partition_mode
 from bayesrl.models.role_prior import Structure
 from bayesrl.policies.baselines.olpomdp import OLPOMDPSettings, team_olpomdp_episode
@@ -393,5 +395,139 @@ FIGURES = (
         runs=20,
         quick_settings=_QUICK,
         quick_runs=1,
+    ),
+)
+
+
+def _roles_of(cell: StoredCell) -> list[set[str]]:
+    """The final policy's partition, from its ``roles`` text (``a0 a1 | b5``)."""
+    text = cell.metrics.get("roles")
+    if not isinstance(text, str):
+        return []
+    return [set(group.split()) for group in text.split("|")]
+
+
+def _two_roles_archers_and_ballista(cell: StoredCell) -> float | None:
+    roles = _roles_of(cell)
+    if not roles:
+        return None
+    expected = [
+        {u for r in roles for u in r if u.startswith("archer")},
+        {u for r in roles for u in r if u.startswith("ballista")},
+    ]
+    return float(sorted(map(sorted, roles)) == sorted(map(sorted, expected)))
+
+
+def _knight_alone(cell: StoredCell) -> float | None:
+    roles = _roles_of(cell)
+    knights = [r for r in roles if any(u.startswith("knight") for u in r)]
+    if not knights:
+        return None
+    return float(all(all(u.startswith("knight") for u in r) for r in knights))
+
+
+#: Runs behind claims that no figure shows: BPS learning from 40 expert battles alone.
+CLAIM_RUNS = tuple(
+    Figure(
+        id=f"claim4a-map{m}",
+        title=f"map {m}: BPS learning from 40 expert battles (claims 4a, 4b)",
+        experiment="roles",
+        algorithms=("bps", "bps-independent", "bps-single"),
+        settings={"map": m, "prior": "none", "expert_episodes": 40, "episodes": 0},
+        runs=10,
+        quick_settings=_QUICK,
+        quick_runs=1,
+    )
+    for m in (1, 2, 3)
+)
+
+_B = "bps"
+
+CLAIMS = (
+    Claim(
+        id="4a",
+        section="sec. 4.5",
+        thesis="In each case, the algorithm is provided with 40 episodes of observed "
+        "performance of high-quality (expertly coded) policies [...] In all three cases the "
+        "agents win 100 percent of games after learning (prior to learning no games are won).",
+        metric="fraction of final_eval_episodes battles won before and after learning from "
+        "40 expert battles, maps 1, 2, 3",
+        predicate="IQM win rate >= 0.95 after, <= 0.05 before, on each map",
+        checks=tuple(
+            check
+            for m in (1, 2, 3)
+            for check in (
+                Check(metric(f"claim4a-map{m}", _B, "win_rate", "win rate"), ">=", 0.95),
+                Check(
+                    metric(f"claim4a-map{m}", _B, "win_rate_before", "win rate before"),
+                    "<=",
+                    0.05,
+                ),
+            )
+        ),
+    ),
+    Claim(
+        id="4b",
+        section="sec. 4.5",
+        thesis="Two roles are found for the first map, which correspond to archers defending "
+        "the ballista and the ballista attacking the enemy base. The algorithm discovers that "
+        "the knight deserves its own role in map 2.",
+        metric="per run, 1 if the final policy's partition is as the thesis says",
+        predicate="IQM >= 0.8: archers | ballista on map 1; the knight alone on map 2",
+        checks=(
+            Check(
+                per_run("claim4a-map1", _B, "archers | ballista", _two_roles_archers_and_ballista),
+                ">=",
+                0.8,
+            ),
+            Check(per_run("claim4a-map2", _B, "knight alone", _knight_alone), ">=", 0.8),
+        ),
+    ),
+    Claim(
+        id="4c",
+        section="sec. 4.5",
+        thesis="The curve (BPS:Expert Map 1) illustrates the advantages of transfer using the "
+        "prior distribution learned from expert samples on Map 1. [...] We see similar results "
+        "for the more complex Map 5 [...] Our learning algorithm, with the improved prior "
+        "distribution, substantially outperforms the baselines.",
+        metric="average total reward per battle of the final policy, maps 4 and 5",
+        predicate="bps better than bps-independent, bps-single and olpomdp on both maps",
+        checks=tuple(
+            Check(final(fig, _B), "better", final(fig, other))
+            for fig in ("fig4.5", "fig4.6")
+            for other in _BASELINES
+        ),
+    ),
+    Claim(
+        id="4d",
+        section="sec. 4.5",
+        thesis="Given the less informed prior many more episodes are required before an "
+        "optimal policy is found. However, the algorithm does eventually learning a winning "
+        "policy. This is a substantial benefit over the baseline algorithms which do not win "
+        "games when provided with the same amount of experience.",
+        metric="map 4 without transfer: win rate of the final policy",
+        predicate="bps's IQM win rate >= 0.8; each baseline's <= 0.1",
+        checks=(
+            Check(metric("fig4.7", _B, "win_rate", "win rate"), ">=", 0.8),
+            *(
+                Check(metric("fig4.7", other, "win_rate", "win rate"), "<=", 0.1)
+                for other in _BASELINES
+            ),
+        ),
+    ),
+    Claim(
+        id="4e",
+        section="sec. 4.5",
+        thesis="As shown in Figure 4.8(c) BPS without transfer performs no better than the "
+        "baselines on this problem. [...] BPS:BPS Map 1; the prior learned in the simpler "
+        "problem make the harder problem tractable.",
+        metric="map 5: average total reward per battle of the final policy",
+        predicate="bps (roles from BPS on map 1) better than bps-fresh and every baseline; "
+        "bps-fresh not better than bps-independent",
+        checks=(
+            Check(final("fig4.8", _B), "better", final("fig4.8", "bps-fresh")),
+            *(Check(final("fig4.8", _B), "better", final("fig4.8", o)) for o in _BASELINES),
+            Check(final("fig4.8", "bps-independent"), "not below", final("fig4.8", "bps-fresh")),
+        ),
     ),
 )

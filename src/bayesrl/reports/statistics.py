@@ -23,7 +23,7 @@ resamples come from a fixed seed: identical scores give identical intervals.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from scipy import stats
@@ -64,8 +64,10 @@ def stratified_bootstrap_interval(
     reps: int = BOOTSTRAP_REPS,
     support: tuple[float, float] | None = None,
     seed: int = BOOTSTRAP_SEED,
+    statistic: Literal["iqm", "median"] = "iqm",
 ) -> tuple[float, float]:
-    """Percentile ``level`` interval of the IQM over stratified bootstrap resamples.
+    """Percentile ``level`` interval of the IQM (or median) over stratified bootstrap
+    resamples.
 
     Args:
         values: ``runs`` scores, or ``runs x tasks`` (runs resampled within each task).
@@ -74,6 +76,8 @@ def stratified_bootstrap_interval(
         support: ``(low, high)`` the scores cannot leave, when known; the interval is
             clipped to it as well as to the observed range.
         seed: seed of the resampling.
+        statistic: ``"iqm"``, or ``"median"`` (for censored scores such as episodes until a
+            threshold, where "never" is a large value).
 
     Returns:
         ``(low, high)``; a single run gives the point ``(x, x)``.
@@ -87,7 +91,12 @@ def stratified_bootstrap_interval(
     rng = np.random.default_rng(seed)
     index = rng.integers(runs, size=(reps, runs, tasks))
     resampled = np.take_along_axis(scores[None], index, axis=1).reshape(reps, -1)
-    estimates = stats.trim_mean(resampled, 0.25, axis=1)
+    if statistic == "iqm":
+        estimates = stats.trim_mean(resampled, 0.25, axis=1)
+    elif statistic == "median":
+        estimates = np.median(resampled, axis=1)
+    else:
+        raise ValueError(f"statistic must be 'iqm' or 'median', got {statistic!r}")
     alpha = 100.0 * (1.0 - level) / 2.0
     low, high = np.percentile(estimates, [alpha, 100.0 - alpha])
     floor, ceiling = float(scores.min()), float(scores.max())

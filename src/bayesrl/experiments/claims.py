@@ -1,0 +1,619 @@
+"""The thesis's claims as code, evaluated on the results found (``bayesrl claims``).
+
+Each experiment module declares, beside its ``FIGURES``, the claims of its chapter as
+``CLAIMS`` (a tuple of :class:`Claim`) and, where a claim rests on a run that is no figure of
+the thesis (e.g. learning from expert battles alone, claim 4a), that run as ``CLAIM_RUNS``
+(:class:`~bayesrl.experiments.base.Figure` records that ``bayesrl reproduce`` does not list).
+
+A claim is an id (``3a``), the thesis's sentence and section, the metric, and a predicate
+made of :class:`Check` parts; each part compares a :class:`Measure` — one number per run
+(the final value, the value at x, a per-run metric, episodes until solved, …) summarised
+across runs by its IQM (or median) with a stratified-bootstrap 95% interval
+(:mod:`bayesrl.reports.statistics`) — with a number or with another measure.
+
+Results are found by directory name: a claim resting on ``fig5.6`` uses ``DIR/fig5.6`` or
+``DIR/fig5.6-<anything>`` (e.g. ``fig4.5-scaled``) whose manifest is of the figure's
+experiment; the one at the figure's scale is preferred, then the one with most runs. A
+source below the figure's scale (its settings or run count differ from the thesis's) is
+named with the gaps.
+
+Verdicts: *reproduced* (every part holds, every source at the stated scale), *partial*
+(every part holds below the stated scale, or only some parts hold), *not reproduced* (no
+part holds), *not run* (no results for any part).
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+import pkgutil
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from bayesrl.errors import ConfigError
+from bayesrl.experiments.base import Figure
+from bayesrl.experiments.store import MANIFEST, ResultsStore, StoredCell, group_by_algorithm
+from bayesrl.reports.statistics import iqm, stratified_bootstrap_interval
+
+Verdict = Literal["reproduced", "partial", "not reproduced", "not run"]
+Relation = Literal[">=", "<=", "better", "worse", "comparable", "not below"]
+
+#: Stands for "never" (a threshold not reached within the budget) in episode counts.
+NEVER = 1e15
+
+# ----------------------------------------------------------------------------- measures
+
+
+@dataclass(frozen=True)
+class Measure:
+    """One number per run of ``algorithm`` in the results of ``source``.
+
+    Attributes:
+        source: the figure id (``fig5.6``) or claim run (``claim4a-map1``) it is read from.
+        algorithm: the algorithm whose runs are summarised.
+        label: what the number is, for the table (``final value``, ``episodes to solved``).
+        per_run: the number of one stored run, None where the run does not define it.
+        statistic: across runs, ``"iqm"`` or ``"median"`` (censored counts).
+    """
+
+    source: str
+    algorithm: str
+    label: str
+    per_run: Callable[[StoredCell], float | None]
+    statistic: Literal["iqm", "median"] = "iqm"
+
+
+def final(source: str, algorithm: str) -> Measure:
+    """The last curve value of each run."""
+    return Measure(source, algorithm, "final value", lambda c: c.rows[-1][1] if c.rows else None)
+
+
+def at(source: str, algorithm: str, x: float) -> Measure:
+    """Each run's curve value at the last point with x′ ≤ ``x``."""
+
+    def value(cell: StoredCell) -> float | None:
+        points = [v for px, v in cell.rows if px <= x]
+        return points[-1] if points else None
+
+    return Measure(source, algorithm, f"value at x={x:g}", value)
+
+
+def cost_at(source: str, algorithm: str, x: float) -> Measure:
+    """Each run's cost (minus the curve value) at the last point with x′ ≤ ``x``."""
+    value = at(source, algorithm, x).per_run
+    return Measure(
+        source, algorithm, f"cost at x={x:g}", lambda c: None if (v := value(c)) is None else -v
+    )
+
+
+def metric(source: str, algorithm: str, name: str, label: str | None = None) -> Measure:
+    """A per-run metric the cell stored (``win_rate``, ``steps_to_optimal``, …)."""
+
+    def value(cell: StoredCell) -> float | None:
+        v = cell.metrics.get(name)
+        return None if v is None or isinstance(v, str) else float(v)
+
+    return Measure(source, algorithm, label or name, value)
+
+
+def solved_at(source: str, algorithm: str) -> Measure:
+    """Episodes until the run's curve first reaches the solved return (median; never counts
+    as more than any budget)."""
+
+    def value(cell: StoredCell) -> float:
+        v = cell.metrics.get("episodes_to_threshold")
+        return NEVER if v is None else float(v)
+
+    return Measure(source, algorithm, "episodes to solved (median)", value, "median")
+
+
+def improvement(source: str, algorithm: str) -> Measure:
+    """Each run's last curve value minus its first."""
+    return Measure(
+        source,
+        algorithm,
+        "improvement (last - first value)",
+        lambda c: c.rows[-1][1] - c.rows[0][1] if len(c.rows) > 1 else None,
+    )
+
+
+def normalised(source: str, algorithm: str, x: float | None = None) -> Measure:
+    """(value − random policies' return) / (expert's return − random policies' return) of
+    each run, at its last point (or at x′ ≤ ``x``): 0 is the prior's policies, 1 the expert."""
+    raw = final(source, algorithm).per_run if x is None else at(source, algorithm, x).per_run
+
+    def value(cell: StoredCell) -> float | None:
+        v, top = raw(cell), cell.metrics.get("expert_return")
+        bottom = cell.metrics.get("random_policy_return")
+        if v is None or top is None or bottom is None or top == bottom:
+            return None
+        return (v - float(bottom)) / (float(top) - float(bottom))
+
+    where = "final" if x is None else f"x={x:g}"
+    return Measure(source, algorithm, f"normalised return ({where})", value)
+
+
+def per_run(source: str, algorithm: str, label: str, fn: Callable[[StoredCell], Any]) -> Measure:
+    """Any number of a run: ``fn(cell)``, e.g. 1.0 where its roles are as the thesis says."""
+    return Measure(source, algorithm, label, fn)
+
+
+# ------------------------------------------------------------------------------- checks
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """A measure across runs: the statistic, its 95% interval and the runs behind it."""
+
+    value: float
+    low: float
+    high: float
+    runs: int
+    statistic: str
+
+    def text(self) -> str:
+        def fmt(v: float) -> str:
+            return "never" if v >= NEVER else f"{v:.3g}"
+
+        return f"{fmt(self.value)} [{fmt(self.low)}, {fmt(self.high)}] ({self.runs} runs)"
+
+
+def estimate(measure: Measure, cells: Sequence[StoredCell]) -> Estimate | None:
+    """The statistic of ``measure`` over ``cells`` (its defined values) with its interval."""
+    values = [float(v) for c in cells if (v := measure.per_run(c)) is not None]
+    values = [v for v in values if math.isfinite(v)]
+    if not values:
+        return None
+    centre = float(np.median(values)) if measure.statistic == "median" else iqm(values)
+    low, high = stratified_bootstrap_interval(values, statistic=measure.statistic)
+    return Estimate(centre, low, high, len(values), measure.statistic)
+
+
+@dataclass(frozen=True)
+class Check:
+    """One part of a claim's predicate: ``left`` in ``relation`` to ``right``.
+
+    Relations: ``>=`` / ``<=`` compare the statistic with ``factor × right`` (a number, or
+    the other measure's statistic); ``better`` (``worse``) asks the left statistic to lie
+    above (below) the right measure's whole interval; ``comparable`` asks the two
+    intervals to overlap; ``not below`` asks the right statistic not to lie above the left
+    interval.
+    """
+
+    left: Measure
+    relation: Relation
+    right: float | Measure
+    factor: float = 1.0
+
+    @property
+    def sources(self) -> tuple[str, ...]:
+        right = (self.right.source,) if isinstance(self.right, Measure) else ()
+        return (self.left.source, *right)
+
+    def describe(self) -> str:
+        left = f"{self.left.source}: {self.left.algorithm} {self.left.label}"
+        if isinstance(self.right, Measure):
+            right = f"{self.right.algorithm} {self.right.label}"
+            if self.right.source != self.left.source:
+                right += f" ({self.right.source})"
+        else:
+            right = f"{self.right:g}"
+        scale = f"{self.factor:g} × " if self.factor != 1.0 else ""
+        return f"{left} {self.relation} {scale}{right}"
+
+    def evaluate(self, data: Mapping[str, Mapping[str, Sequence[StoredCell]]]) -> Part:
+        """Whether the part holds on ``data`` (source → algorithm → cells), with numbers."""
+        left = _estimate(self.left, data)
+        right = _estimate(self.right, data) if isinstance(self.right, Measure) else self.right
+        if left is None or right is None:
+            missing = self.left if left is None else self.right
+            assert isinstance(missing, Measure)
+            return Part(
+                self.describe(), None, f"no runs of {missing.algorithm} in {missing.source}"
+            )
+        ours = f"{left.text()}"
+        if isinstance(right, Estimate):
+            ours += f" vs {right.text()}"
+            target = self.factor * right.value
+        else:
+            target = self.factor * right
+        holds = {
+            ">=": lambda: left.value >= target,
+            "<=": lambda: left.value <= target,
+            "better": lambda: isinstance(right, Estimate) and left.value > right.high,
+            "worse": lambda: isinstance(right, Estimate) and left.value < right.low,
+            "comparable": lambda: (
+                isinstance(right, Estimate) and left.low <= right.high and right.low <= left.high
+            ),
+            "not below": lambda: left.high >= target,
+        }[self.relation]()
+        return Part(self.describe(), bool(holds), ours)
+
+
+@dataclass(frozen=True)
+class NotBelowAtEveryX:
+    """``left`` is not below ``right`` at any x of the curve both have: at every common x,
+    the right algorithm's IQM does not lie above the left one's interval (no negative
+    transfer)."""
+
+    source: str
+    left: str
+    right: str
+
+    @property
+    def sources(self) -> tuple[str, ...]:
+        return (self.source,)
+
+    def describe(self) -> str:
+        return f"{self.source}: {self.left} not below {self.right} at every x"
+
+    def evaluate(self, data: Mapping[str, Mapping[str, Sequence[StoredCell]]]) -> Part:
+        cells = data.get(self.source, {})
+        if not cells.get(self.left) or not cells.get(self.right):
+            missing = self.left if not cells.get(self.left) else self.right
+            return Part(self.describe(), None, f"no runs of {missing} in {self.source}")
+        xs = sorted(
+            {x for c in cells[self.left] for x, _ in c.rows}
+            & {x for c in cells[self.right] for x, _ in c.rows}
+        )
+        worst: tuple[float, float, Estimate, Estimate] | None = None
+        for x in xs:
+            a = estimate(_exactly_at(self.source, self.left, x), cells[self.left])
+            b = estimate(_exactly_at(self.source, self.right, x), cells[self.right])
+            if a is None or b is None:
+                continue
+            gap = a.high - b.value
+            if worst is None or gap < worst[0]:
+                worst = (gap, x, a, b)
+        if worst is None:
+            return Part(self.describe(), None, "no common curve points")
+        gap, x, a, b = worst
+        ours = f"closest at x={x:g}: {a.text()} vs {b.text()} ({len(xs)} points)"
+        return Part(self.describe(), gap >= 0, ours)
+
+
+def _exactly_at(source: str, algorithm: str, x: float) -> Measure:
+    return Measure(source, algorithm, f"value at x={x:g}", lambda c: dict(c.rows).get(x), "iqm")
+
+
+def _estimate(
+    measure: Measure, data: Mapping[str, Mapping[str, Sequence[StoredCell]]]
+) -> Estimate | None:
+    return estimate(measure, data.get(measure.source, {}).get(measure.algorithm, ()))
+
+
+@dataclass(frozen=True)
+class Part:
+    """A part of a claim as evaluated: what it asks, whether it holds (None: no data), the
+    numbers."""
+
+    check: str
+    holds: bool | None
+    ours: str
+
+
+@dataclass(frozen=True)
+class Claim:
+    """A claim of the thesis, checkable on results.
+
+    Attributes:
+        id: ``3a`` etc. (chapter, letter).
+        section: where the thesis says it (``sec. 5.3.4``).
+        thesis: the thesis's sentence(s), quoted.
+        metric: what is measured, in words.
+        predicate: the test, in words (the :class:`Check` parts say it exactly).
+        checks: the parts; all must hold.
+    """
+
+    id: str
+    section: str
+    thesis: str
+    metric: str
+    predicate: str
+    checks: tuple[Check | NotBelowAtEveryX, ...]
+
+    @property
+    def sources(self) -> tuple[str, ...]:
+        """The figures and claim runs the claim rests on, in order of first use."""
+        return tuple(dict.fromkeys(s for c in self.checks for s in c.sources))
+
+
+# ------------------------------------------------------------------------------ results
+
+
+@dataclass(frozen=True)
+class ResultsDir:
+    """A results directory found on disk: its name, experiment, config and cells."""
+
+    path: Path
+    experiment: str
+    config: dict[str, Any]
+    cells: dict[str, list[StoredCell]]
+
+    @property
+    def name(self) -> str:
+        return self.path.name
+
+
+def find_results(dirs: Iterable[Path | str]) -> list[ResultsDir]:
+    """Every results directory in ``dirs``: each is one (it has a manifest) or holds some.
+
+    Raises:
+        ConfigError: a path that does not exist, is not a directory, or holds no results
+            directory.
+    """
+    found: list[ResultsDir] = []
+    for raw in dirs:
+        root = Path(raw)
+        if not root.is_dir():
+            raise ConfigError(f"{root} is not a directory; expected a results directory")
+        candidates = (
+            [root]
+            if (root / MANIFEST).exists()
+            else sorted(p for p in root.iterdir() if (p / MANIFEST).exists())
+        )
+        if not candidates:
+            raise ConfigError(
+                f"{root} holds no results directory (no {MANIFEST} in it or its subdirectories)"
+            )
+        for path in candidates:
+            store = ResultsStore(path)
+            manifest = store.manifest()
+            found.append(
+                ResultsDir(
+                    path,
+                    str(manifest["experiment"]),
+                    dict(manifest.get("config", {})),
+                    group_by_algorithm(store.cells()),
+                )
+            )
+    return found
+
+
+def _flatten(config: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    flat: dict[str, Any] = {}
+    for key, value in config.items():
+        if isinstance(value, Mapping):
+            flat.update(_flatten(value, f"{prefix}{key}."))
+        else:
+            flat[f"{prefix}{key}"] = value
+    return flat
+
+
+def scale_gaps(spec: Figure, results: ResultsDir) -> list[str]:
+    """How ``results`` falls short of ``spec``'s settings and runs (empty: at scale)."""
+    config = _flatten(results.config)
+    gaps = [
+        f"{key}={config.get(key)!r} (thesis {value!r})"
+        for key, value in spec.settings.items()
+        if config.get(key) != value
+    ]
+    present = [len(results.cells[a]) for a in spec.algorithms if a in results.cells]
+    runs = min(present) if present else 0
+    if runs < spec.runs:
+        gaps.insert(0, f"{runs} runs (thesis {spec.runs})")
+    return gaps
+
+
+def pick(spec: Figure, found: Sequence[ResultsDir]) -> ResultsDir | None:
+    """The results directory standing for ``spec``: named ``spec.id`` or ``spec.id-*``, of
+    its experiment; at scale first, then most runs, then by name."""
+    matching = [
+        r
+        for r in found
+        if r.experiment == spec.experiment
+        and (r.name == spec.id or r.name.startswith(f"{spec.id}-"))
+    ]
+    if not matching:
+        return None
+
+    def key(r: ResultsDir) -> tuple[int, int, str]:
+        runs = sum(len(c) for c in r.cells.values())
+        return (len(scale_gaps(spec, r)) > 0, -runs, r.name)
+
+    return min(matching, key=key)
+
+
+# ---------------------------------------------------------------------------- evaluation
+
+
+@dataclass(frozen=True)
+class SourceStatus:
+    """Where a claim's source was found and at what scale."""
+
+    id: str
+    directory: str | None
+    gaps: tuple[str, ...]
+    command: str
+
+    def text(self) -> str:
+        if self.directory is None:
+            return f"{self.id}: not run (`{self.command}`)"
+        scale = "at the thesis's scale" if not self.gaps else "below scale: " + "; ".join(self.gaps)
+        return f"{self.id}: {self.directory}, {scale}"
+
+
+@dataclass(frozen=True)
+class ClaimResult:
+    """A claim evaluated on the results found."""
+
+    claim: Claim
+    verdict: Verdict
+    parts: tuple[Part, ...]
+    sources: tuple[SourceStatus, ...]
+
+
+def claim_specs() -> tuple[list[Claim], dict[str, Figure]]:
+    """Every declared claim (ordered by chapter and letter) and every source they may rest
+    on: the thesis figures and the experiment modules' ``CLAIM_RUNS``."""
+    import bayesrl.experiments as package
+    from bayesrl.experiments import registry
+
+    claims: list[Claim] = []
+    specs: dict[str, Figure] = dict(registry.figures())
+    for info in sorted(pkgutil.iter_modules(package.__path__), key=lambda m: m.name):
+        module = importlib.import_module(f"{package.__name__}.{info.name}")
+        claims.extend(getattr(module, "CLAIMS", ()))
+        specs.update({f.id: f for f in getattr(module, "CLAIM_RUNS", ())})
+
+    def order(claim: Claim) -> tuple[int, str]:
+        digits = "".join(ch for ch in claim.id if ch.isdigit())
+        return int(digits or 0), claim.id
+
+    return sorted(claims, key=order), specs
+
+
+def _command(spec: Figure, registry_ids: Iterable[str]) -> str:
+    if spec.id in set(registry_ids):
+        return f"bayesrl reproduce {spec.id} --out results/{spec.id}"
+    settings = " ".join(f"--set {k}={v}" for k, v in spec.settings.items())
+    return (
+        f"bayesrl run {spec.experiment} --algorithms {','.join(spec.algorithms)} "
+        f"--runs {spec.runs} {settings} --out results/{spec.id}"
+    )
+
+
+def evaluate_claims(dirs: Iterable[Path | str]) -> list[ClaimResult]:
+    """Every claim evaluated on the results directories in ``dirs``.
+
+    Raises:
+        ConfigError: a bad directory (see :func:`find_results`), or a claim resting on an
+            unknown source (a declaration error).
+    """
+    from bayesrl.experiments import registry
+
+    found = find_results(dirs)
+    claims, specs = claim_specs()
+    out = []
+    for claim in claims:
+        data: dict[str, dict[str, list[StoredCell]]] = {}
+        statuses = []
+        for source in claim.sources:
+            if source not in specs:
+                raise ConfigError(f"claim {claim.id} rests on unknown source {source!r}")
+            spec = specs[source]
+            chosen = pick(spec, found)
+            command = _command(spec, registry.figures())
+            if chosen is None:
+                statuses.append(SourceStatus(source, None, (), command))
+                continue
+            data[source] = chosen.cells
+            statuses.append(
+                SourceStatus(source, chosen.name, tuple(scale_gaps(spec, chosen)), command)
+            )
+        parts = tuple(check.evaluate(data) for check in claim.checks)
+        out.append(ClaimResult(claim, _verdict(parts, statuses), parts, tuple(statuses)))
+    return out
+
+
+def _verdict(parts: Sequence[Part], statuses: Sequence[SourceStatus]) -> Verdict:
+    known = [p.holds for p in parts if p.holds is not None]
+    if not known:
+        return "not run"
+    if not any(known):
+        return "not reproduced"
+    complete = len(known) == len(parts) and all(known)
+    at_scale = all(s.directory is not None and not s.gaps for s in statuses)
+    return "reproduced" if complete and at_scale else "partial"
+
+
+# ----------------------------------------------------------------------------- rendering
+
+
+def _shown(result: ClaimResult) -> list[Part]:
+    """The parts worth a line: those with results (all, if none has), so a claim whose
+    figures were not run says so once in its sources."""
+    shown = [p for p in result.parts if p.holds is not None]
+    return shown or list(result.parts[:1])
+
+
+def _mark(holds: bool | None) -> str:
+    return {True: "holds", False: "fails", None: "not run"}[holds]
+
+
+def render_text(results: Sequence[ClaimResult]) -> str:
+    """The table ``bayesrl claims`` prints: claim | thesis | ours | verdict, then the parts
+    and the results each claim rests on."""
+    lines = [f"{'claim':<6}| {'verdict':<15}| thesis"]
+    for r in results:
+        c = r.claim
+        lines.append(f"{c.id:<6}| {r.verdict:<15}| {c.section}, {', '.join(c.sources)}: {c.thesis}")
+        lines.append(f"{'':<6}|   metric: {c.metric}; predicate: {c.predicate}")
+        for p in _shown(r):
+            lines.append(f"{'':<6}|   ours [{_mark(p.holds)}] {p.check}: {p.ours}")
+        for s in r.sources:
+            lines.append(f"{'':<6}|   rests on {s.text()}")
+    counts = {v: sum(r.verdict == v for r in results) for v in _VERDICTS}
+    lines.append(f"\n{len(results)} claims: " + ", ".join(f"{n} {v}" for v, n in counts.items()))
+    return "\n".join(lines)
+
+
+_VERDICTS: tuple[Verdict, ...] = ("reproduced", "partial", "not reproduced", "not run")
+
+
+def _cell(text: str) -> str:
+    return text.replace("|", "\\|").replace("\n", " ")
+
+
+def render_markdown(results: Sequence[ClaimResult], command: str) -> str:
+    """``docs/reproduction.md``: one row per claim, then each claim's parts and sources."""
+    counts = ", ".join(f"{sum(r.verdict == v for r in results)} {v}" for v in _VERDICTS)
+    out = [
+        "# Reproduction of the thesis's claims",
+        "",
+        f"Generated by `{command}` from the committed `results/`; do not edit by hand",
+        "(`tests/experiments/test_claims.py` checks that it is current). Each number is the",
+        "interquartile mean across runs (median for episode counts) with its stratified-",
+        "bootstrap 95% interval and the runs it rests on; see `bayesrl.experiments.claims`",
+        "for the verdicts' meaning.",
+        "",
+        f"**{len(results)} claims**: {counts}.",
+        "",
+        "| claim | thesis | ours | verdict |",
+        "|---|---|---|---|",
+    ]
+    for r in results:
+        c = r.claim
+        ours = (
+            "<br>".join(f"{_mark(p.holds)}: {p.check}: {p.ours}" for p in _shown(r))
+            if r.verdict != "not run"
+            else "not run"
+        )
+        thesis = f"{c.section} ({', '.join(c.sources)}): “{c.thesis}”"
+        out.append(f"| {c.id} | {_cell(thesis)} | {_cell(ours)} | {r.verdict} |")
+    out += ["", "## Metrics, predicates and the results behind them", ""]
+    for r in results:
+        c = r.claim
+        out.append(f"- **{c.id}** — metric: {c.metric}. Predicate: {c.predicate}.")
+        out += [f"  - {_cell(s.text())}" for s in r.sources]
+    return "\n".join(out) + "\n"
+
+
+def default_results_dir() -> Path:
+    """The repository's ``results/`` (next to ``src/`` in a source checkout)."""
+    return Path(__file__).resolve().parents[3] / "results"
+
+
+__all__ = [
+    "Check",
+    "Claim",
+    "ClaimResult",
+    "Measure",
+    "NotBelowAtEveryX",
+    "at",
+    "cost_at",
+    "default_results_dir",
+    "evaluate_claims",
+    "final",
+    "improvement",
+    "metric",
+    "normalised",
+    "per_run",
+    "render_markdown",
+    "render_text",
+    "solved_at",
+]

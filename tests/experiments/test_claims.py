@@ -1,0 +1,162 @@
+"""Claims as code: declarations, verdicts on synthetic results, the CLI, docs/reproduction.md."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from bayesrl.experiments.base import CellResult, config_to_dict
+from bayesrl.experiments.claims import (
+    Check,
+    Measure,
+    NotBelowAtEveryX,
+    claim_specs,
+    default_results_dir,
+    evaluate_claims,
+    find_results,
+    pick,
+    render_markdown,
+)
+from bayesrl.experiments.cli import main
+from bayesrl.experiments.registry import get_experiment, get_figure
+from bayesrl.experiments.store import ResultsStore
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _measures(check: object) -> list[Measure]:
+    if isinstance(check, Check):
+        return [m for m in (check.left, check.right) if isinstance(m, Measure)]
+    return []
+
+
+def test_every_claim_rests_on_declared_sources_and_their_algorithms() -> None:
+    claims, specs = claim_specs()
+    ids = [c.id for c in claims]
+    assert len(ids) == len(set(ids))
+    assert {i[0] for i in ids} == {"3", "4", "5", "6"}
+    for claim in claims:
+        assert claim.thesis and claim.section.startswith("sec. ") and claim.checks
+        for check in claim.checks:
+            for measure in _measures(check):
+                spec = specs[measure.source]
+                assert measure.algorithm in spec.algorithms, (claim.id, measure.algorithm)
+            if isinstance(check, NotBelowAtEveryX):
+                spec = specs[check.source]
+                assert {check.left, check.right} <= set(spec.algorithms)
+
+
+def _write_fig56(root: Path, solved: dict[str, list[float | None]], **settings: object) -> Path:
+    """A results directory named fig5.6 holding ``episodes_to_threshold`` per run."""
+    figure = get_figure("fig5.6")
+    experiment = get_experiment("policy-search")
+    from bayesrl.experiments.base import apply_settings
+
+    config = apply_settings(experiment.default_config(), {**figure.settings, **settings})
+    out = root / "fig5.6"
+    store = ResultsStore(out)
+    store.write_manifest(
+        {"experiment": "policy-search", "seed": 0, "config": config_to_dict(config)}
+    )
+    for algorithm, values in solved.items():
+        for run, value in enumerate(values):
+            rows = [(10.0, 0.0), (1500.0, 1000.0)]
+            store.write_cell(
+                algorithm, run, CellResult(rows, {"episodes_to_threshold": value}), 1.0
+            )
+    return out
+
+
+def _claim(results: list, claim_id: str):  # type: ignore[no-untyped-def]
+    return next(r for r in results if r.claim.id == claim_id)
+
+
+def test_verdicts_follow_the_numbers_and_the_scale(tmp_path: Path) -> None:
+    runs = get_figure("fig5.6").runs
+    good = {
+        "mboa": [20.0] * runs,
+        "boa-bbk": [30.0] * (runs - 1) + [None],  # median 30: holds
+        "q-cmac": [None] * runs,  # never: >= 1250 holds
+        "olpomdp": [1300.0] * runs,
+    }
+    _write_fig56(tmp_path / "a", good)
+    assert _claim(evaluate_claims([tmp_path / "a"]), "5g").verdict == "reproduced"
+
+    _write_fig56(tmp_path / "b", {k: v[:2] for k, v in good.items()})  # 2 runs: below scale
+    result = _claim(evaluate_claims([tmp_path / "b"]), "5g")
+    assert result.verdict == "partial"
+    assert any("2 runs (thesis 20)" in g for s in result.sources for g in s.gaps)
+
+    slow = {**good, "mboa": [200.0] * runs}
+    _write_fig56(tmp_path / "c", slow)
+    result = _claim(evaluate_claims([tmp_path / "c"]), "5g")
+    assert result.verdict == "partial"
+    assert [p.holds for p in result.parts] == [False, True, True, True]
+    assert "200 [200, 200] (20 runs)" in result.parts[0].ours
+
+    fail = {"mboa": [500.0] * runs, "boa-bbk": [None] * runs, "q-cmac": [50.0] * runs}
+    _write_fig56(tmp_path / "d", fail)
+    assert _claim(evaluate_claims([tmp_path / "d"]), "5g").verdict == "not reproduced"
+    assert _claim(evaluate_claims([tmp_path / "d"]), "5a").verdict == "not run"
+
+
+def test_the_source_at_scale_is_preferred(tmp_path: Path) -> None:
+    runs = get_figure("fig5.6").runs
+    _write_fig56(tmp_path / "small", {"mboa": [1.0, 2.0]})
+    (tmp_path / "small" / "fig5.6").rename(tmp_path / "fig5.6-quick")
+    _write_fig56(tmp_path, {"mboa": [1.0] * runs})
+    found = find_results([tmp_path])
+    assert sorted(r.name for r in found) == ["fig5.6", "fig5.6-quick"]
+    assert pick(get_figure("fig5.6"), found).name == "fig5.6"  # type: ignore[union-attr]
+    # Settings off the figure's count as below scale, whatever the runs.
+    _write_fig56(tmp_path / "e", {"mboa": [1.0] * runs}, episodes=300)
+    gaps = _claim(evaluate_claims([tmp_path / "e"]), "5g").sources[0].gaps
+    assert gaps == ("episodes=300 (thesis 1500)",)
+
+
+def test_no_negative_transfer_fails_at_one_bad_point(tmp_path: Path) -> None:
+    check = NotBelowAtEveryX("fig3.4", "hb-mtrl", "uninformed")
+    from bayesrl.experiments.store import StoredCell
+
+    def cells(values: list[list[float]]) -> list[StoredCell]:
+        return [
+            StoredCell("a", r, [(float(x + 1), v) for x, v in enumerate(row)], {}, 0.0, [])
+            for r, row in enumerate(values)
+        ]
+
+    ok = {"hb-mtrl": cells([[5, 6, 7]] * 3), "uninformed": cells([[5, 5, 5]] * 3)}
+    assert check.evaluate({"fig3.4": ok}).holds is True
+    bad = {"hb-mtrl": cells([[5, 4, 7]] * 3), "uninformed": cells([[5, 5, 5]] * 3)}
+    part = check.evaluate({"fig3.4": bad})
+    assert part.holds is False and "x=2" in part.ours
+
+
+def test_cli_exit_codes(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["claims", str(tmp_path / "missing")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "missing is not a directory" in err[0]
+    assert main(["claims", str(tmp_path)]) == 2
+    assert "holds no results directory" in capsys.readouterr().err
+    _write_fig56(tmp_path, {"mboa": [500.0, 600.0]})
+    assert main(["claims", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "5g    | not reproduced" in out or "5g    | partial" in out
+    assert "claims:" in out.splitlines()[-1]
+
+
+def test_docs_reproduction_md_is_current() -> None:
+    """Regenerate with `bayesrl claims --markdown docs/reproduction.md`."""
+    assert default_results_dir() == REPO / "results"
+    expected = render_markdown(
+        evaluate_claims([default_results_dir()]), "bayesrl claims --markdown docs/reproduction.md"
+    )
+    assert (REPO / "docs" / "reproduction.md").read_text() == expected
+
+
+def test_committed_results_are_read(tmp_path: Path) -> None:
+    result = _claim(evaluate_claims([default_results_dir()]), "4a")
+    assert result.sources[0].directory == "claim4a-map1"
+    assert result.parts[0].holds is True  # 100 % and 95.5 % wins after learning on map 1
+    assert json.loads((REPO / "results" / "claim4a-map1" / "manifest.json").read_text())
