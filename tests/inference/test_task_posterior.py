@@ -35,6 +35,7 @@ def _hierarchy(dim: int, goal: bool = False, aux: int = 2) -> Hierarchy:
         alpha=1.5,
         prior=_prior(dim, goal),
         aux_classes=aux,
+        new_class="auxiliary",  # alg. 5's m draws: the algebra below counts them
     )
 
 

@@ -77,7 +77,10 @@ class MTRLConfig:
     alpha_prior: str = "1,1"
     """Gamma(shape, rate) prior of the DP concentration alpha, as "shape,rate"."""
     aux_classes: int = 3
-    """m, auxiliary classes drawn from G0 in the new task's class posterior (alg. 5)."""
+    """m, auxiliary classes drawn from G0 for new_class=auxiliary (alg. 5); 0: no new class."""
+    new_class: Literal["predictive", "auxiliary"] = "predictive"
+    """New-class candidate of a task's class posterior: G0's predictive with weight
+    alpha/(N+alpha), or alg. 5's m auxiliary draws from G0 kept for the task."""
     episodes: int = 10
     """Episodes per task (training and, for the episodes curve, test)."""
     max_steps: int = 5000
@@ -100,7 +103,8 @@ class MTRLConfig:
     """Hierarchy sampler: marginal (NUTS on the summed-out mixture, the default) or explicit
     (Gibbs assignments + NUTS)."""
     class_rule: Literal["sample", "map"] = "sample"
-    """Class of each sampled MDP: drawn from its posterior, or the posterior mode."""
+    """Class of each sampled MDP: drawn from its posterior (Thompson sampling), or the
+    posterior mode (map: the thesis's rule, sec. 3.5, used by the thesis figures)."""
     tolerance: float = 0.02
     """Relative gap to the least-cost path's expected return that counts as optimal."""
 
@@ -152,6 +156,7 @@ class MTRLConfig:
             episodes=self.episodes,
             max_steps=self.max_steps,
             aux_classes=self.aux_classes,
+            new_class=self.new_class,
             class_rule=self.class_rule,
         )
 
@@ -251,7 +256,7 @@ def run_cell(
         probs = assignment_probabilities(learner.idata, estimates)
         truth = [t.true_class for t in train[: len(estimates)]]
         metrics["class_recovery_ari"] = adjusted_rand_index(
-            truth, probs[hpd_draw(learner.idata)].argmax(-1)
+            truth, probs[hpd_draw(learner.idata, learner.model)].argmax(-1)
         )
         posteriors["hierarchy"] = learner.idata
     return CellResult(rows=rows, metrics=metrics, posteriors=posteriors)
@@ -312,6 +317,7 @@ FIGURES = (
             "test_tasks": 50,
             "episodes": 10,
             "curve": "episodes",
+            "class_rule": "map",
         },
         runs=10,
         quick_settings={**_QUICK_FIT, "train_tasks": 8, "test_tasks": 10, "episodes": 5},
@@ -332,6 +338,7 @@ FIGURES = (
             "episodes": 3,
             "curve": "training-tasks",
             "eval_every": 2,
+            "class_rule": "map",
         },
         runs=10,
         quick_settings={**_QUICK_FIT, "train_tasks": 8, "test_tasks": 10, "eval_every": 2},
@@ -352,6 +359,7 @@ FIGURES = (
             "episodes": 3,
             "curve": "training-tasks",
             "eval_every": 2,
+            "class_rule": "map",
         },
         runs=10,
         quick_settings={**_QUICK_FIT, "train_tasks": 8, "test_tasks": 10, "eval_every": 2},

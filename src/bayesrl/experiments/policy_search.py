@@ -2,9 +2,14 @@
 
 Every algorithm gets the same budget of episodes of experience on the same domain and, for
 the direct-search methods, the same policy space (the thesis's softmax over φ(s), the
-linear-Gaussian policy on cart-pole) in the box [−1, 1]^d. At every ``eval_every`` episodes
-the policy the algorithm would recommend at that point is run for ``eval_episodes`` fresh
-episodes; their mean return is the curve's value. Evaluation episodes are not experience.
+linear-Gaussian policy on cart-pole) in the box [−1, 1]^d. The curve's value (``value``):
+
+- ``incumbent``: at every ``eval_every`` episodes the policy the algorithm would recommend
+  at that point is run for ``eval_episodes`` fresh episodes; their mean return is the value.
+  Evaluation episodes are not experience.
+- ``online`` (the thesis's figs. 5.4–5.8: "the total return per episode" of the policies
+  actually run): the mean return of the experience episodes (x − eval_every, x] themselves,
+  recorded by :class:`ExperienceRecorder`; no evaluation episodes are run.
 """
 
 from __future__ import annotations
@@ -15,10 +20,11 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
+from numpy.typing import NDArray
 from tqdm.auto import tqdm
 
 from bayesrl.envs import make_core
-from bayesrl.envs.core import BatchedCore
+from bayesrl.envs.core import BatchedCore, CoreWrapper, StepResult
 from bayesrl.envs.rollout import evaluate
 from bayesrl.errors import ConfigError
 from bayesrl.experiments.base import CellResult, Experiment, Figure, in_range, positive_int
@@ -37,7 +43,7 @@ from bayesrl.policies.baselines.ppo import PPOSettings, ppo
 from bayesrl.policies.baselines.q_cmac import QCMACSettings, q_cmac
 from bayesrl.policies.bo import BOSettings, boa, boa_bbk, mboa, mboa_bbk, mboa_hand
 from bayesrl.policies.learners import Checkpoint, Learner, PolicySearchProblem
-from bayesrl.utils import check_integer
+from bayesrl.utils import FloatArray, check_integer
 
 EnvName = Literal["mountain-car", "acrobot", "cartpole", "arm", "bicycle"]
 
@@ -80,6 +86,12 @@ class PolicySearchConfig:
     """Fresh episodes estimating the recommended policy's return at each curve point."""
     threshold: float = math.nan
     """Return that counts as solved in the headline metric; NaN uses the domain's default."""
+    value: Literal["incumbent", "online"] = "incumbent"
+    """Curve value: the recommended policy's return on fresh episodes (incumbent), or the
+    mean return of the experience episodes themselves (online: the thesis's curves)."""
+    bicycle_torque: float = 2.0
+    """Bicycle: handlebar torque T of the (±T, 0) actions; 2 is LSPI's, 1 the thesis's
+    (sec. 5.3.6: T in {-1, 0, 1}), used by fig5.8."""
     random_search: RandomSearchSettings = field(default_factory=RandomSearchSettings)
     """Settings of random-search."""
     cma_es: CMAESSettings = field(default_factory=CMAESSettings)
@@ -104,6 +116,7 @@ class PolicySearchConfig:
         positive_int("eval_episodes", self.eval_episodes)
         check_integer("horizon", self.horizon, 0, ConfigError)
         in_range("gamma", self.gamma, 0.0, 1.0)
+        in_range("bicycle_torque", self.bicycle_torque, 1e-6, 1e3)
         if self.eval_every > self.episodes:
             raise ConfigError(
                 f"eval_every must not exceed episodes ({self.episodes}), got {self.eval_every}"
@@ -150,9 +163,58 @@ ALGORITHMS = {
 }
 
 
+class ExperienceRecorder(CoreWrapper):
+    """A core that records the return of every episode run on it, in the order started.
+
+    The learners' experience goes through it; evaluation episodes run on the wrapped core.
+    Each system's state carries two extra columns, its episode's index and its step t, so
+    the discounted return Σ γ^t r_t of every episode accumulates whatever subset of systems
+    the roll-out engine steps; states stay opaque to the learners, which only pass them
+    back (:class:`~bayesrl.envs.core.BatchedCore`).
+    """
+
+    def __init__(self, core: BatchedCore, gamma: float = 1.0) -> None:
+        super().__init__(core)
+        self.gamma = gamma
+        self._returns = np.zeros(64)
+        self.n_episodes = 0
+
+    @property
+    def returns(self) -> FloatArray:
+        """The return of each episode started so far (an episode still running: so far)."""
+        return self._returns[: self.n_episodes].copy()
+
+    def reset(self, n: int, rng: np.random.Generator) -> FloatArray:
+        state = np.asarray(self.core.reset(n, rng), dtype=np.float64)
+        while self.n_episodes + n > len(self._returns):
+            self._returns = np.concatenate([self._returns, np.zeros(len(self._returns))])
+        ids = np.arange(self.n_episodes, self.n_episodes + n, dtype=np.float64)
+        self.n_episodes += n
+        return np.column_stack([state, ids, np.zeros(n)])
+
+    def step(self, state: FloatArray, action: NDArray[Any], rng: np.random.Generator) -> StepResult:
+        inner = self.core.step(state[:, :-2], action, rng)
+        ids, t = state[:, -2].astype(np.int64), state[:, -1]
+        np.add.at(self._returns, ids, self.gamma**t * np.asarray(inner.reward, dtype=float))
+        next_state = np.column_stack([inner.state, state[:, -2], t + 1.0])
+        return StepResult(next_state, inner.reward, inner.terminated)
+
+    def observe(self, state: FloatArray) -> FloatArray:
+        return self.core.observe(state[:, :-2])
+
+    def info(self, state: FloatArray) -> dict[str, FloatArray]:
+        return self.core.info(state[:, :-2])
+
+
 def make_problem(config: PolicySearchConfig) -> PolicySearchProblem:
+    """The configured domain and the thesis's policy class on it; with ``value=online`` the
+    core is an :class:`ExperienceRecorder`."""
     env_id, kwargs = ENV_SPECS[config.env]
+    if config.env == "bicycle":
+        kwargs = {**kwargs, "torque_scale": config.bicycle_torque}
     core: BatchedCore = make_core(env_id, **kwargs)
+    if config.value == "online":
+        core = ExperienceRecorder(core, config.gamma)
     return PolicySearchProblem(
         core=core,
         policy=policy_for(core),
@@ -168,18 +230,25 @@ def run_cell(
 ) -> CellResult:
     """One run of ``algorithm``: its learning curve and per-run metrics.
 
-    The value at x is the mean return of ``eval_episodes`` fresh episodes of the policy
-    recommended by the last checkpoint with at most x episodes of experience.
+    ``value=incumbent``: the value at x is the mean return of ``eval_episodes`` fresh
+    episodes of the policy recommended by the last checkpoint with at most x episodes of
+    experience. ``value=online``: the mean return of experience episodes (x − eval_every, x].
     """
     problem = make_problem(config)
+    recorder = problem.core if isinstance(problem.core, ExperienceRecorder) else None
+    eval_core = problem.core if recorder is None else recorder.core
     learner, settings_key = LEARNERS[algorithm]
     learn_rng, eval_rng = rng.spawn(2)
     grid = list(range(config.eval_every, config.episodes + 1, config.eval_every))
     rows: list[tuple[float, float]] = []
 
     def record(x: int, checkpoint: Checkpoint) -> None:
+        if recorder is not None:
+            window = recorder.returns[max(0, x - config.eval_every) : x]
+            rows.append((float(x), float(window.mean()) if window.size else rows[-1][1]))
+            return
         value = evaluate(
-            problem.core,
+            eval_core,
             checkpoint.controller,
             config.eval_episodes,
             eval_rng,
@@ -254,6 +323,8 @@ EXPERIMENT = Experiment(
     x_label="episodes of experience",
     value_label="return of the recommended policy",
     value_definition=(
+        "value=online: mean return (discounted by gamma) of the experience episodes "
+        "(x - eval_every, x] the algorithm ran (the thesis's curves); value=incumbent: "
         "mean return (discounted by gamma) of eval_episodes fresh episodes of the policy "
         "the algorithm recommends after x episodes of experience: the incumbent (highest "
         "estimated return so far) for random-search, cma-es and the BO searches, the current "
@@ -274,7 +345,7 @@ FIGURES = (
         title="mountain car: BOA (SE, BBK), MBOA (poor, hand features), Combined; 40 runs",
         experiment="policy-search",
         algorithms=(*_THESIS_METHODS, "mboa-hand", "mboa-bbk", *_MODEL_FREE),
-        settings={"env": "mountain-car", "episodes": 200, "eval_every": 10},
+        settings={"env": "mountain-car", "episodes": 200, "eval_every": 10, "value": "online"},
         runs=40,
         quick_settings={**_QUICK, "episodes": 40},
         quick_runs=4,
@@ -284,7 +355,7 @@ FIGURES = (
         title="acrobot: BOA (SE, BBK), MBOA, Combined, model-free baselines; 40 runs",
         experiment="policy-search",
         algorithms=(*_THESIS_METHODS, "mboa-bbk", *_MODEL_FREE, "lspi"),
-        settings={"env": "acrobot", "episodes": 200, "eval_every": 10},
+        settings={"env": "acrobot", "episodes": 200, "eval_every": 10, "value": "online"},
         runs=40,
         quick_settings={**_QUICK, "episodes": 40},
         quick_runs=4,
@@ -294,7 +365,7 @@ FIGURES = (
         title="cart-pole: MBOA and BOA-BBK balance in ~30 episodes, Q/OLPOMDP need >= 1250",
         experiment="policy-search",
         algorithms=(*_THESIS_METHODS, *_MODEL_FREE, "lspi"),
-        settings={"env": "cartpole", "episodes": 1500, "eval_every": 50},
+        settings={"env": "cartpole", "episodes": 1500, "eval_every": 10, "value": "online"},
         runs=20,
         quick_settings={**_QUICK, "episodes": 60},
         quick_runs=4,
@@ -304,7 +375,7 @@ FIGURES = (
         title="planar arm: BBK fixes on a near-optimal policy almost immediately",
         experiment="policy-search",
         algorithms=(*_THESIS_METHODS, *_MODEL_FREE),
-        settings={"env": "arm", "episodes": 1200, "eval_every": 50},
+        settings={"env": "arm", "episodes": 1200, "eval_every": 10, "value": "online"},
         runs=20,
         quick_settings={**_QUICK, "episodes": 60},
         quick_runs=4,
@@ -321,6 +392,8 @@ FIGURES = (
             "gamma": 0.99,
             "bo.se_kernel": "linear-ard",
             "bo.initial_policies": 20,
+            "value": "online",
+            "bicycle_torque": 1.0,
         },
         runs=20,
         quick_settings={**_QUICK, "episodes": 30, "horizon": 2000, "eval_episodes": 2},

@@ -22,7 +22,7 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import arviz as az
 import numpy as np
@@ -41,6 +41,9 @@ from bayesrl.models.mdp_mixture import (
     concentration_posterior,
 )
 from bayesrl.utils import FloatArray, IntArray, check_positive_int
+
+#: How a new task's new class enters its class posterior (:meth:`Hierarchy.candidates`).
+NewClass = Literal["predictive", "auxiliary"]
 
 # ------------------------------------------------------------------------------ between tasks
 
@@ -411,12 +414,40 @@ def posterior_mode(values: IntArray) -> int:
     return int(np.argmax(counts))
 
 
-def hpd_draw(idata: az.InferenceData) -> int:
-    """The flat index of the draw with the highest model log density (sec. 3.4's Ψ̂).
+def natural_log_density(idata: az.InferenceData, model: pm.Model) -> FloatArray:
+    """log p(Ψ, M̂) of every stored draw on the model's natural space: ``chain·draw``.
 
-    The density is NUTS's ``lp``: log p(Ψ, M̂) on the sampler's unconstrained space (with
-    the transforms' Jacobians) — the density the chain actually explores.
+    ``model.compile_logp(jacobian=False)`` at each draw's values (the transformed values are
+    computed from the stored natural ones): the density of Ψ itself, without the Jacobians
+    of the log transforms of the sticks' hazards and the class variances, and with all of
+    a draw's variables — including, for the explicit sampler, the assignments the Gibbs step
+    left — from the same state.
     """
+    posterior = _group(idata, "posterior")
+    logp = model.compile_logp(jacobian=False)
+    values: dict[str, FloatArray] = {}
+    for rv in model.free_RVs:
+        draws = _stack(idata, rv.name)
+        value = model.rvs_to_values[rv]
+        transform = model.rvs_to_transforms.get(rv)
+        if transform is not None:
+            draws = np.asarray(transform.forward(draws, *rv.owner.inputs).eval())
+        values[value.name] = draws.astype(value.dtype)
+    n = posterior.sizes["chain"] * posterior.sizes["draw"]
+    return np.array([float(logp({k: v[i] for k, v in values.items()})) for i in range(n)])
+
+
+def hpd_draw(idata: az.InferenceData, model: pm.Model | None = None) -> int:
+    """The flat index of the draw with the highest posterior density (sec. 3.4's Ψ̂).
+
+    With ``model`` (the default in the agents), the stored draws are rescored by
+    :func:`natural_log_density`, log p(Ψ, M̂) on the natural space. Without it, NUTS's
+    ``lp``: the density on the sampler's unconstrained space, Jacobians included, and — with
+    the explicit sampler's compound step — computed before the Gibbs step moved the
+    assignments, so it ranks states the chain was not in.
+    """
+    if model is not None:
+        return int(np.argmax(natural_log_density(idata, model)))
     lp = _group(idata, "sample_stats")["lp"].values.reshape(-1)
     return int(np.argmax(lp))
 
@@ -446,8 +477,12 @@ class Hierarchy:
         means, variances: ``K' x D`` parameters of the occupied classes.
         counts: tasks per occupied class (the n_{-i,c} of eq. 3.1).
         alpha: the DP concentration.
-        prior: G0 (auxiliary classes are drawn from it).
-        aux_classes: m, the number of auxiliary classes of alg. 5 (0: none).
+        prior: G0 (the new-class candidate comes from it).
+        aux_classes: 0: no new class; else a new class is a candidate, as ``new_class`` says.
+        new_class: how a task's new class enters its class posterior (:meth:`candidates`):
+            ``"predictive"`` (the default) — one candidate, G0's predictive moments, with
+            the whole new-class weight α/(N+α); ``"auxiliary"`` — alg. 5's m =
+            ``aux_classes`` classes drawn from G0, α/m/(N+α) each, drawn once per task.
     """
 
     means: FloatArray
@@ -456,6 +491,40 @@ class Hierarchy:
     alpha: float
     prior: ClassPrior
     aux_classes: int = 3
+    new_class: NewClass = "predictive"
+
+    def candidates(self, rng: np.random.Generator) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """The classes a new task may belong to: ``(means, variances, log prior weight)``.
+
+        The occupied classes have weight n_c/(N + α) (eq. 3.1); the new class the rest,
+        α/(N + α). Algorithm 5 spreads it over m auxiliary classes drawn from G0; with m
+        fixed narrow draws kept for a whole task, a task unlike all of them has no candidate
+        as broad as G0, and sec. 3.5's promise — "the agent performs no worse than if it used
+        the prior G0" — fails. ``"predictive"`` makes the new class G0's predictive itself
+        (w ~ N(m, diag(s² + E[σ²])), :meth:`uninformed`'s class), the m → ∞ limit of the
+        auxiliary draws' average, so the class posterior always holds the uninformed agent's
+        model with weight α/(N + α) before the task's evidence.
+        """
+        means, variances = self.means, self.variances
+        total = self.counts.sum() + (self.alpha if self.aux_classes else 0.0)
+        log_weight = np.log(self.counts / total)
+        if not self.aux_classes:
+            return means, variances, log_weight
+        if self.new_class == "predictive":
+            g0 = Hierarchy.uninformed(self.prior)
+            new_mean, new_var, n_new = g0.means, g0.variances, 1
+        elif self.new_class == "auxiliary":
+            new_mean, new_var = self.prior.sample(self.aux_classes, rng)
+            n_new = self.aux_classes
+        else:
+            raise ValueError(
+                f"new_class must be 'predictive' or 'auxiliary', got {self.new_class!r}"
+            )
+        return (
+            np.concatenate([means, new_mean]),
+            np.concatenate([variances, new_var]),
+            np.concatenate([log_weight, np.full(n_new, np.log(self.alpha / n_new / total))]),
+        )
 
     @property
     def n_classes(self) -> int:
@@ -469,6 +538,7 @@ class Hierarchy:
         draw: int,
         prior: ClassPrior,
         aux_classes: int = 3,
+        new_class: NewClass = "predictive",
     ) -> Hierarchy:
         """The occupied classes of one posterior draw; assignments argmax of that draw."""
         p = assignment_probabilities(idata, estimates)[draw]
@@ -482,6 +552,7 @@ class Hierarchy:
             alpha=float(_stack(idata, "alpha")[draw]),
             prior=prior,
             aux_classes=aux_classes,
+            new_class=new_class,
         )
 
     @classmethod

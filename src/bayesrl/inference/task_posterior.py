@@ -4,9 +4,9 @@ Within a task (sec. 3.5) the hierarchy Ψ̂ fitted by :mod:`bayesrl.inference.md
 fixed, so the posterior of the new task's class, of its colour weights w and (domain 2) of
 its goal cell is exact and closed-form (:class:`TaskPosterior`): a Gaussian conjugate update
 of w per class, the marginal likelihood of the rewards per class for the class weights of
-eq. 3.1 with ``m`` auxiliary classes drawn from G0, and the goal posterior as the class's
-discretised Gaussian with the visited cells removed. No MCMC runs inside the agent's step
-loop.
+eq. 3.1 with the new class (G0's predictive, or ``m`` auxiliary classes drawn from G0), and
+the goal posterior as the class's discretised Gaussian with the visited cells removed. No
+MCMC runs inside the agent's step loop.
 """
 
 from __future__ import annotations
@@ -27,7 +27,8 @@ class TaskPosterior:
     """The exact posterior of a new task given a fixed hierarchy Ψ̂ (sec. 3.5, alg. 5).
 
     The candidate classes are Ψ̂'s occupied classes with prior weight n_c / (N + α) (eq. 3.1)
-    and m auxiliary classes drawn from G0 with weight (α/m) / (N + α) each (alg. 5). Given
+    and the new class with weight α / (N + α): G0's predictive by default, or alg. 5's m
+    auxiliary classes drawn from G0 (``Hierarchy.candidates``). Given
     rewards r_t = w·q_t + ε, ε ~ N(0, σ²), class c's w posterior is Gaussian with precision
     Λ_c = diag(1/σ²_c) + QᵀQ/σ² and mean Λ_c⁻¹(μ_c/σ²_c + Qᵀr/σ²); Pr(c | O) is proportional to
     the class weight times the marginal likelihood N(r; Qμ_c, QΣ_cQᵀ + σ²I), computed from the
@@ -39,7 +40,7 @@ class TaskPosterior:
     Args:
         hierarchy: Ψ̂.
         sigma: the known reward noise σ.
-        rng: draws the auxiliary classes.
+        rng: draws the auxiliary classes (``new_class="auxiliary"``).
         size, start: the grid (domain 2 only).
         goal_dims: whether the hierarchy's last two dimensions are the goal.
     """
@@ -59,17 +60,7 @@ class TaskPosterior:
         h = self.hierarchy
         if not self.sigma > 0:
             raise ValueError(f"sigma must be positive, got {self.sigma!r}")
-        means, variances = h.means, h.variances
-        total = h.counts.sum() + (h.alpha if h.aux_classes else 0.0)
-        log_weight = np.log(h.counts / total)
-        if h.aux_classes:
-            aux_mean, aux_var = h.prior.sample(h.aux_classes, self.rng)
-            means = np.concatenate([means, aux_mean])
-            variances = np.concatenate([variances, aux_var])
-            log_weight = np.concatenate(
-                [log_weight, np.full(h.aux_classes, np.log(h.alpha / h.aux_classes / total))]
-            )
-        self.log_weight = log_weight
+        means, variances, self.log_weight = h.candidates(self.rng)
         w_dim = means.shape[1] - (2 if self.goal_dims else 0)
         self.means, self.variances = means[:, :w_dim], variances[:, :w_dim]
         self.goal_prior = None

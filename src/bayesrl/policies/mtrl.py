@@ -29,7 +29,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import arviz as az
 import numpy as np
@@ -45,6 +45,7 @@ from bayesrl.envs.colored_maze import (
 from bayesrl.inference.mdp_mixture import (
     Hierarchy,
     MixtureFitter,
+    NewClass,
     assignment_probabilities,
     hpd_draw,
     occupied_classes,
@@ -125,14 +126,24 @@ class AgentSettings:
     max_steps: int = 5000
     """Step cap of one episode (truncation; not in the thesis)."""
     aux_classes: int = 3
-    """m, auxiliary classes drawn from G0 in the class posterior (alg. 5)."""
+    """m, auxiliary classes drawn from G0 for new_class="auxiliary" (alg. 5); 0: no new class."""
+    new_class: NewClass = "predictive"
+    """The new-class candidate: G0's predictive with weight α/(N+α) (sec. 3.5's "no worse
+    than G0"), or alg. 5's m auxiliary draws kept for the task (``Hierarchy.candidates``)."""
     class_rule: Literal["sample", "map"] = "sample"
-    """How the class of the sampled MDP is chosen: drawn from Pr(c|O), or its mode (sec. 3.5)."""
+    """How the class of the sampled MDP is chosen: drawn from Pr(c|O) (Thompson sampling),
+    or its mode, "map" — the thesis's rule (sec. 3.5: "the algorithm selects the most
+    probable class assignment c, and then samples an MDP from class c"), which the thesis
+    figures use."""
 
     def __post_init__(self) -> None:
         for name in ("k", "episodes", "max_steps"):
             check_positive_int(name, getattr(self, name))
         check_integer("aux_classes", self.aux_classes, 0)
+        if self.new_class not in ("predictive", "auxiliary"):
+            raise ValueError(
+                f"new_class must be 'predictive' or 'auxiliary', got {self.new_class!r}"
+            )
         if self.class_rule not in ("sample", "map"):
             raise ValueError(f"class_rule must be 'sample' or 'map', got {self.class_rule!r}")
 
@@ -287,6 +298,11 @@ class MTRLLearner:
             raise ValueError(f"domain must be 1 or 2, got {self.domain!r}")
         self.hierarchy = Hierarchy.uninformed(self.prior)
 
+    @property
+    def model(self) -> Any:
+        """The hierarchy's ``pm.Model`` (None before the first hb-mtrl refit)."""
+        return None if self._fitter is None else self._fitter.model
+
     def learn(self, task: MazeTask, rng: np.random.Generator) -> TaskOutcome:
         """Run one training task with the current Ψ̂, store M̂_i, refit (alg. 3, lines 2–10)."""
         outcome = run_task(task, self.hierarchy, self.settings, rng, self.domain)
@@ -314,7 +330,12 @@ class MTRLLearner:
             )
         self.idata = self._fitter.fit(y, seed)
         self.hierarchy = Hierarchy.from_draw(
-            self.idata, y, hpd_draw(self.idata), self.prior, self.settings.aux_classes
+            self.idata,
+            y,
+            hpd_draw(self.idata, self._fitter.model),
+            self.prior,
+            self.settings.aux_classes,
+            self.settings.new_class,
         )
 
     def evaluate(
@@ -328,6 +349,7 @@ class MTRLLearner:
                 episodes=episodes,
                 max_steps=settings.max_steps,
                 aux_classes=settings.aux_classes,
+                new_class=settings.new_class,
                 class_rule=settings.class_rule,
             )
         return [run_task(t, self.hierarchy, settings, rng, self.domain) for t in tasks]

@@ -1,0 +1,72 @@
+"""Ch. 5 fidelity: the thesis's online curves and the bicycle's torque in the thesis figures."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from bayesrl.envs.rollout import rollout
+from bayesrl.experiments.base import apply_settings
+from bayesrl.experiments.policy_search import (
+    EXPERIMENT,
+    ExperienceRecorder,
+    make_problem,
+    run_cell,
+)
+from bayesrl.experiments.registry import get_figure
+from bayesrl.policies.baselines.direct_search import RandomSearchSettings, random_search
+
+
+def _config(**settings: object):  # type: ignore[no-untyped-def]
+    return apply_settings(EXPERIMENT.default_config(), settings)
+
+
+def test_the_recorder_sees_every_experience_episode_and_its_return() -> None:
+    """Random search's incumbent estimate after x episodes is the best return of the first x
+    episodes it ran: the recorder must hold exactly those returns, in order."""
+    config = _config(env="cartpole", episodes=12, value="online", gamma=0.97)
+    problem = make_problem(config)
+    assert isinstance(problem.core, ExperienceRecorder)
+    checkpoints = list(random_search(problem, RandomSearchSettings(), np.random.default_rng(0)))
+    returns = problem.core.returns
+    assert problem.core.n_episodes == checkpoints[-1].episodes == 12
+    for cp in checkpoints:
+        assert cp.info is not None
+        assert returns[: cp.episodes].max() == pytest.approx(cp.info["incumbent_estimate"])
+    # The same episodes on the bare core give the same discounted returns (common seeds).
+    thetas = np.random.default_rng(5).uniform(-1, 1, size=(3, problem.policy.dim))
+    recorder = ExperienceRecorder(problem.core.core, gamma=0.97)
+    bare = rollout(problem.core.core, problem.policy, thetas, 2, np.random.default_rng(9))
+    rollout(recorder, problem.policy, thetas, 2, np.random.default_rng(9))
+    np.testing.assert_allclose(recorder.returns, bare.returns(0.97).reshape(-1), rtol=1e-12)
+
+
+def test_online_curve_is_the_mean_return_of_the_episodes_run() -> None:
+    settings = {"env": "cartpole", "episodes": 12, "eval_every": 4, "eval_episodes": 3}
+    online = run_cell(
+        _config(**settings, value="online"), "random-search", np.random.default_rng(1)
+    )
+    incumbent = run_cell(_config(**settings), "random-search", np.random.default_rng(1))
+    assert [x for x, _ in online.rows] == [x for x, _ in incumbent.rows] == [4.0, 8.0, 12.0]
+    # The online value is the mean of the returns of the episodes in (x - 4, x], replayed
+    # here from the same learner seed.
+    config = _config(**settings, value="online")
+    problem = make_problem(config)
+    learn_rng, _ = np.random.default_rng(1).spawn(2)
+    list(random_search(problem, config.random_search, learn_rng))
+    returns = problem.core.returns
+    expected = [returns[i : i + 4].mean() for i in (0, 4, 8)]
+    np.testing.assert_allclose([v for _, v in online.rows], expected, rtol=1e-12)
+    assert online.rows != incumbent.rows
+
+
+def test_thesis_figures_plot_online_curves_and_the_thesis_bicycle() -> None:
+    for fig in ("fig5.4", "fig5.5", "fig5.6", "fig5.7", "fig5.8"):
+        assert get_figure(fig).settings["value"] == "online"
+    config = _config(**get_figure("fig5.8").settings)
+    core = make_problem(config).core
+    assert isinstance(core, ExperienceRecorder)
+    torques = np.unique(np.abs(core.core.actions[:, 0]))  # type: ignore[attr-defined]
+    np.testing.assert_allclose(torques, [0.0, 1.0])  # T in {-1, 0, 1} (sec. 5.3.6)
+    default = make_problem(_config(env="bicycle")).core
+    np.testing.assert_allclose(np.unique(np.abs(default.actions[:, 0])), [0.0, 2.0])  # type: ignore[attr-defined]
