@@ -80,3 +80,12 @@ def test_report_flags_failing_posteriors_at_the_top(results: Path) -> None:
     assert "good —" not in page
     assert page.count("trace plot") == 2 and page.count("rank plot") == 2
     assert 'class="bad"' in page
+
+
+def test_report_table_has_mean_iqm_and_one_interval_column(results: Path) -> None:
+    page = write_report(results).read_text()
+    header = page[page.index("<h2>Summary</h2>") :].split("</tr>")[0]
+    assert header.count("interval") == 1 and "final IQM" in header and "final mean" in header
+    # The headline's final_value_mean repeats the final mean: it is left out.
+    assert "final_value_mean" not in header
+    assert "stratified-bootstrap" in page

@@ -131,6 +131,14 @@ def _results_table(summary: dict[str, Any]) -> str:
     return f"<table><tr>{header}</tr>{''.join(rows)}</table>"
 
 
+def _interval_note(summary: dict[str, Any]) -> str:
+    """What the table's interval is, as the summary records it."""
+    methods = {stats.get("interval") for stats in summary["algorithms"].values()} - {None}
+    if not methods:
+        return ""
+    return f"<p>interval: {html.escape('; '.join(sorted(methods)))}, across runs.</p>"
+
+
 def _partition_html(idata: az.InferenceData) -> str:
     """The role partition posterior of a ch. 4 fit: co-assignment heatmap, posterior mode,
     and how often the chain changed partition (labels are exchangeable, so the role
@@ -228,6 +236,7 @@ def write_report(root: Path | str) -> Path:
         + f"<p><strong>value</strong>: {html.escape(summary.get('value_definition', ''))}</p>"
         + "<h2>Summary</h2>"
         + _results_table(summary)
+        + _interval_note(summary)
         + "<h2>Posteriors</h2>"
         + ("".join(sections) if sections else "<p>None stored.</p>")
         + "<h2>Run</h2>"
