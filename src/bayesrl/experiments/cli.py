@@ -1,4 +1,4 @@
-"""The ``bayesrl`` command line: list, show, run, reproduce, summarise, report, demo.
+"""The ``bayesrl`` command line: list, show, run, reproduce, summarise, report, claims, demo.
 
 Exit codes: 0 on success; 2 on bad input (unknown experiment, algorithm, figure or key, a
 value of the wrong type or out of range, an ``--out`` holding another config's results),
@@ -100,7 +100,7 @@ def _print_report(report: RunReport) -> None:
 def _results_table(summary: dict[str, Any]) -> str:
     headline = summary.get("headline", {})
     lines = [
-        f"{'algorithm':<16}{'runs':>5}{'final mean':>13}{'95% interval':>22}"
+        f"{'algorithm':<16}{'runs':>5}{'final mean':>13}{'final IQM':>12}{'95% interval':>22}"
         f"{'solved at (median)':>21}{'solved runs':>13}"
     ]
     for alg, stats in summary["algorithms"].items():
@@ -109,12 +109,14 @@ def _results_table(summary: dict[str, Any]) -> str:
         h = headline.get(alg, {})
         solved = h.get("median_episodes_to_threshold")
         frac = h.get("fraction_reaching_threshold")
+        iqm = last.get("iqm")
         lines.append(
             f"{alg:<16}{len(stats['runs']):>5}{last['mean']:>13.1f}"
-            f"{interval:>22}"
+            f"{('' if iqm is None else format(iqm, '.1f')):>12}{interval:>22}"
             f"{('never' if solved is None else format(solved, '.0f')):>21}"
             f"{('' if frac is None else format(frac, '.0%')):>13}"
         )
+    lines.append("(interval: the IQM's stratified-bootstrap 95% interval across runs)")
     if "threshold" in headline:
         lines.append(f"(solved = value >= {headline['threshold']}; x = {summary['x_label']})")
     return "\n".join(lines)
@@ -198,6 +200,29 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_claims(args: argparse.Namespace) -> int:
+    """Evaluate every thesis claim on the results in DIR ... (default: the repository's
+    results/); print the table, or write it as Markdown with --markdown PATH."""
+    from bayesrl.experiments.claims import (
+        default_results_dir,
+        evaluate_claims,
+        render_markdown,
+        render_text,
+    )
+
+    dirs = [Path(d) for d in args.dirs] or [default_results_dir()]
+    results = evaluate_claims(dirs)
+    if args.markdown:
+        command = "bayesrl claims --markdown " + args.markdown
+        if args.dirs:
+            command = f"bayesrl claims {' '.join(args.dirs)} --markdown {args.markdown}"
+        Path(args.markdown).write_text(render_markdown(results, command))
+        print(f"wrote {args.markdown}")
+    else:
+        print(render_text(results))
+    return 0
+
+
 def controller_table(episodes: int, seed: int) -> str:
     """Mean ± sd return of each control domain's reference controller and of random policies.
 
@@ -272,6 +297,12 @@ def build_parser() -> argparse.ArgumentParser:
     p_report = sub.add_parser("report", help="write DIR/report.html")
     p_report.add_argument("dir")
 
+    p_claims = sub.add_parser(
+        "claims", help="every thesis claim, evaluated on the results found, with a verdict"
+    )
+    p_claims.add_argument("dirs", nargs="*", metavar="DIR", help="default: the repo's results/")
+    p_claims.add_argument("--markdown", metavar="PATH", help="write the table as Markdown")
+
     p_demo = sub.add_parser("demo", help="a small run of every experiment family, with reports")
     backend_options(p_demo)
     p_demo.set_defaults(out="bayesrl-demo")
@@ -285,6 +316,7 @@ COMMANDS = {
     "reproduce": cmd_reproduce,
     "summarise": cmd_summarise,
     "report": cmd_report,
+    "claims": cmd_claims,
     "demo": cmd_demo,
 }
 

@@ -35,6 +35,16 @@ from bayesrl.experiments.base import (
     in_range,
     positive_int,
 )
+from bayesrl.experiments.claims import (
+    Check,
+    Claim,
+    NotBelowAtEveryX,
+    cost_at,
+    final,
+    metric,
+    per_run,
+)
+from bayesrl.experiments.store import StoredCell
 from bayesrl.inference.mdp_mixture import (
     adjusted_rand_index,
     assignment_probabilities,
@@ -67,7 +77,10 @@ class MTRLConfig:
     alpha_prior: str = "1,1"
     """Gamma(shape, rate) prior of the DP concentration alpha, as "shape,rate"."""
     aux_classes: int = 3
-    """m, auxiliary classes drawn from G0 in the new task's class posterior (alg. 5)."""
+    """m, auxiliary classes drawn from G0 for new_class=auxiliary (alg. 5); 0: no new class."""
+    new_class: Literal["predictive", "auxiliary"] = "predictive"
+    """New-class candidate of a task's class posterior: G0's predictive with weight
+    alpha/(N+alpha), or alg. 5's m auxiliary draws from G0 kept for the task."""
     episodes: int = 10
     """Episodes per task (training and, for the episodes curve, test)."""
     max_steps: int = 5000
@@ -90,7 +103,8 @@ class MTRLConfig:
     """Hierarchy sampler: marginal (NUTS on the summed-out mixture, the default) or explicit
     (Gibbs assignments + NUTS)."""
     class_rule: Literal["sample", "map"] = "sample"
-    """Class of each sampled MDP: drawn from its posterior, or the posterior mode."""
+    """Class of each sampled MDP: drawn from its posterior (Thompson sampling), or the
+    posterior mode (map: the thesis's rule, sec. 3.5, used by the thesis figures)."""
     tolerance: float = 0.02
     """Relative gap to the least-cost path's expected return that counts as optimal."""
 
@@ -142,6 +156,7 @@ class MTRLConfig:
             episodes=self.episodes,
             max_steps=self.max_steps,
             aux_classes=self.aux_classes,
+            new_class=self.new_class,
             class_rule=self.class_rule,
         )
 
@@ -241,7 +256,7 @@ def run_cell(
         probs = assignment_probabilities(learner.idata, estimates)
         truth = [t.true_class for t in train[: len(estimates)]]
         metrics["class_recovery_ari"] = adjusted_rand_index(
-            truth, probs[hpd_draw(learner.idata)].argmax(-1)
+            truth, probs[hpd_draw(learner.idata, learner.model)].argmax(-1)
         )
         posteriors["hierarchy"] = learner.idata
     return CellResult(rows=rows, metrics=metrics, posteriors=posteriors)
@@ -302,6 +317,7 @@ FIGURES = (
             "test_tasks": 50,
             "episodes": 10,
             "curve": "episodes",
+            "class_rule": "map",
         },
         runs=10,
         quick_settings={**_QUICK_FIT, "train_tasks": 8, "test_tasks": 10, "episodes": 5},
@@ -322,6 +338,7 @@ FIGURES = (
             "episodes": 3,
             "curve": "training-tasks",
             "eval_every": 2,
+            "class_rule": "map",
         },
         runs=10,
         quick_settings={**_QUICK_FIT, "train_tasks": 8, "test_tasks": 10, "eval_every": 2},
@@ -342,9 +359,93 @@ FIGURES = (
             "episodes": 3,
             "curve": "training-tasks",
             "eval_every": 2,
+            "class_rule": "map",
         },
         runs=10,
         quick_settings={**_QUICK_FIT, "train_tasks": 8, "test_tasks": 10, "eval_every": 2},
         quick_runs=2,
+    ),
+)
+
+_F34, _F35, _F36 = "fig3.4", "fig3.5", "fig3.6"
+_HB, _UN = "hb-mtrl", "uninformed"
+
+
+def _true_classes_found(cell: StoredCell) -> float | None:
+    found, truth = cell.metrics.get("classes_found"), cell.metrics.get("classes_in_training")
+    return None if found is None or truth is None else float(found == truth)
+
+
+CLAIMS = (
+    Claim(
+        id="3a",
+        section="sec. 3.6",
+        thesis=(
+            "After experience in 16 training MDPs the agent finds an optimal least cost "
+            "solution in approximately 100 steps [...] In contrast, more than 2500 steps are "
+            "required for the uninformed algorithm to reach the same level of performance."
+        ),
+        metric="steps on a test MDP until the first episode within 2% of the least-cost path",
+        predicate="IQM <= 200 steps for hb-mtrl; >= 2500 for uninformed",
+        checks=(
+            Check(metric(_F34, _HB, "steps_to_optimal", "steps to optimal"), "<=", 200.0),
+            Check(metric(_F34, _UN, "steps_to_optimal", "steps to optimal"), ">=", 2500.0),
+        ),
+    ),
+    Claim(
+        id="3b",
+        section="sec. 3.6",
+        thesis=(
+            "The curves also indicate that the algorithm avoids negative transfer. Exploring "
+            "according to the estimated posterior leads to consistently improved performance."
+        ),
+        metric="total reward per test episode (fig. 3.4's curves)",
+        predicate="hb-mtrl not below uninformed at any episode; its final value better",
+        checks=(
+            NotBelowAtEveryX(_F34, _HB, _UN),
+            Check(final(_F34, _HB), "better", final(_F34, _UN)),
+        ),
+    ),
+    Claim(
+        id="3c",
+        section="sec. 3.6",
+        thesis="We also observed that the inference procedure finds the true number of "
+        "underlying classes.",
+        metric="per run, 1 if the posterior mode of occupied classes equals the true classes "
+        "among the training tasks",
+        predicate="IQM over runs >= 0.8",
+        checks=(
+            Check(per_run(_F34, _HB, "true class count found", _true_classes_found), ">=", 0.8),
+        ),
+    ),
+    Claim(
+        id="3d",
+        section="sec. 3.6",
+        thesis="The observed improvement in average total reward during the first episode is "
+        "dramatic. The cost of exploration is reduced by almost a full magnitude after ten tasks.",
+        metric="cost (minus the total reward) of the first test episode after 10 training MDPs, "
+        "domain 2, 20x20",
+        predicate="hb-mtrl's cost <= uninformed's / 8",
+        checks=(Check(cost_at(_F35, _HB, 10), "<=", cost_at(_F35, _UN, 10), 1 / 8),),
+    ),
+    Claim(
+        id="3e",
+        section="sec. 3.6",
+        thesis="This intelligent search process is much more efficient than the nearly "
+        "exhaustive search performed by the uninformed agent. This is particularly true in "
+        "larger maps (Figure 3.6).",
+        metric="first-episode cost after 10 training MDPs, domain 2, 30x30",
+        predicate="hb-mtrl's cost <= uninformed's / 8 at 30x30",
+        checks=(Check(cost_at(_F36, _HB, 10), "<=", cost_at(_F36, _UN, 10), 1 / 8),),
+    ),
+    Claim(
+        id="3f",
+        section="sec. 3.6",
+        thesis="The algorithm is also observed to avoid any significant level of negative "
+        "transfer. The ability to propose new classes prevents the past task experience from "
+        "overwhelming the information in the current observation set.",
+        metric="first-episode total reward against training MDPs seen (figs. 3.5, 3.6)",
+        predicate="hb-mtrl not below uninformed at any x, 20x20 and 30x30",
+        checks=(NotBelowAtEveryX(_F35, _HB, _UN), NotBelowAtEveryX(_F36, _HB, _UN)),
     ),
 )
