@@ -28,7 +28,7 @@ from typing import Any, Literal
 import numpy as np
 
 from bayesrl.errors import ConfigError
-from bayesrl.utils import check_positive_int
+from bayesrl.utils import NONFINITE, check_positive_int
 
 
 @dataclass(frozen=True)
@@ -49,6 +49,10 @@ class CellResult:
 
 CellFn = Callable[..., CellResult]
 HeadlineFn = Callable[[Any, Mapping[str, Sequence[CellResult]]], dict[str, Any]]
+#: ``inapplicable(config) -> {algorithm: why it does not apply to config}``.
+InapplicableFn = Callable[[Any], dict[str, str]]
+#: ``memory_estimate(config, algorithm) -> ({array: bytes}, the settings that lower them)``.
+MemoryFn = Callable[[Any, str], tuple[dict[str, float], str]]
 
 
 @dataclass(frozen=True)
@@ -65,6 +69,12 @@ class Experiment:
         value_definition: what ``value`` means precisely (printed in the summary).
         headline: optional ``headline(config, cells_by_algorithm) -> dict`` of summary
             metrics across runs.
+        inapplicable: optional ``inapplicable(config) -> {algorithm: reason}``, the
+            algorithms that cannot run under ``config`` (refused up front, left out of the
+            default set).
+        memory_estimate: optional ``memory_estimate(config, algorithm) -> (parts, advice)``,
+            the estimated bytes of one cell's big allocations by name and the settings
+            that lower them, checked against the memory budget before a run starts.
     """
 
     name: str
@@ -76,12 +86,24 @@ class Experiment:
     value_label: str
     value_definition: str
     headline: HeadlineFn | None = None
+    inapplicable: InapplicableFn | None = None
+    memory_estimate: MemoryFn | None = None
 
     def default_config(self) -> Any:
         return self.config_cls()
 
-    def check_algorithms(self, names: Sequence[str]) -> list[str]:
-        """``names`` if all are known, else :class:`ConfigError` listing the allowed ones."""
+    def default_algorithms(self, config: Any) -> list[str]:
+        """The algorithms that apply to ``config``, in their listed order."""
+        skip = self.inapplicable(config) if self.inapplicable is not None else {}
+        return [a for a in self.algorithms if a not in skip]
+
+    def check_algorithms(self, names: Sequence[str], config: Any = None) -> list[str]:
+        """``names`` if all are known (and, given ``config``, apply to it), else
+        :class:`ConfigError` naming the bad one and the allowed ones."""
+        if not names:
+            raise ConfigError(
+                f"no algorithm given; expected one or more of {', '.join(self.algorithms)}"
+            )
         for name in names:
             if name not in self.algorithms:
                 raise ConfigError(
@@ -90,6 +112,14 @@ class Experiment:
                 )
         if len(set(names)) != len(names):
             raise ConfigError(f"algorithms listed twice in {','.join(names)}")
+        if config is not None and self.inapplicable is not None:
+            skip = self.inapplicable(config)
+            for name in names:
+                if name in skip:
+                    raise ConfigError(
+                        f"algorithm {name!r} does not apply here: {skip[name]}; "
+                        f"applicable: {', '.join(self.default_algorithms(config))}"
+                    )
         return list(names)
 
 
@@ -212,9 +242,63 @@ def _parse(key: ConfigKey, text: str) -> Any:
             raise ConfigError(f"{key.name}={text!r} is not a number") from None
     if kind is str:
         return text
+    if tuple in _type_origins(kind):
+        return _parse_literal(key, text)
     raise ConfigError(
         f"{key.name} has type {key.type_name}, which cannot be set from the command line"
     )
+
+
+def _parse_literal(key: ConfigKey, text: str) -> Any:
+    """A tuple-valued key from Python literal syntax: ``64,64`` or ``(64, 64)`` for
+    ``tuple[int, ...]``, ``3`` or ``3,3,5`` for ``int | tuple[int, ...]``,
+    ``(-1, 1), (0, 2)`` for pairs."""
+    try:
+        value = ast.literal_eval(text.strip())
+    except (ValueError, SyntaxError, TypeError, MemoryError, RecursionError):
+        raise ConfigError(
+            f"{key.name}={text!r} is not understood; expected {key.type_name}, written like 1,2,3"
+        ) from None
+    coerced = _coerce(value, key.type)
+    if coerced is _NO:
+        # one element of a tuple type written without its comma: "64" for (64,)
+        coerced = _coerce((value,), key.type)
+    if coerced is _NO:
+        raise ConfigError(f"{key.name}={text!r} is not a {key.type_name}; write it like 1,2,3")
+    return coerced
+
+
+_NO = object()
+
+
+def _coerce(value: Any, kind: Any) -> Any:
+    """``value`` as type ``kind`` (ints accepted for floats, lists for tuples), or ``_NO``."""
+    origin, args = typing.get_origin(kind), typing.get_args(kind)
+    if origin in (typing.Union, types.UnionType):
+        for member in args:
+            if (out := _coerce(value, member)) is not _NO:
+                return out
+        return _NO
+    if kind is type(None):
+        return None if value is None else _NO
+    if kind is bool:
+        return value if isinstance(value, bool) else _NO
+    if kind is int:
+        return value if isinstance(value, int) and not isinstance(value, bool) else _NO
+    if kind is float:
+        ok = isinstance(value, int | float) and not isinstance(value, bool)
+        return float(value) if ok else _NO
+    if kind is str:
+        return value if isinstance(value, str) else _NO
+    if origin is tuple and isinstance(value, tuple | list):
+        if len(args) == 2 and args[1] is Ellipsis:
+            items = [_coerce(v, args[0]) for v in value]
+        elif len(args) == len(value):
+            items = [_coerce(v, a) for v, a in zip(value, args, strict=True)]
+        else:
+            return _NO
+        return _NO if any(i is _NO for i in items) else tuple(items)
+    return _NO
 
 
 def _replace(config: Any, path: list[str], value: Any) -> Any:
@@ -292,7 +376,10 @@ def config_from_dict(cls: type, data: Mapping[str, Any]) -> Any:
                 value = tuple(value)  # JSON (manifest, summary) turns tuples into lists
             elif value is None and float in _type_origins(kind):
                 if type(None) not in _type_origins(kind):
-                    value = math.nan  # and a NaN float into null
+                    value = math.nan  # older files: a non-finite float stored as null
+            elif isinstance(value, str) and value in NONFINITE:
+                if float in _type_origins(kind) and str not in _type_origins(kind):
+                    value = NONFINITE[value]  # non-finite floats are stored as strings
             kwargs[f.name] = value
     return cls(**kwargs)
 

@@ -1,8 +1,13 @@
 """The ``bayesrl`` command line: list, show, run, reproduce, summarise, report, demo.
 
 Exit codes: 0 on success; 2 on bad input (unknown experiment, algorithm, figure or key, a
-value of the wrong type or out of range, an ``--out`` holding another config's results),
-with one line on stderr naming what is wrong and what is allowed, and nothing written.
+value of the wrong type or out of range, an algorithm that does not apply to the env, a
+memory estimate over the budget, an ``--out`` that is not a directory we may write, holds
+another config's results or is locked by another run, a damaged results file, any OS
+error), with one line on stderr naming what is wrong and what is allowed, and nothing
+written; 1 when some cells failed while computing (each named; the others are kept).
+Files of a results directory that are not counted are reported as ``bayesrl: warning:``
+lines.
 """
 
 from __future__ import annotations
@@ -10,18 +15,21 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from collections.abc import Sequence
+import warnings
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from bayesrl.envs import ENVIRONMENTS, make_core
-from bayesrl.errors import ConfigError
+from bayesrl.errors import CellsFailed, ConfigError, DamagedFileError, ResultsWarning
 from bayesrl.experiments import registry
 from bayesrl.experiments.base import apply_settings, config_from_dict, config_keys
 from bayesrl.experiments.runner import BACKENDS, RunReport, rebuild_outputs, run_experiment
 from bayesrl.experiments.store import ResultsStore
+from bayesrl.utils import parse_bytes
 
 #: Shorter episode caps for the demo's controller table where the thesis's are long.
 DEMO_MAX_STEPS = {"bayesrl/Bicycle-v0": 5000}
@@ -64,7 +72,13 @@ def _parse_settings(pairs: Sequence[str]) -> dict[str, str]:
 
 
 def _csv(text: str | None) -> list[str] | None:
-    return None if text is None else [t.strip() for t in text.split(",") if t.strip()]
+    """``--algorithms``: None when not given; a given list must name at least one."""
+    if text is None:
+        return None
+    names = [t.strip() for t in text.split(",") if t.strip()]
+    if not names:
+        raise UsageError(f"--algorithms names no algorithm: {text!r}; omit it for the default set")
+    return names
 
 
 # -- commands ---------------------------------------------------------------------------
@@ -154,7 +168,9 @@ def _run(
 ) -> RunReport:
     experiment = registry.get_experiment(experiment_name)
     config = apply_settings(experiment.default_config(), settings)
-    chosen = experiment.check_algorithms(algorithms or list(experiment.algorithms))
+    chosen = experiment.check_algorithms(
+        experiment.default_algorithms(config) if algorithms is None else algorithms, config
+    )
     return run_experiment(
         experiment,
         config,
@@ -166,7 +182,18 @@ def _run(
         workers=args.workers,
         address=args.address,
         quiet=args.quiet,
+        memory=_memory_budget(args.memory_budget),
+        log=lambda message: print(message, file=sys.stderr),
     )
+
+
+def _memory_budget(text: str | None) -> int | None:
+    if text is None:
+        return None
+    try:
+        return parse_bytes("--memory-budget", text)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -189,7 +216,10 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     settings = dict(figure.settings)
     if args.quick:
         settings.update(figure.quick_settings)
-    runs = args.runs or (figure.quick_runs if args.quick else figure.runs)
+    if args.runs is None:
+        runs = figure.quick_runs if args.quick else figure.runs
+    else:
+        runs = args.runs
     out = Path(args.out or f"bayesrl-results/{figure.id}{'-quick' if args.quick else ''}")
     print(f"{figure.id}: {figure.title}" + (" [--quick]" if args.quick else ""))
     report = _run(figure.experiment, list(figure.algorithms), runs, args.seed, settings, out, args)
@@ -203,11 +233,16 @@ def cmd_summarise(args: argparse.Namespace) -> int:
     store = ResultsStore(Path(args.dir))
     manifest = store.manifest()
     experiment = registry.get_experiment(manifest["experiment"])
-    config = config_from_dict(experiment.config_cls, manifest["config"])
+    try:
+        config = config_from_dict(experiment.config_cls, manifest["config"])
+    except (TypeError, ValueError, AttributeError) as err:
+        raise DamagedFileError(
+            f"{store.root / 'manifest.json'} holds a config that cannot be read: {err}"
+        ) from None
     cells = store.cells()
     if not cells:
         raise ConfigError(f"{args.dir} holds no finished cells yet")
-    summary = rebuild_outputs(experiment, config, store)
+    summary = rebuild_outputs(experiment, config, store, cells)
     print(f"{summary['experiment']}: {len(cells)} cells in {args.dir}")
     print(_results_table(summary))
     return 0
@@ -283,6 +318,12 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--workers", type=int, default=1, help="parallel cells (default 1)")
         p.add_argument("--address", help="Ray cluster address (with --backend ray)")
         p.add_argument("--quiet", action="store_true", help="no progress bars")
+        p.add_argument(
+            "--memory-budget",
+            metavar="SIZE",
+            help="bytes one cell may allocate, e.g. 8G (default: BAYESRL_MEMORY_BUDGET or "
+            "half the machine's memory)",
+        )
 
     p_run = sub.add_parser("run", help="run an experiment's cells (resumes in --out)")
     p_run.add_argument("experiment")
@@ -322,13 +363,49 @@ COMMANDS = {
 }
 
 
+@contextmanager
+def _warnings_as_lines() -> Iterator[None]:
+    """Results warnings as one ``bayesrl: warning:`` line each on stderr."""
+
+    def show(
+        message: Warning | str,
+        category: type[Warning],
+        filename: str,
+        lineno: int,
+        file: Any = None,
+        line: str | None = None,
+    ) -> None:
+        if issubclass(category, ResultsWarning):
+            print(f"bayesrl: warning: {message}", file=sys.stderr)
+        else:
+            previous(message, category, filename, lineno, file, line)
+
+    with warnings.catch_warnings():
+        previous = warnings.showwarning
+        warnings.showwarning = show
+        warnings.simplefilter("always", ResultsWarning)
+        yield
+
+
+def _one_line(text: str) -> str:
+    return " ".join(str(text).split())
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        return COMMANDS[args.command](args)
+        with _warnings_as_lines():
+            return COMMANDS[args.command](args)
     except (ConfigError, UsageError) as err:
-        print(f"bayesrl: error: {err}", file=sys.stderr)
+        print(f"bayesrl: error: {_one_line(str(err))}", file=sys.stderr)
         return 2
+    except OSError as err:  # a path we cannot create, read or write
+        where = f": {err.filename}" if err.filename else ""
+        print(f"bayesrl: error: {err.strerror or err}{where}", file=sys.stderr)
+        return 2
+    except CellsFailed as err:
+        print(f"bayesrl: error: {_one_line(str(err))}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -30,7 +30,7 @@ from bayesrl.policies.baselines.direct_search import (
     random_search,
 )
 from bayesrl.policies.baselines.dyna_q import DynaQSettings, dyna_q
-from bayesrl.policies.baselines.lspi import LSPISettings, lspi
+from bayesrl.policies.baselines.lspi import LSPISettings, lspi, lspi_memory, lspi_memory_advice
 from bayesrl.policies.baselines.olpomdp import OLPOMDPSettings, olpomdp
 from bayesrl.policies.baselines.ppo import PPOSettings, ppo
 from bayesrl.policies.baselines.q_cmac import QCMACSettings, q_cmac
@@ -48,6 +48,9 @@ ENV_SPECS: dict[str, tuple[str, dict[str, Any]]] = {
     "arm": ("bayesrl/PlanarArm-v0", {}),
     "bicycle": ("bayesrl/Bicycle-v0", {"reward_mode": "squared-change"}),
 }
+
+#: Most points a learning curve may have (episodes / eval_every).
+MAX_CURVE_POINTS = 10_000
 
 #: Default "solved" return per domain (ours; the thesis states them in words).
 THRESHOLDS: dict[str, float] = {
@@ -112,6 +115,30 @@ class PolicySearchConfig:
                 f"episodes_per_policy must not exceed episodes ({self.episodes}), "
                 f"got {self.episodes_per_policy}"
             )
+        if self.episodes // self.eval_every > MAX_CURVE_POINTS:
+            raise ConfigError(
+                f"episodes / eval_every must give at most {MAX_CURVE_POINTS} curve points, got "
+                f"episodes={self.episodes}, eval_every={self.eval_every}; raise eval_every"
+            )
+        if isinstance(self.threshold, bool) or not isinstance(self.threshold, int | float):
+            raise ConfigError(f"threshold must be a number, got {self.threshold!r}")
+        # The direct-search settings have no checks of their own.
+        positive_int("random_search.batch", self.random_search.batch)
+        sigma0 = self.cma_es.sigma0
+        if isinstance(sigma0, bool) or not (
+            isinstance(sigma0, int | float) and math.isfinite(sigma0) and sigma0 > 0
+        ):
+            raise ConfigError(f"cma_es.sigma0 must be a positive finite number, got {sigma0!r}")
+        popsize = self.cma_es.popsize
+        if (
+            isinstance(popsize, bool)
+            or not isinstance(popsize, int)
+            or popsize in (1,)
+            or popsize < 0
+        ):
+            raise ConfigError(
+                f"cma_es.popsize must be 0 (pycma's default) or an integer >= 2, got {popsize!r}"
+            )
 
     @property
     def solved_return(self) -> float:
@@ -147,6 +174,89 @@ ALGORITHMS = {
     "mboa-hand": "MBOA with hand-constructed model features (mountain car, fig. 5.4(e))",
     "mboa-bbk": "Combined: MBOA's model-based mean with the behaviour-based kernel",
 }
+
+
+def inapplicable(config: PolicySearchConfig) -> dict[str, str]:
+    """The algorithms that cannot run on ``config.env``: those needing hand-constructed model
+    features (sec. 5.3.2) on a domain without them."""
+    env_id, kwargs = ENV_SPECS[config.env]
+    if make_core(env_id, **kwargs).hand_model_features() is not None:
+        return {}
+    why = f"env={config.env!r} has no hand-constructed model features"
+    out = {"mboa-hand": f"{why} (only mountain car has them)"}
+    if config.bo.model_features == "hand":
+        for name in ("mboa", "mboa-bbk"):
+            out[name] = f"bo.model_features='hand' but {why}"
+    if config.dyna_q.model_features == "hand":
+        out["dyna-q"] = f"dyna_q.model_features='hand' but {why}"
+    return out
+
+
+def _rollout_bytes(core: BatchedCore, episodes: float, steps: int) -> float:
+    """Bytes of :func:`~bayesrl.envs.rollout.simulate`'s record of ``episodes`` episodes:
+    observations (T + 1), actions, rewards, log-probabilities and mask per step."""
+    obs = core.observation_space.shape[0]
+    act = int(np.prod(core.action_space.shape or (1,)))
+    return episodes * (steps + 1) * (obs + act + 3) * 8.0
+
+
+def _model_data_bytes(core: BatchedCore, kind: str, transitions: float) -> float:
+    """Bytes of the learned linear models' data (eq. 5.4): per real transition, its
+    transition and reward features and the next observation."""
+    from bayesrl.models.linear_dynamics import default_features
+
+    features = default_features(core, kind)
+    obs = np.zeros((1, core.observation_space.shape[0]))
+    action = np.asarray(core.action_space.sample())[None]
+    width = features.transition(obs, action).shape[-1] + features.reward(obs, action, obs).shape[-1]
+    return transitions * (width + obs.shape[-1]) * 8.0
+
+
+def memory_estimate(config: PolicySearchConfig, algorithm: str) -> tuple[dict[str, float], str]:
+    """Estimated bytes of one cell's big allocations, by array, and the settings that lower
+    them (upper bounds: every episode is taken to last the full horizon).
+
+    Counted: the roll-out records of the largest batch of episodes simulated together
+    (evaluation included), LSPI's matrices (:func:`~bayesrl.policies.baselines.lspi.
+    lspi_memory`), the BO searches' trajectory bank (behaviour kernel) and the learned
+    models' transition data (MBOA, DYNA-Q)."""
+    problem = make_problem(config)
+    core, steps = problem.core, problem.max_steps
+    batch = {
+        "random-search": config.random_search.batch * config.episodes_per_policy,
+        "cma-es": (config.cma_es.popsize or 4 + int(3 * math.log(problem.policy.dim)))
+        * config.episodes_per_policy,
+        "lspi": config.lspi.episodes_per_solve,
+    }.get(algorithm, config.episodes_per_policy * max(1, config.bo.q))
+    parts = {
+        f"roll-out records ({max(batch, config.eval_episodes)} episodes x {steps} steps)": (
+            _rollout_bytes(core, max(batch, config.eval_episodes), steps)
+        )
+    }
+    advice = "lower horizon, eval_episodes or the batch settings"
+    if algorithm == "lspi":
+        parts.update(lspi_memory(config.lspi, core, steps))
+        advice = lspi_memory_advice(core)
+    policies = min(config.bo.max_policies, config.episodes // config.episodes_per_policy)
+    if algorithm in ("boa-bbk", "mboa-bbk"):
+        trajectories = float(policies * config.episodes_per_policy)
+        width = core.n_features + int(np.prod(core.action_space.shape or (1,))) + 2
+        parts[f"trajectory bank ({int(trajectories)} trajectories x {steps} steps)"] = (
+            2 * trajectories * steps * width * 8.0
+        )
+        advice = "lower bo.max_policies, horizon or episodes"
+    if algorithm in ("mboa", "mboa-bbk", "mboa-hand", "dyna-q"):
+        kind = {"mboa-hand": "hand", "dyna-q": config.dyna_q.model_features}.get(
+            algorithm, config.bo.model_features
+        )
+        episodes = (
+            config.episodes if algorithm == "dyna-q" else policies * config.episodes_per_policy
+        )
+        parts[f"model data ({episodes} episodes x {steps} steps)"] = _model_data_bytes(
+            core, kind, float(episodes) * steps
+        )
+        advice = "lower episodes, horizon or bo.max_policies"
+    return parts, advice
 
 
 def make_problem(config: PolicySearchConfig) -> PolicySearchProblem:
@@ -261,6 +371,8 @@ EXPERIMENT = Experiment(
         "policy for ppo; evaluation episodes are not experience"
     ),
     headline=headline,
+    inapplicable=inapplicable,
+    memory_estimate=memory_estimate,
 )
 
 _MODEL_FREE = ("random-search", "cma-es", "olpomdp", "q-cmac", "ppo")

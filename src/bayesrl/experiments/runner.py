@@ -7,15 +7,23 @@ evaluation noise where they consume randomness alike), and a cell's numbers depe
 which cells finish, or which cells were already done.
 
 Backends: ``local`` runs cells in this process (``workers=1``) or in a pool of spawned
-processes; ``ray`` submits them as Ray tasks to a local Ray (started here) or to the cluster
-at ``address``. Cells are written by this process as they complete, so a killed run loses
-only the cells in flight.
+processes; ``ray`` submits them as Ray tasks to a local Ray (started here, bound to
+127.0.0.1, no dashboard) or to the cluster at ``address``. Cells are written by this process
+as they complete, so a killed run loses only the cells in flight, and a cell that raises
+loses only itself: the others go on, and the run ends with :class:`~bayesrl.errors.CellsFailed`
+naming the failed cells (tracebacks in ``OUT/failures.log``).
+
+Everything is checked before anything is written: the algorithms (known, and applicable to
+the config), runs, workers, backend, seed, the ``--out`` directory (ours or empty, writable,
+not another config's, not locked by another run) and the memory estimate of each
+algorithm's big allocations against the memory budget.
 """
 
 from __future__ import annotations
 
 import sys
 import time
+import traceback
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
@@ -26,10 +34,17 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
-from bayesrl.errors import ConfigError
+from bayesrl.errors import CellsFailed, ConfigError, MemoryBudgetError
 from bayesrl.experiments.base import CellResult, Experiment, config_from_dict, config_to_dict
-from bayesrl.experiments.store import ResultsStore
-from bayesrl.utils import check_positive_int
+from bayesrl.experiments.store import ResultsStore, StoredCell
+from bayesrl.utils import (
+    atomic_write,
+    check_integer,
+    check_memory,
+    check_positive_int,
+    memory_budget,
+    use_memory_budget,
+)
 
 BACKENDS = ("local", "ray")
 
@@ -54,8 +69,10 @@ def execute_cell(
     run: int,
     seed: int,
     progress: bool,
+    budget: int | None = None,
 ) -> tuple[CellResult, float]:
-    """Run one cell from plain data (picklable: used by every backend)."""
+    """Run one cell from plain data (picklable: used by every backend) under the memory
+    budget ``budget`` (default :func:`~bayesrl.utils.memory_budget`)."""
     import torch
 
     from bayesrl.experiments.registry import get_experiment
@@ -69,10 +86,39 @@ def execute_cell(
         experiment = get_experiment(experiment_name)
         config = config_from_dict(experiment.config_cls, config_data)
         start = time.perf_counter()
-        result = experiment.run_cell(config, algorithm, cell_rng(seed, run), progress=progress)
+        with use_memory_budget(budget):
+            result = experiment.run_cell(config, algorithm, cell_rng(seed, run), progress=progress)
         return result, time.perf_counter() - start
     finally:
         torch.set_num_threads(threads)
+
+
+#: What a backend yields per cell: its result and wall time, or the exception it raised
+#: with its formatted traceback.
+Outcome = tuple[CellResult, float] | tuple[BaseException, str]
+
+
+def _failure(err: BaseException) -> tuple[BaseException, str]:
+    return err, "".join(traceback.format_exception(err))
+
+
+def check_memory_estimates(
+    experiment: Experiment, config: Any, algorithms: Sequence[str], budget: int
+) -> None:
+    """Raise :class:`MemoryBudgetError` if an algorithm's estimated big allocations exceed
+    ``budget`` bytes (nothing is allocated)."""
+    if experiment.memory_estimate is None:
+        return
+    for algorithm in algorithms:
+        parts, advice = experiment.memory_estimate(config, algorithm)
+        if parts:
+            check_memory(
+                f"{algorithm} on {experiment.name} with these settings",
+                parts,
+                advice,
+                MemoryBudgetError,
+                budget,
+            )
 
 
 @dataclass
@@ -97,44 +143,98 @@ def run_experiment(
     address: str | None = None,
     quiet: bool = False,
     log: Callable[[str], None] = print,
+    memory: int | None = None,
 ) -> RunReport:
     """Run the missing cells of ``algorithms`` × ``range(runs)`` and rebuild the outputs.
 
+    Args:
+        memory: bytes each cell may allocate in its big arrays; default
+            :func:`~bayesrl.utils.memory_budget`.
+
     Raises:
-        ConfigError: bad algorithms, runs, workers or backend, or an ``out`` that holds
-            results of another config — before anything is written.
+        ConfigError: bad algorithms (unknown or not applicable to ``config``), runs,
+            workers, backend or seed, an ``out`` that is not usable or holds results of
+            another config, a memory estimate over the budget — before anything is written;
+            :class:`~bayesrl.errors.ResultsLocked` if another run holds ``out``.
+        CellsFailed: some cells raised; every other cell was computed and stored, and the
+            outputs rebuilt from them.
     """
-    experiment.check_algorithms(algorithms)
+    experiment.check_algorithms(algorithms, config)
     check_positive_int("--runs", runs, ConfigError)
     check_positive_int("--workers", workers, ConfigError)
+    check_integer("--seed", seed, 0, ConfigError)
     if backend not in BACKENDS:
         raise ConfigError(f"--backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    budget = memory_budget() if memory is None else check_positive_int("memory", memory)
+    check_memory_estimates(experiment, config, algorithms, budget)
     store = ResultsStore(out)
     manifest = {"experiment": experiment.name, "seed": seed, "config": config_to_dict(config)}
+    store.check_usable()
     store.check_compatible(manifest)
-    store.write_manifest(manifest)
-
-    todo = [Cell(a, r) for a in algorithms for r in range(runs)]
-    pending = [c for c in todo if not store.has_cell(c.algorithm, c.run)]
-    skipped = len(todo) - len(pending)
-    if skipped:
-        log(f"skipping {skipped} finished cell{'s' if skipped != 1 else ''} found in {store.root}")
-    bar = tqdm(total=len(pending), desc=experiment.name, unit="cell", disable=quiet)
-    inner_progress = not quiet and workers == 1 and backend == "local"
-    args = {"config_data": config_to_dict(config), "seed": seed, "progress": inner_progress}
-    for cell, (result, wall) in _backend(backend, workers, address)(experiment.name, pending, args):
-        store.write_cell(cell.algorithm, cell.run, result, wall)
-        bar.update(1)
-    bar.close()
-    summary = rebuild_outputs(experiment, config, store)
+    with store.locked():
+        store.check_compatible(manifest)  # again: another run may have begun meanwhile
+        store.write_manifest(manifest)
+        print_ = store.fingerprint()
+        done = {(c.algorithm, c.run) for c in store.cells(repair=True)}
+        todo = [Cell(a, r) for a in algorithms for r in range(runs)]
+        pending = [c for c in todo if (c.algorithm, c.run) not in done]
+        skipped = len(todo) - len(pending)
+        if skipped:
+            log(
+                f"skipping {skipped} finished cell{'s' if skipped != 1 else ''} "
+                f"found in {store.root}"
+            )
+        bar = tqdm(total=len(pending), desc=experiment.name, unit="cell", disable=quiet)
+        inner_progress = not quiet and workers == 1 and backend == "local"
+        args = {
+            "config_data": config_to_dict(config),
+            "seed": seed,
+            "progress": inner_progress,
+            "budget": budget,
+        }
+        failures: list[tuple[Cell, BaseException, str]] = []
+        executor = _backend(backend, workers, address)
+        for cell, outcome in executor(experiment.name, pending, args):
+            first, second = outcome
+            if isinstance(first, BaseException):
+                failures.append((cell, first, str(second)))
+                log(f"cell {cell.algorithm} run {cell.run} failed: {_one_line(first)}")
+            else:
+                assert isinstance(second, float)
+                store.write_cell(cell.algorithm, cell.run, first, second, print_)
+            bar.update(1)
+        bar.close()
+        summary = rebuild_outputs(experiment, config, store)
+        if failures:
+            log_path = store.root / "failures.log"
+            atomic_write(
+                log_path,
+                "\n".join(f"== {c.algorithm} run {c.run}\n{tb}" for c, _, tb in failures).encode(),
+            )
+            failures.sort(key=lambda f: todo.index(f[0]))
+            raise CellsFailed(
+                [(f"{c.algorithm} run {c.run}", _one_line(err)) for c, err, _ in failures],
+                str(log_path),
+            )
     return RunReport(store.root, len(pending), skipped, summary)
 
 
-def rebuild_outputs(experiment: Experiment, config: Any, store: ResultsStore) -> dict[str, Any]:
-    """curves.csv, summary.json and curves.png from all cells in the store."""
+def _one_line(err: BaseException) -> str:
+    text = " ".join(str(err).split())
+    return f"{type(err).__name__}: {text}" if text else type(err).__name__
+
+
+def rebuild_outputs(
+    experiment: Experiment,
+    config: Any,
+    store: ResultsStore,
+    cells: Sequence[StoredCell] | None = None,
+) -> dict[str, Any]:
+    """curves.csv, summary.json and curves.png from the counted cells of the store (or
+    ``cells``, as :meth:`ResultsStore.cells` returned them)."""
     from bayesrl.reports.figures import plot_learning_curves
 
-    cells = store.cells()
+    cells = store.cells() if cells is None else cells
     store.write_curves_csv(experiment.name, cells)
     headline: dict[str, Any] = {}
     if experiment.headline is not None and cells:
@@ -147,9 +247,7 @@ def rebuild_outputs(experiment: Experiment, config: Any, store: ResultsStore) ->
     return summary
 
 
-Executor = Callable[
-    [str, Sequence[Cell], dict[str, Any]], Iterator[tuple[Cell, tuple[CellResult, float]]]
-]
+Executor = Callable[[str, Sequence[Cell], dict[str, Any]], Iterator[tuple[Cell, Outcome]]]
 
 
 def _backend(name: str, workers: int, address: str | None) -> Executor:
@@ -162,9 +260,15 @@ def _backend(name: str, workers: int, address: str | None) -> Executor:
 
 def _run_sequential(
     experiment: str, cells: Sequence[Cell], args: dict[str, Any]
-) -> Iterator[tuple[Cell, tuple[CellResult, float]]]:
+) -> Iterator[tuple[Cell, Outcome]]:
     for cell in cells:
-        yield cell, execute_cell(experiment, algorithm=cell.algorithm, run=cell.run, **args)
+        try:
+            outcome: Outcome = execute_cell(
+                experiment, algorithm=cell.algorithm, run=cell.run, **args
+            )
+        except Exception as err:
+            outcome = _failure(err)
+        yield cell, outcome
 
 
 def _die_with_parent() -> None:
@@ -183,7 +287,7 @@ def _die_with_parent() -> None:
 
 def _run_pool(
     experiment: str, cells: Sequence[Cell], args: dict[str, Any], workers: int
-) -> Iterator[tuple[Cell, tuple[CellResult, float]]]:
+) -> Iterator[tuple[Cell, Outcome]]:
     if not cells:
         return
     # Spawned, not forked: torch and PyTensor hold threads and locks a fork would copy.
@@ -197,12 +301,25 @@ def _run_pool(
         while futures:
             done, _ = wait(futures, return_when=FIRST_COMPLETED)
             for future in done:
-                yield futures.pop(future), future.result()
+                cell = futures.pop(future)
+                try:
+                    outcome: Outcome = future.result()
+                except Exception as err:  # the cell's own error, or a dead worker's
+                    outcome = _failure(err)
+                yield cell, outcome
+
+
+#: Keyword arguments of the local Ray this process starts: on this machine only.
+LOCAL_RAY: dict[str, Any] = {
+    "include_dashboard": False,
+    "log_to_driver": False,
+    "_node_ip_address": "127.0.0.1",
+}
 
 
 def _run_ray(
     experiment: str, cells: Sequence[Cell], args: dict[str, Any], workers: int, address: str | None
-) -> Iterator[tuple[Cell, tuple[CellResult, float]]]:
+) -> Iterator[tuple[Cell, Outcome]]:
     try:
         import ray
     except ImportError as err:  # pragma: no cover - ray is in the 'distributed' extra
@@ -212,19 +329,25 @@ def _run_ray(
     started_here = not ray.is_initialized()
     if started_here:
         if address is None:
-            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+            # Bound to the loopback address: without a node IP Ray binds the machine's
+            # network address and its ports are reachable from the network.
+            ray.init(num_cpus=workers, **LOCAL_RAY)
         else:
             ray.init(address=address, log_to_driver=False)
     try:
         remote = ray.remote(num_cpus=1)(execute_cell)
         refs = {
-            remote.remote(experiment, algorithm=c.algorithm, run=c.run, **args): c  # type: ignore[call-arg]
-            for c in cells
+            remote.remote(experiment, algorithm=c.algorithm, run=c.run, **args): c for c in cells
         }
         while refs:
             done, _ = ray.wait(list(refs), num_returns=1)
             for ref in done:
-                yield refs.pop(ref), ray.get(ref)
+                cell = refs.pop(ref)
+                try:
+                    outcome: Outcome = ray.get(ref)
+                except Exception as err:  # RayTaskError wraps the cell's own error
+                    outcome = _failure(getattr(err, "cause", None) or err)
+                yield cell, outcome
     finally:
         if started_here:
             ray.shutdown()

@@ -2,24 +2,49 @@
 
 Layout of ``OUT/``::
 
-    manifest.json            experiment, config and seed the directory belongs to
+    manifest.json            experiment, config, seed and their fingerprint
+    .lock                    held (``flock``) by the run writing into the directory
     cells/<alg>__run<r>.json one per finished (algorithm, run) cell: curve, metrics, timing
+    cells/damaged/           cells that could not be counted, moved aside (never deleted)
     posteriors/<alg>__run<r>__<name>.nc   ArviZ InferenceData of that cell, as NetCDF
     curves.csv               tidy: experiment,algorithm,run,x,value
     summary.json             config, versions, commit, timings, per-x mean and 95% interval
     curves.png               learning curves
 
-A cell's JSON is written last and atomically (temporary file, fsync, rename), so a run
-killed at any moment leaves either a whole cell or none; a resumed run skips whole cells.
+Every file is written atomically (temporary file in the same directory, fsync, rename) with
+the permissions the user's umask gives, so a run killed at any moment leaves whole files
+only; a cell's JSON is written last, so a resumed run skips whole cells.
+
+One run at a time: :meth:`ResultsStore.locked` takes an exclusive ``flock`` on ``.lock`` for
+the whole run, and a second run into the same directory is refused, naming the holder.
+
+Cells are identified by their content — (algorithm, run, fingerprint) — not their file
+name. The fingerprint is a hash of the canonical JSON of (experiment, seed, config) the cell
+was computed under; a cell whose fingerprint is not the manifest's is never counted, nor a
+second cell of the same (algorithm, run). Unreadable cells (truncated, empty, not JSON,
+not a cell) are reported with their file name; a run moves them and foreign cells to
+``cells/damaged/`` and recomputes them. Directories written before fingerprints existed
+(no ``fingerprint`` in the manifest) count their cells without one.
+
+JSON has no inf or NaN: non-finite floats are stored as the strings ``"inf"``, ``"-inf"``
+and ``"nan"`` (:func:`bayesrl.utils.encode_json`) and read back as floats.
 """
 
 from __future__ import annotations
 
+import fcntl
+import hashlib
 import json
 import math
+import os
 import platform
+import socket
 import subprocess
-from collections.abc import Iterable, Mapping, Sequence
+import sys
+import time
+import warnings
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
@@ -28,36 +53,38 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
-from bayesrl.errors import ConfigError
+from bayesrl.errors import ConfigError, DamagedFileError, ResultsLocked, ResultsWarning
 from bayesrl.experiments.base import CellResult, Experiment
-from bayesrl.utils import atomic_path, atomic_write
+from bayesrl.utils import atomic_path, atomic_write, decode_json, dumps_json, read_json
 
 MANIFEST = "manifest.json"
+LOCK = ".lock"
+DAMAGED = "damaged"
+#: Files and directories a results directory may hold besides hidden temporary files.
+OUR_NAMES = frozenset(
+    {MANIFEST, LOCK, "cells", "posteriors", "curves.csv", "summary.json", "curves.png",
+     "report.html", "failures.log"}
+)  # fmt: skip
 PACKAGES = (
     "bayesrl", "numpy", "scipy", "pymc", "pytensor", "arviz", "torch", "gpytorch", "botorch",
     "gymnasium", "cma", "stable-baselines3", "ray",
 )  # fmt: skip
 
 
-def _json_ready(value: Any) -> Any:
-    """Replace non-finite floats (not JSON) by None, recursively; numpy scalars by Python."""
-    if isinstance(value, Mapping):
-        return {str(k): _json_ready(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_json_ready(v) for v in value]
-    if isinstance(value, np.generic):
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
-
-
 def dump_json(path: Path, data: Any) -> None:
-    atomic_write(path, (json.dumps(_json_ready(data), indent=2, allow_nan=False) + "\n").encode())
+    """Write ``data`` as strict JSON to ``path`` atomically (non-finite floats as strings)."""
+    atomic_write(path, (dumps_json(data) + "\n").encode())
 
 
 def cell_name(algorithm: str, run: int) -> str:
     return f"{algorithm}__run{run:03d}"
+
+
+def fingerprint(manifest: Mapping[str, Any]) -> str:
+    """A stable hash of the canonical JSON (sorted keys, no spaces, non-finite floats as
+    strings) of a manifest's experiment, seed and config: 16 hex digits of SHA-256."""
+    record = {key: manifest.get(key) for key in ("experiment", "seed", "config")}
+    return hashlib.sha256(dumps_json(record, indent=None).encode()).hexdigest()[:16]
 
 
 @dataclass(frozen=True)
@@ -70,6 +97,54 @@ class StoredCell:
     metrics: dict[str, Any]
     wall_time: float
     posteriors: list[str]
+    fingerprint: str | None = None
+    path: Path | None = None
+
+
+def _number(value: Any) -> float:
+    """A stored number: a JSON number, a non-finite float's string, or (older files) null
+    for a non-finite float."""
+    if value is None:
+        return math.nan
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise TypeError(f"expected a number, got {value!r}")
+    return float(value)
+
+
+def parse_cell(data: Any, path: Path) -> StoredCell:
+    """A cell record read from ``path``; :class:`DamagedFileError` naming the file if it is
+    not one."""
+    if not isinstance(data, dict):
+        raise DamagedFileError(f"{path} is not a cell: expected a JSON object")
+    missing = [k for k in ("algorithm", "run", "rows", "metrics", "wall_time") if k not in data]
+    if missing:
+        raise DamagedFileError(f"{path} is not a cell: no {', '.join(missing)}")
+    try:
+        algorithm, run = data["algorithm"], data["run"]
+        if not isinstance(algorithm, str) or not algorithm:
+            raise TypeError(f"algorithm {algorithm!r}")
+        if isinstance(run, bool) or not isinstance(run, int) or run < 0:
+            raise TypeError(f"run {run!r}")
+        rows = [(_number(x), _number(v)) for x, v in decode_json(data["rows"])]
+        metrics = decode_json(data["metrics"])
+        if not isinstance(metrics, dict):
+            raise TypeError("metrics is not an object")
+        posteriors = [str(p) for p in data.get("posteriors", [])]
+        print_ = data.get("fingerprint")
+        if print_ is not None and not isinstance(print_, str):
+            raise TypeError(f"fingerprint {print_!r}")
+        return StoredCell(
+            algorithm=algorithm,
+            run=run,
+            rows=rows,
+            metrics=metrics,
+            wall_time=_number(decode_json(data["wall_time"])),
+            posteriors=posteriors,
+            fingerprint=print_,
+            path=path,
+        )
+    except (TypeError, ValueError) as err:
+        raise DamagedFileError(f"{path} is not a cell: {err}") from None
 
 
 class ResultsStore:
@@ -79,6 +154,76 @@ class ResultsStore:
         self.root = Path(root)
         self.cells_dir = self.root / "cells"
         self.posteriors_dir = self.root / "posteriors"
+        self.damaged_dir = self.cells_dir / DAMAGED
+
+    # -- the directory itself ---------------------------------------------------------
+    def check_usable(self) -> None:
+        """Raise :class:`ConfigError` unless ``root`` can become or is our results directory.
+
+        Refused: a path that is not a directory, a directory we cannot write, and a
+        directory holding other files (not ours: no manifest) — whose ``curves.csv`` or
+        ``summary.json`` a run would otherwise overwrite. Writes nothing.
+        """
+        root = self.root
+        if root.exists():
+            if not root.is_dir():
+                raise ConfigError(f"--out {root} is not a directory")
+            try:
+                names = sorted(p.name for p in root.iterdir())
+            except OSError as err:
+                raise ConfigError(f"--out {root} cannot be read: {err.strerror}") from None
+            foreign = [n for n in names if n not in (MANIFEST, LOCK) and not n.startswith(".")]
+            if MANIFEST not in names and foreign:
+                shown = ", ".join(foreign[:3]) + (", ..." if len(foreign) > 3 else "")
+                raise ConfigError(
+                    f"--out {root} is a directory with other files ({shown}) and no "
+                    f"{MANIFEST}: not a bayesrl results directory; use an empty or new one"
+                )
+            target = root
+        else:
+            target = root.parent
+            while not target.exists() and target != target.parent:
+                target = target.parent
+            if not target.is_dir():
+                raise ConfigError(f"--out {root} cannot be created: {target} is not a directory")
+        if not os.access(target, os.W_OK | os.X_OK):
+            raise ConfigError(f"--out {root} cannot be written: {target} is not writable")
+
+    @contextmanager
+    def locked(self) -> Iterator[None]:
+        """Hold the directory's exclusive lock (``flock`` on ``.lock``) for the block.
+
+        Raises:
+            ResultsLocked: another process holds it; the message names that process.
+        """
+        path = self.root / LOCK
+        try:
+            self.root.mkdir(parents=True, exist_ok=True)
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+        except OSError as err:
+            raise ConfigError(f"--out {self.root} cannot be created: {err.strerror}") from None
+        try:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = os.pread(fd, 4096, 0).decode(errors="replace").strip()
+                raise ResultsLocked(
+                    f"--out {self.root} is in use by another run "
+                    f"({holder or 'holder unknown'}); wait for it to finish or use another "
+                    "--out"
+                ) from None
+            since = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())
+            command = " ".join(os.path.basename(a) if i == 0 else a for i, a in enumerate(sys.argv))
+            holder = f"pid {os.getpid()} on {socket.gethostname()} since {since}: {command}"
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, holder.encode()[:4000], 0)
+            try:
+                yield
+            finally:
+                os.ftruncate(fd, 0)
+                fcntl.flock(fd, fcntl.LOCK_UN)
+        finally:
+            os.close(fd)
 
     # -- manifest ---------------------------------------------------------------------
     def check_compatible(self, manifest: Mapping[str, Any]) -> None:
@@ -93,8 +238,8 @@ class ResultsStore:
                     f"--out {self.root} holds cells but no {MANIFEST}; use another --out"
                 )
             return
-        stored = json.loads(path.read_text())
-        wanted = _json_ready(manifest)
+        stored = self.manifest()
+        wanted = json.loads(dumps_json(manifest))
         for key in ("experiment", "seed"):
             if stored.get(key) != wanted.get(key):
                 raise ConfigError(
@@ -111,20 +256,37 @@ class ResultsStore:
 
     def write_manifest(self, manifest: Mapping[str, Any]) -> None:
         if not (self.root / MANIFEST).exists():
-            dump_json(self.root / MANIFEST, manifest)
+            dump_json(self.root / MANIFEST, {**manifest, "fingerprint": fingerprint(manifest)})
 
     def manifest(self) -> dict[str, Any]:
+        """The manifest as stored (non-finite floats still as strings)."""
         path = self.root / MANIFEST
         if not path.exists():
             raise ConfigError(f"{self.root} is not a results directory (no {MANIFEST})")
-        return dict(json.loads(path.read_text()))
+        data = read_json(path, DamagedFileError)
+        if not isinstance(data, dict) or "experiment" not in data or "config" not in data:
+            raise DamagedFileError(f"{path} is not a bayesrl manifest")
+        return dict(data)
+
+    def fingerprint(self) -> str:
+        """The fingerprint of the directory's config: the manifest's, or for a directory
+        written before fingerprints existed, the hash of its manifest as stored."""
+        manifest = self.manifest()
+        return str(manifest.get("fingerprint") or fingerprint(manifest))
 
     # -- cells ------------------------------------------------------------------------
-    def has_cell(self, algorithm: str, run: int) -> bool:
-        return (self.cells_dir / f"{cell_name(algorithm, run)}.json").exists()
+    def write_cell(
+        self,
+        algorithm: str,
+        run: int,
+        result: CellResult,
+        wall_time: float,
+        fingerprint: str | None = None,
+    ) -> None:
+        """Store the cell's posteriors, then (last, atomically) its JSON.
 
-    def write_cell(self, algorithm: str, run: int, result: CellResult, wall_time: float) -> None:
-        """Store the cell's posteriors, then (last, atomically) its JSON."""
+        ``fingerprint`` (default: the manifest's) labels the config it was computed under.
+        """
         name = cell_name(algorithm, run)
         posterior_files = []
         for key, idata in sorted(result.posteriors.items()):
@@ -135,6 +297,7 @@ class ResultsStore:
         record = {
             "algorithm": algorithm,
             "run": run,
+            "fingerprint": fingerprint or self.fingerprint(),
             "rows": [[float(x), float(v)] for x, v in result.rows],
             "metrics": dict(result.metrics),
             "wall_time": wall_time,
@@ -142,22 +305,78 @@ class ResultsStore:
         }
         dump_json(self.cells_dir / f"{name}.json", record)
 
-    def cells(self) -> list[StoredCell]:
-        """All finished cells, sorted by algorithm then run."""
-        out = []
-        for path in sorted(self.cells_dir.glob("*.json")) if self.cells_dir.exists() else []:
-            data = json.loads(path.read_text())
-            out.append(
-                StoredCell(
-                    algorithm=data["algorithm"],
-                    run=int(data["run"]),
-                    rows=[(float(x), float(v)) for x, v in data["rows"]],
-                    metrics=data["metrics"],
-                    wall_time=float(data["wall_time"]),
-                    posteriors=list(data["posteriors"]),
+    def cells(self, repair: bool = False) -> list[StoredCell]:
+        """The cells that count, sorted by algorithm then run.
+
+        Counted: readable cells whose fingerprint is the manifest's, one per (algorithm,
+        run) — the one under its own name if there are several. Every other ``*.json`` in
+        ``cells/`` is reported in a :class:`~bayesrl.errors.ResultsWarning` naming the file;
+        with ``repair`` (a run, holding the lock) it is moved to ``cells/damaged/`` so that
+        its cell is recomputed, and a counted cell under another name is renamed to its own.
+        """
+        if not self.cells_dir.exists():
+            return []
+        manifest = self.manifest()
+        expected = self.fingerprint()
+        legacy = "fingerprint" not in manifest
+        found: dict[tuple[str, int], StoredCell] = {}
+        for path in sorted(self.cells_dir.glob("*.json")):
+            try:
+                if not path.is_file():
+                    raise DamagedFileError(f"{path} is not a file")
+                cell = parse_cell(read_json(path, DamagedFileError), path)
+            except DamagedFileError as err:
+                self._set_aside(path, str(err), repair)
+                continue
+            if cell.fingerprint != expected and not (legacy and cell.fingerprint is None):
+                self._set_aside(
+                    path,
+                    f"{path} was computed under another config (fingerprint "
+                    f"{cell.fingerprint}, not the manifest's {expected})",
+                    repair,
                 )
-            )
+                continue
+            key = (cell.algorithm, cell.run)
+            own = path.name == f"{cell_name(*key)}.json"
+            previous = found.get(key)
+            if previous is not None:
+                keep, drop = (cell, previous) if own else (previous, cell)
+                assert drop.path is not None
+                self._set_aside(
+                    drop.path,
+                    f"{drop.path} repeats {cell.algorithm} run {cell.run} of {keep.path}",
+                    repair,
+                )
+                found[key] = keep
+                continue
+            found[key] = cell
+        out = []
+        for key, cell in sorted(found.items()):
+            own_path = self.cells_dir / f"{cell_name(*key)}.json"
+            if repair and cell.path != own_path and not own_path.exists():
+                assert cell.path is not None
+                os.replace(cell.path, own_path)
+                warnings.warn(
+                    f"{cell.path} holds {key[0]} run {key[1]}: renamed to {own_path.name}",
+                    ResultsWarning,
+                    stacklevel=2,
+                )
+                cell = StoredCell(**{**cell.__dict__, "path": own_path})
+            out.append(cell)
         return out
+
+    def _set_aside(self, path: Path, reason: str, repair: bool) -> None:
+        if not repair:
+            warnings.warn(f"{reason}; not counted", ResultsWarning, stacklevel=3)
+            return
+        self.damaged_dir.mkdir(parents=True, exist_ok=True)
+        target = self.damaged_dir / path.name
+        n = 0
+        while target.exists():
+            n += 1
+            target = self.damaged_dir / f"{path.name}.{n}"
+        os.replace(path, target)
+        warnings.warn(f"{reason}; moved to {target} and not counted", ResultsWarning, stacklevel=3)
 
     # -- derived outputs --------------------------------------------------------------
     def write_curves_csv(self, experiment: str, cells: Sequence[StoredCell]) -> Path:
@@ -181,6 +400,7 @@ class ResultsStore:
             "experiment": experiment.name,
             "config": manifest["config"],
             "seed": manifest["seed"],
+            "fingerprint": self.fingerprint(),
             "x_label": experiment.x_label,
             "value_label": experiment.value_label,
             "value_definition": experiment.value_definition,
@@ -262,5 +482,7 @@ def _first_difference(old: Any, new: Any, prefix: str = "") -> tuple[str, Any, A
             diff = _first_difference(old.get(key), new.get(key), f"{prefix}{key}.")
             if diff is not None:
                 return diff
+        return None
+    if old is None and new == "nan":  # written before non-finite floats were kept: NaN
         return None
     return None if old == new else (prefix.rstrip("."), old, new)

@@ -148,8 +148,15 @@ class SoftmaxPolicy:
         return grad.reshape((*grad.shape[:-3], self.dim))
 
     def sample(self, theta: FloatArray, phi: FloatArray, rng: np.random.Generator) -> NDArray[Any]:
-        """Draw actions by inverse-CDF sampling; ``...`` or ``... x n_factors`` integers."""
+        """Draw actions by inverse-CDF sampling; ``...`` or ``... x n_factors`` integers.
+
+        Raises:
+            ValueError: the probabilities are not finite (θ or φ(s) holds NaN or ±inf),
+                where inverse-CDF sampling would silently return action 0.
+        """
         p = self.probs(theta, phi)
+        if not np.all(np.isfinite(p)):
+            _raise_non_finite("SoftmaxPolicy.sample", theta, phi)
         u = rng.random(p.shape[:-1])[..., None]
         actions = np.minimum((np.cumsum(p, axis=-1) < u).sum(axis=-1), self.n_actions - 1)
         return actions[..., 0] if self.n_factors == 1 else actions
@@ -220,8 +227,14 @@ class LinearGaussianPolicy:
         return grad.reshape((*grad.shape[:-2], self.dim))
 
     def sample(self, theta: FloatArray, phi: FloatArray, rng: np.random.Generator) -> FloatArray:
-        """a = θ · φ(s) + ε, ``... x action_dim`` (unclipped)."""
+        """a = θ · φ(s) + ε, ``... x action_dim`` (unclipped).
+
+        Raises:
+            ValueError: the mean θ · φ(s) is NaN (θ or φ(s) holds NaN, or inf times 0).
+        """
         mu = self.mean(np.asarray(theta), np.asarray(phi))
+        if np.any(np.isnan(mu)):
+            _raise_non_finite("LinearGaussianPolicy.sample", theta, phi)
         return mu + self.noise_std * rng.standard_normal(mu.shape)
 
     def env_action(self, actions: FloatArray) -> FloatArray:
@@ -230,6 +243,19 @@ class LinearGaussianPolicy:
 
 
 Policy = SoftmaxPolicy | LinearGaussianPolicy
+
+
+def _raise_non_finite(where: str, theta: Any, phi: Any) -> None:
+    theta, phi = np.asarray(theta, dtype=np.float64), np.asarray(phi, dtype=np.float64)
+    bad_theta, bad_phi = int(np.sum(~np.isfinite(theta))), int(np.sum(~np.isfinite(phi)))
+    culprit = (
+        f"theta holds {bad_theta} non-finite value(s) of {theta.size}"
+        if bad_theta
+        else f"phi holds {bad_phi} non-finite value(s) of {phi.size}"
+        if bad_phi
+        else "the logits overflow"
+    )
+    raise ValueError(f"{where}: the action distribution is not finite: {culprit}")
 
 
 def parametric_controller(policy: Policy, theta: FloatArray, core: BatchedCore) -> Controller:

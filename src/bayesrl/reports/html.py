@@ -24,13 +24,13 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 
-from bayesrl.errors import ConfigError
+from bayesrl.errors import ConfigError, DamagedFileError
 from bayesrl.inference.role_prior import (
     coassignment_matrix,
     partition_changes,
     partition_mode,
 )
-from bayesrl.utils import atomic_write
+from bayesrl.utils import atomic_write, read_json
 
 RHAT_MAX = 1.01
 ESS_BULK_MIN = 400
@@ -163,7 +163,7 @@ def write_report(root: Path | str) -> Path:
         raise ConfigError(
             f"{root} holds no summary.json; run an experiment with --out {root} first"
         )
-    summary = json.loads(summary_path.read_text())
+    summary = read_json(summary_path, DamagedFileError, decode=True)
 
     sections: list[str] = []
     all_failures: list[str] = []
@@ -171,7 +171,10 @@ def write_report(root: Path | str) -> Path:
         sorted((root / "posteriors").glob("*.nc")) if (root / "posteriors").exists() else []
     )
     for path in posterior_paths:
-        idata = az.from_netcdf(path)
+        try:
+            idata = az.from_netcdf(path)
+        except (OSError, ValueError, KeyError) as err:
+            raise DamagedFileError(f"{path} is damaged: {err}") from None
         table, divergences, failures = posterior_diagnostics(idata)
         all_failures += [f"{path.stem} — {f}" for f in failures]
         names = list(idata.posterior.data_vars)[:MAX_PLOTTED_VARIABLES]
@@ -208,11 +211,15 @@ def write_report(root: Path | str) -> Path:
         )
 
     curves = root / "curves.png"
-    curves_html = (
-        _img(base64.b64encode(curves.read_bytes()).decode(), "learning curves")
-        if curves.exists()
-        else ""
-    )
+    curves_html = ""
+    if curves.exists():
+        image = curves.read_bytes()
+        if not image.startswith(b"\x89PNG\r\n\x1a\n"):
+            raise DamagedFileError(
+                f"{curves} is damaged ({len(image)} bytes, not a PNG image); "
+                f"`bayesrl summarise {root}` rebuilds it"
+            )
+        curves_html = _img(base64.b64encode(image).decode(), "learning curves")
     config = html.escape(json.dumps(summary["config"], indent=1))
     body = (
         f"<h1>bayesrl report: {html.escape(summary['experiment'])}</h1>"

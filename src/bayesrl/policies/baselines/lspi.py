@@ -25,10 +25,12 @@ from numpy.typing import NDArray
 
 from bayesrl.envs.core import BatchedCore, Controller
 from bayesrl.envs.rollout import ActFn, Trajectories, simulate
+from bayesrl.errors import MemoryBudgetError
 from bayesrl.policies.learners import Checkpoint, PolicySearchProblem
 from bayesrl.utils import (
     FloatArray,
     IntArray,
+    check_memory,
     check_nonnegative,
     check_positive,
     check_positive_int,
@@ -36,6 +38,9 @@ from bayesrl.utils import (
 
 #: RBF activations below this (beyond ≈ 11.7 σ from the centre) are set to exactly 0.
 RBF_FLOOR = 1e-30
+#: Observations per block of :meth:`RBFBasis.state_features` (bounds its n x centres x d
+#: temporary; the rows are independent, so the blocks give the same numbers).
+FEATURE_BLOCK = 2048
 Ranges = tuple[tuple[float, float], ...]
 
 
@@ -195,12 +200,19 @@ class RBFBasis:
     def state_features(self, obs: FloatArray) -> FloatArray:
         """ψ(s) for ``... x obs_dim`` observations: ``... x (n_rbf + 1)``, constant first."""
         z = 2.0 * (np.asarray(obs, dtype=np.float64) - self.low) / (self.high - self.low) - 1.0
-        sq = np.sum(np.square(z[..., None, :] - self.centres), axis=-1)
-        rbf = np.exp(-sq / (2.0 * self.width**2))
-        # Far-off centres would otherwise put subnormal floats into A, whose LU then runs
-        # far slower (docs/decisions.md).
-        rbf[rbf < RBF_FLOOR] = 0.0
-        return np.concatenate([np.ones((*rbf.shape[:-1], 1)), rbf], axis=-1)
+        lead = z.shape[:-1]
+        flat = z.reshape(-1, z.shape[-1])
+        out = np.empty((len(flat), self.n_state_features))
+        out[:, 0] = 1.0
+        for start in range(0, len(flat), FEATURE_BLOCK):
+            block = flat[start : start + FEATURE_BLOCK]
+            sq = np.sum(np.square(block[:, None, :] - self.centres), axis=-1)
+            rbf = np.exp(-sq / (2.0 * self.width**2))
+            # Far-off centres would otherwise put subnormal floats into A, whose LU then runs
+            # far slower (docs/decisions.md).
+            rbf[rbf < RBF_FLOOR] = 0.0
+            out[start : start + FEATURE_BLOCK, 1:] = rbf
+        return out.reshape((*lead, self.n_state_features))
 
     def features(self, obs: FloatArray, actions: IntArray, n_actions: int) -> FloatArray:
         """φ(s, a) for ``n x obs_dim`` observations and ``n`` action indices.
@@ -428,6 +440,42 @@ def greedy_controller(basis: RBFBasis, weights: FloatArray, table: NDArray[Any])
     return act
 
 
+def lspi_memory(
+    settings: LSPISettings, core: BatchedCore, max_steps: int | None = None
+) -> dict[str, float]:
+    """Estimated bytes of LSPI's big arrays on ``core``, by name, before any is made.
+
+    With m = Π n_d + 1 state features, k actions, B = ``episodes_per_solve`` · ``max_steps``
+    transitions per batch and S = ``max_samples``: the LSTDQ matrix (k·m)² three times (the
+    policy-independent part, its per-policy copy, the LU of the solve), the kept transitions'
+    ψ(s) and ψ(s′) (S + B rows of m, twice during concatenation), the new batch's and the
+    RBF temporary of one feature block.
+    """
+    grid = (settings.rbf_grid,) if isinstance(settings.rbf_grid, int) else settings.rbf_grid
+    dim = core.observation_space.shape[0]
+    counts = grid * dim if len(grid) == 1 else grid
+    n_rbf = float(np.prod(np.asarray(counts, dtype=np.float64)))
+    m = n_rbf + 1
+    k = float(len(action_table(core, settings.box_actions)))
+    batch = float(settings.episodes_per_solve * (max_steps or core.max_steps))
+    kept = float(settings.max_samples)
+    return {
+        f"LSTDQ matrix ({int(k * m)} x {int(k * m)}, 3 copies)": 3 * (k * m) ** 2 * 8,
+        f"kept transitions ({int(kept)} x 2 x {int(m)} features)": 2 * (kept + batch) * 2 * m * 8,
+        f"RBF temporary ({FEATURE_BLOCK} x {int(n_rbf)} centres x {dim})": (
+            FEATURE_BLOCK * n_rbf * dim * 8
+        ),
+    }
+
+
+def lspi_memory_advice(core: BatchedCore) -> str:
+    dim = core.observation_space.shape[0]
+    return (
+        f"lower lspi.rbf_grid (centres per dimension; {dim} observation dimensions here, so "
+        "the centres number n^d), lspi.max_samples or lspi.episodes_per_solve"
+    )
+
+
 def lspi(
     problem: PolicySearchProblem, settings: LSPISettings, rng: np.random.Generator
 ) -> Iterator[Checkpoint]:
@@ -442,13 +490,22 @@ def lspi(
     solve the zero weights make it the constant action of index 0.
 
     Settings and the problem are checked when :func:`lspi` is called (a ``ValueError``
-    naming the field), not on the first checkpoint.
+    naming the field), not on the first checkpoint; so is the memory estimate
+    :func:`lspi_memory` against :func:`~bayesrl.utils.memory_budget`
+    (:class:`~bayesrl.errors.MemoryBudgetError` naming the settings to lower).
 
     Checkpoint ``info``: ``samples`` (transitions used by the latest solve),
     ``policy_iterations`` (its LSTDQ solves) and ``solves`` (solves so far).
     """
     core = problem.core
-    basis = RBFBasis(settings.ranges_for(core), settings.rbf_grid, settings.rbf_width)
+    ranges = settings.ranges_for(core)
+    check_memory(
+        f"lspi on {type(core).__name__}",
+        lspi_memory(settings, core, problem.max_steps),
+        lspi_memory_advice(core),
+        MemoryBudgetError,
+    )
+    basis = RBFBasis(ranges, settings.rbf_grid, settings.rbf_width)
     table = action_table(core, settings.box_actions)
     return _lspi_loop(problem, settings, basis, table, rng)
 
