@@ -84,6 +84,25 @@ BAD = [
     (["reproduce", "fig9.9"], "unknown figure 'fig9.9'"),
     (["run", "roles", "--set", "prior=expert:9"], "prior='expert:9' is not understood"),
     (["run", "roles", "--set", "map=7"], "map must be one of [1, 2, 3, 4, 5], got 7"),
+    # issue 14: accepted without a word, or a traceback, before
+    *(
+        (["run", "policy-search", "--set", f"cma_es.sigma0={v}"], "cma_es.sigma0 must be a")
+        for v in ("-1", "inf", "0", "nan")
+    ),
+    (["run", "policy-search", "--set", "cma_es.popsize=-3"], "cma_es.popsize must be 0"),
+    (
+        ["run", "policy-search", "--set", "episodes=1000000000000"],
+        "episodes / eval_every must give at most 10000 curve points",
+    ),
+    (["reproduce", "fig5.6", "--quick", "--runs", "0"], "--runs must be a positive integer"),
+    (["run", "policy-search", "--algorithms", ""], "--algorithms names no algorithm: ''"),
+    (["run", "policy-search", "--algorithms", ","], "--algorithms names no algorithm: ','"),
+    (
+        ["run", "policy-search", "--algorithms", "mboa-hand", "--set", "env=cartpole"],
+        "algorithm 'mboa-hand' does not apply here: env='cartpole' has no hand-constructed",
+    ),
+    (["run", "policy-search", "--memory-budget", "0"], "--memory-budget must be a size"),
+    (["run", "policy-search", "--seed", "-3"], "--seed must be a non-negative integer, got -3"),
 ]
 
 
@@ -185,3 +204,24 @@ def test_console_script_is_installed() -> None:
     assert result.returncode == 0
     for command in ("list", "show", "run", "reproduce", "report", "demo"):
         assert command in result.stdout
+
+
+def test_the_default_algorithms_are_those_that_apply(monkeypatch) -> None:
+    """``run policy-search`` without --algorithms crashed on mboa-hand off mountain car."""
+    from bayesrl.experiments import registry
+    from bayesrl.experiments.base import apply_settings
+
+    experiment = registry.get_experiment("policy-search")
+    seen: list[list[str]] = []
+    monkeypatch.setattr(cli, "run_experiment", lambda e, c, chosen, **kw: seen.append(chosen))
+    monkeypatch.setattr(cli, "_print_report", lambda report: None)
+    assert main(["run", "policy-search", "--set", "env=cartpole"]) == 0
+    assert main(["run", "policy-search", "--set", "env=mountain-car"]) == 0
+    assert (
+        main(["run", "policy-search", "--set", "env=arm", "--set", "bo.model_features=hand"]) == 0
+    )
+    assert seen[0] == [a for a in experiment.algorithms if a != "mboa-hand"]
+    assert seen[1] == list(experiment.algorithms)
+    assert "mboa" not in seen[2] and "mboa-bbk" not in seen[2] and "boa-bbk" in seen[2]
+    config = apply_settings(experiment.default_config(), {"env": "arm"})
+    assert experiment.check_algorithms(seen[0], config) == seen[0]

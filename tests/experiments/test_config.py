@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import pytest
@@ -78,3 +79,71 @@ def test_config_survives_a_json_round_trip_with_tuple_fields() -> None:
     assert math.isnan(config.threshold) and math.isnan(again.threshold)  # JSON: NaN -> null
     assert dataclasses.replace(again, threshold=0.0) == dataclasses.replace(config, threshold=0.0)
     assert again.ppo.net_arch == (64, 64)
+
+
+def test_every_key_show_lists_can_be_set_to_its_printed_default() -> None:
+    """``bayesrl show`` listed ppo.net_arch and lspi.rbf_grid, which --set refused."""
+    from bayesrl.experiments import registry
+    from bayesrl.utils import dumps_json
+
+    for experiment in registry.experiments().values():
+        default = experiment.default_config()
+        for key in config_keys(experiment.config_cls):
+            if isinstance(key.default, float) and math.isnan(key.default):
+                text = "nan"
+            elif isinstance(key.default, bool):
+                text = str(key.default).lower()
+            else:
+                text = str(key.default)
+            config = apply_settings(default, {key.name: text})
+            assert dumps_json(config_to_dict(config)) == dumps_json(config_to_dict(default)), (
+                key.name
+            )
+
+
+@pytest.mark.parametrize(
+    ("settings", "expected"),
+    [
+        ({"ppo.net_arch": "32,16"}, ("ppo", "net_arch", (32, 16))),
+        ({"ppo.net_arch": "(8,)"}, ("ppo", "net_arch", (8,))),
+        ({"ppo.net_arch": "8"}, ("ppo", "net_arch", (8,))),
+        ({"lspi.rbf_grid": "5"}, ("lspi", "rbf_grid", 5)),
+        ({"lspi.rbf_grid": "3,3,5,5"}, ("lspi", "rbf_grid", (3, 3, 5, 5))),
+        ({"lspi.box_actions": "-1, 1"}, ("lspi", "box_actions", (-1.0, 1.0))),
+        (
+            {"lspi.observation_ranges": "(-1, 1), (0, 2.5)"},
+            ("lspi", "observation_ranges", ((-1.0, 1.0), (0.0, 2.5))),
+        ),
+        ({"lspi.observation_ranges": "none"}, ("lspi", "observation_ranges", None)),
+        ({"threshold": "inf"}, ("", "threshold", math.inf)),
+    ],
+)
+def test_tuple_keys_are_set_in_literal_syntax(settings: dict, expected: tuple) -> None:
+    group, name, value = expected
+    config = apply_settings(PolicySearchConfig(), settings)
+    assert getattr(getattr(config, group) if group else config, name) == value
+    assert config_from_dict(PolicySearchConfig, config_to_dict(config)) == config
+
+
+@pytest.mark.parametrize(
+    ("settings", "message"),
+    [
+        ({"ppo.net_arch": "64,x"}, r"ppo.net_arch='64,x' is not understood"),
+        ({"ppo.net_arch": "1.5,2"}, r"ppo.net_arch='1.5,2' is not a tuple"),
+        ({"lspi.observation_ranges": "(0, 1, 2),"}, "is not a tuple"),
+        ({"random_search.batch": "0"}, "random_search.batch must be a positive integer"),
+    ],
+)
+def test_bad_tuple_values_name_the_key(settings: dict, message: str) -> None:
+    with pytest.raises(ConfigError, match=message):
+        apply_settings(PolicySearchConfig(), settings)
+
+
+def test_non_finite_floats_survive_the_stored_json() -> None:
+    from bayesrl.utils import decode_json, dumps_json
+
+    config = apply_settings(PolicySearchConfig(), {"threshold": "-inf"})
+    stored = json.loads(dumps_json(config_to_dict(config)))
+    assert stored["threshold"] == "-inf" and stored["env"] == "cartpole"
+    assert config_from_dict(PolicySearchConfig, stored).threshold == -math.inf
+    assert decode_json(stored)["threshold"] == -math.inf

@@ -147,3 +147,20 @@ def test_thesis_policy_dimensions(env_id: str, dim: int) -> None:
 
 def test_cartpole_discrete_policy_has_12_parameters() -> None:
     assert policy_for(make_core("bayesrl/CartPole-v0", action_mode="discrete")).dim == 12
+
+
+def test_sampling_with_non_finite_parameters_raises() -> None:
+    """A NaN θ made every probability NaN, and inverse-CDF sampling then chose action 0."""
+    policy = SoftmaxPolicy(n_features=3, n_actions=2)
+    rng = np.random.default_rng(0)
+    phi = np.ones((4, 3))
+    theta = np.zeros((4, policy.dim))
+    assert policy.sample(theta, phi, rng).shape == (4,)
+    theta[2, 1] = np.nan
+    with pytest.raises(ValueError, match="theta holds 1 non-finite value"):
+        policy.sample(theta, phi, rng)
+    with pytest.raises(ValueError, match="phi holds 1 non-finite value"):
+        policy.sample(np.zeros(policy.dim), np.array([1.0, np.inf, 0.0]), rng)
+    gaussian = LinearGaussianPolicy(n_features=3)
+    with pytest.raises(ValueError, match="LinearGaussianPolicy.sample: .* theta holds"):
+        gaussian.sample(np.array([0.0, np.nan, 1.0]), phi, rng)
