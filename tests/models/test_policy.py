@@ -162,5 +162,5 @@ def test_sampling_with_non_finite_parameters_raises() -> None:
     with pytest.raises(ValueError, match="phi holds 1 non-finite value"):
         policy.sample(np.zeros(policy.dim), np.array([1.0, np.inf, 0.0]), rng)
     gaussian = LinearGaussianPolicy(n_features=3)
-    with pytest.raises(ValueError, match="LinearGaussianPolicy.sample: .* theta holds"):
+    with pytest.raises(ValueError, match=r"LinearGaussianPolicy\.sample: .* theta holds"):
         gaussian.sample(np.array([0.0, np.nan, 1.0]), phi, rng)
