@@ -132,6 +132,8 @@ def test_tuple_keys_are_set_in_literal_syntax(settings: dict, expected: tuple) -
         ({"ppo.net_arch": "1.5,2"}, r"ppo.net_arch='1.5,2' is not a tuple"),
         ({"lspi.observation_ranges": "(0, 1, 2),"}, "is not a tuple"),
         ({"random_search.batch": "0"}, "random_search.batch must be a positive integer"),
+        ({"bo.rho": "inf"}, "bo.rho must be a positive finite number, got inf"),
+        ({"bo.acq.cma_sigma0": "inf"}, "bo.acq.cma_sigma0 must be a positive finite number"),
     ],
 )
 def test_bad_tuple_values_name_the_key(settings: dict, message: str) -> None:

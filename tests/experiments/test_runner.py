@@ -36,8 +36,8 @@ def _run(out: Path, settings: dict | None = None, **kwargs) -> dict:
     experiment = get_experiment("policy-search")
     config = apply_settings(experiment.default_config(), settings or FAST)
     options = {"algorithms": ["random-search", "cma-es"], "runs": 2, "seed": 7, "quiet": True}
-    options.update(kwargs)
-    return run_experiment(experiment, config, out=out, log=lambda _: None, **options).summary
+    options.update({"log": lambda _: None, **kwargs})
+    return run_experiment(experiment, config, out=out, **options).summary
 
 
 def test_outputs_and_their_shape(tmp_path: Path) -> None:
@@ -127,7 +127,9 @@ def test_local_one_and_two_workers_are_bit_identical(tmp_path: Path) -> None:
 def test_ray_backend_is_bit_identical_to_local(tmp_path: Path) -> None:
     pytest.importorskip("ray")
     _run(tmp_path / "local", **WITH_BO)
-    _run(tmp_path / "ray", backend="ray", workers=2, **WITH_BO)
+    messages: list[str] = []
+    _run(tmp_path / "ray", backend="ray", workers=2, log=messages.append, **WITH_BO)
+    assert "local Ray on 127.0.0.1 (dashboard off)" in messages  # on this machine only
     assert (tmp_path / "local" / "curves.csv").read_text() == (
         tmp_path / "ray" / "curves.csv"
     ).read_text()

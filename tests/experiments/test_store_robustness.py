@@ -362,7 +362,11 @@ def test_local_ray_is_bound_to_loopback(tmp_path: Path, monkeypatch) -> None:
         pass
 
     def fake_init(**kwargs: Any) -> None:
+        from ray._private import ray_constants
+
         seen.update(kwargs)
+        seen["env"] = os.environ.get("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER")
+        seen["clusters"] = ray_constants.ENABLE_RAY_CLUSTER
         raise Stop
 
     monkeypatch.setattr(ray, "is_initialized", lambda: False)
@@ -377,3 +381,8 @@ def test_local_ray_is_bound_to_loopback(tmp_path: Path, monkeypatch) -> None:
     assert seen["_node_ip_address"] == "127.0.0.1"
     assert seen["include_dashboard"] is False
     assert "address" not in seen
+    # Ray's loopback switch was on while it started, and is restored afterwards
+    assert seen["env"] == "0" and seen["clusters"] is False
+    from ray._private import ray_constants
+
+    assert ray_constants.ENABLE_RAY_CLUSTER is True

@@ -129,6 +129,13 @@ class PolicySearchConfig:
             isinstance(sigma0, int | float) and math.isfinite(sigma0) and sigma0 > 0
         ):
             raise ConfigError(f"cma_es.sigma0 must be a positive finite number, got {sigma0!r}")
+        for name, value in (
+            ("bo.rho", self.bo.rho),
+            ("bo.alpha", self.bo.alpha),
+            ("bo.acq.cma_sigma0", self.bo.acq.cma_sigma0),
+        ):
+            if not math.isfinite(value):
+                raise ConfigError(f"{name} must be a positive finite number, got {value!r}")
         popsize = self.cma_es.popsize
         if (
             isinstance(popsize, bool)

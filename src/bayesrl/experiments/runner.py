@@ -21,11 +21,13 @@ algorithm's big allocations against the memory budget.
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 import traceback
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
@@ -193,7 +195,7 @@ def run_experiment(
             "budget": budget,
         }
         failures: list[tuple[Cell, BaseException, str]] = []
-        executor = _backend(backend, workers, address)
+        executor = _backend(backend, workers, address, log)
         for cell, outcome in executor(experiment.name, pending, args):
             first, second = outcome
             if isinstance(first, BaseException):
@@ -250,9 +252,11 @@ def rebuild_outputs(
 Executor = Callable[[str, Sequence[Cell], dict[str, Any]], Iterator[tuple[Cell, Outcome]]]
 
 
-def _backend(name: str, workers: int, address: str | None) -> Executor:
+def _backend(
+    name: str, workers: int, address: str | None, log: Callable[[str], None] = print
+) -> Executor:
     if name == "ray":
-        return lambda exp, cells, args: _run_ray(exp, cells, args, workers, address)
+        return lambda exp, cells, args: _run_ray(exp, cells, args, workers, address, log)
     if workers == 1:
         return _run_sequential
     return lambda exp, cells, args: _run_pool(exp, cells, args, workers)
@@ -309,16 +313,43 @@ def _run_pool(
                 yield cell, outcome
 
 
-#: Keyword arguments of the local Ray this process starts: on this machine only.
+#: Keyword arguments of the local Ray this process starts: no dashboard, quiet workers.
 LOCAL_RAY: dict[str, Any] = {
     "include_dashboard": False,
     "log_to_driver": False,
     "_node_ip_address": "127.0.0.1",
 }
+#: Ray's switch for a loopback-only node. Ray resolves a node IP of 127.0.0.1 to the
+#: machine's network address, except where "clusters" are disabled (its default on macOS and
+#: Windows, ray-project/ray#18730); then the GCS, raylet and workers all listen on 127.0.0.1.
+RAY_LOOPBACK_ENV = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
+
+
+@contextmanager
+def _loopback_ray() -> Iterator[None]:
+    """Within the block, a Ray started by ``ray.init()`` binds 127.0.0.1 only."""
+    from ray._private import ray_constants
+
+    saved_env, saved_flag = os.environ.get(RAY_LOOPBACK_ENV), ray_constants.ENABLE_RAY_CLUSTER
+    os.environ[RAY_LOOPBACK_ENV] = "0"  # inherited by the GCS, raylet and workers
+    ray_constants.ENABLE_RAY_CLUSTER = False  # read when the node address is resolved
+    try:
+        yield
+    finally:
+        ray_constants.ENABLE_RAY_CLUSTER = saved_flag
+        if saved_env is None:
+            os.environ.pop(RAY_LOOPBACK_ENV, None)
+        else:
+            os.environ[RAY_LOOPBACK_ENV] = saved_env
 
 
 def _run_ray(
-    experiment: str, cells: Sequence[Cell], args: dict[str, Any], workers: int, address: str | None
+    experiment: str,
+    cells: Sequence[Cell],
+    args: dict[str, Any],
+    workers: int,
+    address: str | None,
+    log: Callable[[str], None] = print,
 ) -> Iterator[tuple[Cell, Outcome]]:
     try:
         import ray
@@ -327,27 +358,33 @@ def _run_ray(
     if not cells:
         return
     started_here = not ray.is_initialized()
-    if started_here:
-        if address is None:
-            # Bound to the loopback address: without a node IP Ray binds the machine's
-            # network address and its ports are reachable from the network.
-            ray.init(num_cpus=workers, **LOCAL_RAY)
-        else:
-            ray.init(address=address, log_to_driver=False)
-    try:
-        remote = ray.remote(num_cpus=1)(execute_cell)
-        refs = {
-            remote.remote(experiment, algorithm=c.algorithm, run=c.run, **args): c for c in cells
-        }
-        while refs:
-            done, _ = ray.wait(list(refs), num_returns=1)
-            for ref in done:
-                cell = refs.pop(ref)
-                try:
-                    outcome: Outcome = ray.get(ref)
-                except Exception as err:  # RayTaskError wraps the cell's own error
-                    outcome = _failure(getattr(err, "cause", None) or err)
-                yield cell, outcome
-    finally:
+    with ExitStack() as stack:
         if started_here:
-            ray.shutdown()
+            if address is None:
+                # On this machine only: by default Ray binds the machine's network address,
+                # reachable from the network. Only --address reaches elsewhere.
+                stack.enter_context(_loopback_ray())
+                ray.init(num_cpus=workers, **LOCAL_RAY)
+                stack.callback(ray.shutdown)
+                nodes = sorted({n["NodeManagerAddress"] for n in ray.nodes()})
+                log(f"local Ray on {', '.join(nodes)} (dashboard off)")
+            else:
+                ray.init(address=address, log_to_driver=False)
+                stack.callback(ray.shutdown)
+        yield from _ray_cells(ray, experiment, cells, args)
+
+
+def _ray_cells(
+    ray: Any, experiment: str, cells: Sequence[Cell], args: dict[str, Any]
+) -> Iterator[tuple[Cell, Outcome]]:
+    remote = ray.remote(num_cpus=1)(execute_cell)
+    refs = {remote.remote(experiment, algorithm=c.algorithm, run=c.run, **args): c for c in cells}
+    while refs:
+        done, _ = ray.wait(list(refs), num_returns=1)
+        for ref in done:
+            cell = refs.pop(ref)
+            try:
+                outcome: Outcome = ray.get(ref)
+            except Exception as err:  # RayTaskError wraps the cell's own error
+                outcome = _failure(getattr(err, "cause", None) or err)
+            yield cell, outcome
