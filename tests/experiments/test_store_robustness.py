@@ -3,6 +3,7 @@ cells, damaged or foreign files, non-finite settings, bad ``--out`` paths, permi
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import multiprocessing
 import os
@@ -100,7 +101,9 @@ def test_a_failing_cell_in_the_pool_keeps_the_finished_ones(tmp_path: Path) -> N
     cell builds its basis); the random-search cells after it are computed and kept."""
     experiment = get_experiment("policy-search")
     config = apply_settings(experiment.default_config(), TINY)
-    bad = apply_settings(config, {"lspi.observation_ranges": "(0, 1),"})
+    bad = dataclasses.replace(
+        config, lspi=dataclasses.replace(config.lspi, observation_ranges=((0.0, 1.0),))
+    )
     with pytest.raises(CellsFailed) as caught:
         run_experiment(
             experiment,
@@ -236,6 +239,30 @@ def test_report_refuses_an_empty_curves_picture(tmp_path: Path, capsys) -> None:
     assert not (out / "report.html").exists()
     assert main(["summarise", str(out)]) == 0
     assert main(["report", str(out)]) == 0
+
+
+def test_a_writer_killed_mid_write_leaves_the_old_file_whole(tmp_path: Path) -> None:
+    """SIGKILL inside an atomic write (as during summarise's plot or report's page): the
+    target keeps its old content, and the leftover temporary file is not a cell."""
+    import signal
+    import subprocess
+    import sys
+
+    target = tmp_path / "cells" / "random-search__run000.json"
+    target.parent.mkdir()
+    target.write_text('{"old": true}')
+    code = (
+        "import os, signal; from pathlib import Path; from bayesrl.utils import atomic_path\n"
+        f"with atomic_path(Path({str(target)!r})) as tmp:\n"
+        "    tmp.write_bytes(b'{\"new\": tr')\n"
+        "    os.kill(os.getpid(), signal.SIGKILL)\n"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True)
+    assert result.returncode == -signal.SIGKILL
+    assert target.read_text() == '{"old": true}'
+    leftovers = [p.name for p in target.parent.iterdir() if p != target]
+    assert len(leftovers) == 1 and leftovers[0].startswith(".random-search__run000.json.")
+    assert [p.name for p in target.parent.glob("*.json")] == [target.name]
 
 
 # -- nothing written before everything is checked -----------------------------------------
