@@ -173,7 +173,7 @@ def test_pool_workers_die_with_a_killed_parent(tmp_path: Path) -> None:
     ]  # fmt: skip
     proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     children: list[int] = []
-    deadline = time.time() + 60
+    deadline = time.time() + 240  # the CLI imports everything first: slow on a busy machine
     while time.time() < deadline and len(children) < 2:
         ps = subprocess.run(
             ["ps", "-o", "pid=", "--ppid", str(proc.pid)], capture_output=True, text=True
