@@ -206,12 +206,7 @@ class ResultsStore:
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
-                holder = os.pread(fd, 4096, 0).decode(errors="replace").strip()
-                raise ResultsLocked(
-                    f"--out {self.root} is in use by another run "
-                    f"({holder or 'holder unknown'}); wait for it to finish or use another "
-                    "--out"
-                ) from None
+                self._refuse_unless_freed(fd)
             since = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())
             command = " ".join(os.path.basename(a) if i == 0 else a for i, a in enumerate(sys.argv))
             holder = f"pid {os.getpid()} on {socket.gethostname()} since {since}: {command}"
@@ -224,6 +219,27 @@ class ResultsStore:
                 fcntl.flock(fd, fcntl.LOCK_UN)
         finally:
             os.close(fd)
+
+    def _refuse_unless_freed(self, fd: int) -> None:
+        """Raise :class:`ResultsLocked` naming the holder of the lock on ``fd``, unless the
+        lock is freed while the holder's name is awaited (then it is ours)."""
+        # The holder writes who it is right after it takes the lock, and clears it just
+        # before it lets go: wait a moment for either.
+        holder = ""
+        for _ in range(200):
+            holder = os.pread(fd, 4096, 0).decode(errors="replace").strip()
+            if holder:
+                break
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                return
+            except BlockingIOError:
+                time.sleep(0.01)
+        raise ResultsLocked(
+            f"--out {self.root} is in use by another run "
+            f"({holder or 'holder unknown'}); wait for it to finish or use another "
+            "--out"
+        )
 
     # -- manifest ---------------------------------------------------------------------
     def check_compatible(self, manifest: Mapping[str, Any]) -> None:
