@@ -10,10 +10,10 @@ from gymnasium import spaces
 from numpy.typing import NDArray
 
 from bayesrl.envs.core import (
-    BatchedCore,
     Controller,
     CoreEnv,
     PreferenceTask,
+    ScalarCore,
     StepResult,
     env_metadata,
 )
@@ -131,7 +131,7 @@ def energy_pumping(obs: FloatArray, rng: np.random.Generator | None = None) -> N
     return (1 - np.sign(obs[:, 2])).astype(np.int64)
 
 
-class AcrobotCore(BatchedCore):
+class AcrobotCore(ScalarCore):
     """Batched acrobot: one RK4 step of length 0.2 per action, as Gymnasium's ``Acrobot-v1``.
 
     State = observation = (θ1, θ2, θ̇1, θ̇2). See :class:`AcrobotEnv`.
@@ -238,20 +238,11 @@ class AcrobotCore(BatchedCore):
         reward = -self.distance_penalty * math.sqrt(across * across + up * up)
         return (t1, t2, w1, w2), reward, False
 
-    def observe_one(self, state: tuple[float, ...]) -> FloatArray:
-        return np.array(state)
-
     def info_one(self, state: tuple[float, ...]) -> dict[str, Any]:
         t1, t2 = state[0], state[1]
         return {
             "foot": np.array([math.sin(t1) + math.sin(t1 + t2), -math.cos(t1) - math.cos(t1 + t2)])
         }
-
-    def state_row(self, state: tuple[float, ...]) -> FloatArray:
-        return np.array(state)
-
-    def from_row(self, row: FloatArray) -> tuple[float, ...]:
-        return tuple(np.asarray(row, dtype=np.float64).tolist())
 
     def frame(self, state: FloatArray, path: FloatArray | None = None) -> NDArray[np.uint8]:
         """Both links (blue) and joints (yellow) from the pivot, as Gymnasium draws them;

@@ -10,10 +10,10 @@ from gymnasium import spaces
 from numpy.typing import NDArray
 
 from bayesrl.envs.core import (
-    BatchedCore,
     Controller,
     CoreEnv,
     PreferenceTask,
+    ScalarCore,
     StepResult,
     env_metadata,
 )
@@ -104,7 +104,7 @@ def lean_correcting(obs: FloatArray, rng: np.random.Generator | None = None) -> 
     return action
 
 
-class BicycleCore(BatchedCore):
+class BicycleCore(ScalarCore):
     """Batched bicycle balancing and riding dynamics. See :class:`BicycleEnv`.
 
     State columns: ω, ω̇, θ, θ̇, x_f, y_f, x_b, y_b, ψ (heading). The observation is
@@ -323,12 +323,6 @@ class BicycleCore(BatchedCore):
             "back_tyre": np.array(state[X_B : Y_B + 1]),
             "heading": np.float64(state[PSI]),
         }
-
-    def state_row(self, state: tuple[float, ...]) -> FloatArray:
-        return np.array(state)
-
-    def from_row(self, row: FloatArray) -> tuple[float, ...]:
-        return tuple(np.asarray(row, dtype=np.float64).tolist())
 
     def frame(self, state: FloatArray, path: FloatArray | None = None) -> NDArray[np.uint8]:
         """The bicycle seen from above, and how far it has come.

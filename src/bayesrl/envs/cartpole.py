@@ -10,10 +10,10 @@ from gymnasium import spaces
 from numpy.typing import NDArray
 
 from bayesrl.envs.core import (
-    BatchedCore,
     Controller,
     CoreEnv,
     PreferenceTask,
+    ScalarCore,
     StepResult,
     env_metadata,
 )
@@ -62,7 +62,7 @@ def state_feedback(obs: FloatArray, force_bound: float = 5.0) -> FloatArray:
     return np.clip(obs[:, :4] @ gains / force_bound, -1.0, 1.0)[:, None]
 
 
-class CartPoleCore(BatchedCore):
+class CartPoleCore(ScalarCore):
     """Batched cart-pole: Gymnasium's ``CartPole-v1`` equations (explicit Euler, τ = 0.02).
 
     State = (x, ẋ, ω, ω̇, t) with t the step count (for the 1000-step bonus); the
@@ -181,15 +181,6 @@ class CartPoleCore(BatchedCore):
 
     def observe_one(self, state: tuple[float, ...]) -> FloatArray:
         return np.array(state[:4])
-
-    def info_one(self, state: tuple[float, ...]) -> dict[str, Any]:
-        return {}
-
-    def state_row(self, state: tuple[float, ...]) -> FloatArray:
-        return np.array(state)
-
-    def from_row(self, row: FloatArray) -> tuple[float, ...]:
-        return tuple(np.asarray(row, dtype=np.float64).tolist())
 
     def frame(self, state: FloatArray, path: FloatArray | None = None) -> NDArray[np.uint8]:
         """The cart (black) on its track, the pole (tan) on its axle (blue), Gymnasium's picture;

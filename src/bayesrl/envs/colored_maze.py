@@ -59,7 +59,7 @@ from scipy import stats
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from bayesrl.envs.core import BatchedCore, Controller, CoreEnv, StepResult, env_metadata
+from bayesrl.envs.core import Controller, CoreEnv, ScalarCore, StepResult, env_metadata
 from bayesrl.envs.rendering import Canvas
 from bayesrl.utils import (
     FloatArray,
@@ -177,7 +177,7 @@ def random_colors(size: int, n_colors: int, rng: np.random.Generator) -> IntArra
     return rng.integers(0, n_colors, size=(size, size)).astype(np.int64)
 
 
-class ColoredMazeCore(BatchedCore):
+class ColoredMazeCore(ScalarCore):
     """A batch of agents in one coloured maze (one task: colours, w, goal).
 
     State and observation: ``batch x 2`` (row, col) floats. Policy features φ(s) are the 5·n
@@ -290,18 +290,6 @@ class ColoredMazeCore(BatchedCore):
         reward = self._mean_one[nxt] + self.sigma * noise
         row, col = divmod(nxt, size)
         return (float(row), float(col)), reward, nxt == self.maze.goal
-
-    def observe_one(self, state: tuple[float, float]) -> FloatArray:
-        return np.array(state)
-
-    def info_one(self, state: tuple[float, float]) -> dict[str, Any]:
-        return {}
-
-    def state_row(self, state: tuple[float, float]) -> FloatArray:
-        return np.array(state)
-
-    def from_row(self, row: FloatArray) -> tuple[float, float]:
-        return tuple(np.asarray(row, dtype=np.float64).tolist())
 
     def palette(self) -> list[tuple[int, int, int]]:
         """One RGB colour per maze colour: hues evenly spaced around the colour wheel."""

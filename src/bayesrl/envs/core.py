@@ -246,6 +246,27 @@ class BatchedCore(abc.ABC):
         return arr
 
 
+class ScalarCore(BatchedCore):
+    """A core whose single-system form is a tuple of Python floats (``state_dim`` of them).
+
+    Subclasses write :meth:`reset_one` and :meth:`step_one` in scalar arithmetic; the state
+    conversions here are the tuple's, and the observation and ``info`` default to the
+    state itself and nothing (override where they differ).
+    """
+
+    def observe_one(self, state: Any) -> FloatArray:
+        return np.array(state)
+
+    def info_one(self, state: Any) -> dict[str, Any]:
+        return {}
+
+    def state_row(self, state: Any) -> FloatArray:
+        return np.array(state)
+
+    def from_row(self, row: FloatArray) -> Any:
+        return tuple(np.asarray(row, dtype=np.float64).tolist())
+
+
 class CoreWrapper(BatchedCore):
     """A core that delegates everything to ``core``; subclasses override what they change.
 

@@ -11,10 +11,10 @@ from gymnasium import spaces
 from numpy.typing import NDArray
 
 from bayesrl.envs.core import (
-    BatchedCore,
     Controller,
     CoreEnv,
     PreferenceTask,
+    ScalarCore,
     StepResult,
     env_metadata,
 )
@@ -75,7 +75,7 @@ class MountainCarTransitionFeatures:
         return np.stack([np.ones_like(x), x, v, push_right, np.cos(3.0 * x)], axis=-1)
 
 
-class MountainCarCore(BatchedCore):
+class MountainCarCore(ScalarCore):
     """Batched mountain-car dynamics (Gymnasium's ``MountainCar-v0`` with actions ±1).
 
     State = observation = (x, v). See :class:`MountainCarEnv` for the full specification.
@@ -144,18 +144,6 @@ class MountainCarCore(BatchedCore):
         if x == MIN_POSITION and v < 0.0:
             v = 0.0
         return (x, v), -1.0, x >= self.goal_position
-
-    def observe_one(self, state: tuple[float, float]) -> FloatArray:
-        return np.array(state)
-
-    def info_one(self, state: tuple[float, float]) -> dict[str, Any]:
-        return {}
-
-    def state_row(self, state: tuple[float, float]) -> FloatArray:
-        return np.array(state)
-
-    def from_row(self, row: FloatArray) -> tuple[float, float]:
-        return tuple(np.asarray(row, dtype=np.float64).tolist())
 
     def frame(self, state: FloatArray, path: FloatArray | None = None) -> NDArray[np.uint8]:
         """The valley y = 0.45·sin(3x) + 0.55, the car (black, grey wheels) tilted with the
