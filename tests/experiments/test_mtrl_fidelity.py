@@ -35,3 +35,29 @@ def test_map_rule_always_plans_in_the_most_probable_class() -> None:
     picks = {post.choose_class(rng, "map") for _ in range(50)}
     assert picks == {int(np.argmax(p))}
     assert len({post.choose_class(rng, "sample") for _ in range(200)}) > 1
+
+
+def test_a_task_that_never_reaches_the_optimum_counts_at_all_its_steps() -> None:
+    # Two test tasks with optimum −10 (2% tolerance: −10.2). The first reaches it in its
+    # second episode (5 + 4 steps); the second never does (3 episodes, 30 steps in all). The
+    # mean is (9 + 30) / 2, not 9 (the mean over the tasks that got there).
+    from bayesrl.experiments.mtrl import _test_metrics
+    from bayesrl.policies.mtrl import TaskOutcome
+
+    def outcome(expected: list[float], steps: list[int]) -> TaskOutcome:
+        return TaskOutcome(
+            returns=np.array(expected),
+            expected_returns=np.array(expected),
+            steps=np.array(steps),
+            optimal=-10.0,
+            estimate=np.zeros(2),
+            class_probabilities=np.ones(1),
+        )
+
+    reached = outcome([-12.0, -10.1, -10.0], [5, 4, 4])
+    never = outcome([-13.0, -12.0, -11.0], [10, 10, 10])
+    assert reached.steps_to_optimal() == 9
+    assert never.steps_to_optimal() is None
+    metrics = _test_metrics([reached, never], tolerance=0.02)
+    assert metrics["steps_to_optimal"] == 19.5
+    assert metrics["fraction_reaching_optimal"] == 0.5

@@ -10,9 +10,13 @@ listed in a warning box at the top and highlighted where they occur.
 from __future__ import annotations
 
 import base64
+import contextlib
 import html
 import io
 import json
+import logging
+import warnings
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -60,9 +64,27 @@ def _img(data: str, alt: str) -> str:
     return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{data}">'
 
 
+@contextlib.contextmanager
+def _single_chain_quiet(idata: az.InferenceData) -> Iterator[None]:
+    """With one chain ArviZ logs a shape warning for every variable it summarises or plots;
+    the report states it once instead (:func:`posterior_diagnostics`)."""
+    arviz_log = az._log  # ArviZ's own Logger instance, not registered with logging
+    level = arviz_log.level
+    if int(idata["posterior"].sizes.get("chain", 1)) < 2:
+        arviz_log.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        arviz_log.setLevel(level)
+
+
 def posterior_diagnostics(idata: az.InferenceData) -> tuple[pd.DataFrame, int, list[str]]:
     """ArviZ summary, divergence count and the list of threshold failures of one posterior."""
-    summary = az.summary(idata, kind="all")
+    # A variable that never moves (a frozen role, a constant deterministic) has no defined
+    # ESS or R-hat: ArviZ returns NaN for it after a 0/0, which is the answer, not an error.
+    chains = int(idata["posterior"].sizes.get("chain", 1))
+    with _single_chain_quiet(idata), np.errstate(invalid="ignore", divide="ignore"):
+        summary = az.summary(idata, kind="all")
     divergences = 0
     if hasattr(idata, "sample_stats") and "diverging" in idata.sample_stats:
         divergences = int(idata.sample_stats["diverging"].values.sum())
@@ -76,6 +98,8 @@ def posterior_diagnostics(idata: az.InferenceData) -> tuple[pd.DataFrame, int, l
         for name, row in summary.iterrows()
         if row["ess_bulk"] < ESS_BULK_MIN
     ]
+    if chains < 2:
+        failures.append("one chain: R-hat is undefined (run 2 or more chains)")
     if divergences:
         failures.append(f"{divergences} divergent transitions")
     return summary, divergences, failures
@@ -193,8 +217,29 @@ def write_report(root: Path | str) -> Path:
         table, divergences, failures = posterior_diagnostics(idata)
         all_failures += [f"{path.stem} — {f}" for f in failures]
         names = list(idata.posterior.data_vars)[:MAX_PLOTTED_VARIABLES]
-        trace = az.plot_trace(idata, var_names=names, compact=True)
-        rank = az.plot_rank(idata, var_names=names)
+        with warnings.catch_warnings(), _single_chain_quiet(idata):
+            # a constant variable has no density to draw
+            warnings.filterwarnings("ignore", message=".*single value or no finite values")
+            trace = az.plot_trace(idata, var_names=names, compact=True)
+        panels = sum(
+            int(
+                np.prod(
+                    [n for d, n in idata.posterior[v].sizes.items() if d not in ("chain", "draw")]
+                )
+            )
+            for v in names
+        )
+        shown = min(panels, int(az.rcParams["plot.max_subplots"]))
+        with warnings.catch_warnings(), _single_chain_quiet(idata):
+            # ArviZ warns when it caps the panels; the report says so below
+            warnings.filterwarnings("ignore", message=r".*plot\.max_subplots", category=UserWarning)
+            rank = az.plot_rank(idata, var_names=names)
+        capped = (
+            f"<p>rank plot: the first {shown} of {panels} panels (ArviZ's "
+            "<code>plot.max_subplots</code>).</p>"
+            if shown < panels
+            else ""
+        )
         partitions = _partition_html(idata) if "assignment" in idata.posterior else ""
         sections.append(
             f"<h3>{html.escape(path.stem)}</h3>"
@@ -204,6 +249,7 @@ def write_report(root: Path | str) -> Path:
             + _summary_html(table)
             + _img(_png(np.ravel(trace)[0].figure), f"trace plot {path.stem}")
             + _img(_png(np.ravel(rank)[0].figure), f"rank plot {path.stem}")
+            + capped
             + partitions
         )
 
