@@ -116,7 +116,7 @@ def compare_samplers(
         fitter.fit(estimates, seed)  # compiles
         idata, cpu = timed_fit(fitter, estimates, seed + 1)
         probs = assignment_probabilities(idata, estimates)
-        best = hpd_draw(idata)
+        best = hpd_draw(idata, fitter.model)
         rng = np.random.default_rng(seed)
         out[assignments] = {
             "ari": adjusted_rand_index(truth, probs[best].argmax(-1)),

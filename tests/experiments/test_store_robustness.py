@@ -413,3 +413,25 @@ def test_local_ray_is_bound_to_loopback(tmp_path: Path, monkeypatch) -> None:
     from ray._private import ray_constants
 
     assert ray_constants.ENABLE_RAY_CLUSTER is True
+
+
+def test_every_cell_names_the_code_that_computed_it(tmp_path: Path) -> None:
+    # A results directory is grown over several sessions: each cell records bayesrl's
+    # version and the source tree's commit (dirty or not), and summary.json lists them.
+    import subprocess
+
+    from bayesrl import __version__
+
+    out = tmp_path / "r"
+    assert main(_argv(out, runs=2)) == 0
+    described = subprocess.run(
+        ["git", "-C", str(Path(__file__).parent), "describe", "--always", "--dirty", "--abbrev=12"],
+        capture_output=True, text=True, check=True,
+    ).stdout.strip()  # fmt: skip
+    expected = f"{__version__} ({described})"
+    assert [c["code"] for c in _cells(out)] == [expected, expected]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["code_per_cell"] == {
+        "random-search/run0": expected,
+        "random-search/run1": expected,
+    }

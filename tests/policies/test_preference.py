@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from scipy import special, stats
@@ -180,3 +182,30 @@ def test_bicycle_posterior_update_runs_with_a_finite_likelihood() -> None:
     assert np.all(np.isfinite(ll_prior)) and ll_prior.min() < -1e3  # the steep likelihood
     # The update moved the sample to where the answers are likely.
     assert np.median(ll_post) > np.median(ll_prior) + 100.0
+
+
+def test_cartpole_preference_features_put_balancing_within_the_priors_reach() -> None:
+    # A softmax policy whose logit contrast θ₂ − θ₀ (push right minus push left) lies along
+    # the bang-bang target's gains, at norm 4: about the prior's typical ‖θ₂ − θ₀‖ (each entry
+    # N(0, 2 + 2) over 4 features). On the failure-bound features (ch. 5's) it drops the pole
+    # like a random policy (returns near −100); on the typical-box features of the ch. 6
+    # variant it balances (returns near 0).
+    import bayesrl.envs.cartpole as cp
+    from bayesrl.policies.preference.domains import evaluate_policy
+
+    domain = make_domain("cartpole")
+    assert domain.core.feature_scale == "typical"
+    obs = np.array([[0.6, -0.5, 0.05, 0.25]])
+    np.testing.assert_allclose(domain.core.features(obs), [[0.5, -0.5, 0.5, 0.5]])
+    gains = np.array([1.0, 2.0, 30.0, 5.0])
+    returns = {}
+    for scale in ("failure", "typical"):
+        core = cp.CartPoleCore(action_mode="discrete", reward_mode="penalty", feature_scale=scale)
+        d = dataclasses.replace(domain, core=core)
+        direction = gains * cp.FEATURE_SCALES[scale]
+        direction /= np.linalg.norm(direction)
+        theta = np.zeros((3, 4))
+        theta[2], theta[0] = 2.0 * direction, -2.0 * direction
+        returns[scale] = evaluate_policy(d, theta.ravel(), 4, np.random.default_rng(1))
+    assert returns["failure"] < -90
+    assert returns["typical"] > -20

@@ -38,6 +38,9 @@ X_THRESHOLD = 2.4
 ACTION_MODES = ("continuous", "discrete")
 REWARD_MODES = ("balance", "penalty")
 FEATURE_SCALE = np.array([X_THRESHOLD, 2.0, THETA_THRESHOLD, 2.0])
+#: The typical box's half-widths (:meth:`CartPoleCore.typical_box`): the ch. 6 feature scale.
+TYPICAL_SCALE = np.array([X_THRESHOLD / 2, 1.0, 0.1, 0.5])
+FEATURE_SCALES = {"failure": FEATURE_SCALE, "typical": TYPICAL_SCALE}
 
 
 def cartpole_features(obs: FloatArray) -> FloatArray:
@@ -74,7 +77,12 @@ class CartPoleCore(ScalarCore):
     name: ClassVar[str] = "cartpole"
     kernel_actions: ClassVar[FloatArray] = np.array([[-1.0], [0.0], [1.0]])
     preference_task: ClassVar[PreferenceTask] = PreferenceTask(
-        {"action_mode": "discrete", "reward_mode": "penalty", "max_steps": 1000},
+        {
+            "action_mode": "discrete",
+            "reward_mode": "penalty",
+            "max_steps": 1000,
+            "feature_scale": "typical",
+        },
         K=20,
         horizon=1000,
         description="bang-bang on the sign of linear state feedback 1·x + 2·ẋ + 30·ω + 5·ω̇",
@@ -90,8 +98,11 @@ class CartPoleCore(ScalarCore):
         position_cost: float = 0.1,
         bonus: float = 1000.0,
         fall_penalty: float = 100.0,
+        feature_scale: str = "failure",
     ) -> None:
         self.action_mode = check_choice("action_mode", action_mode, ACTION_MODES)
+        self.feature_scale = check_choice("feature_scale", feature_scale, tuple(FEATURE_SCALES))
+        self._scale = FEATURE_SCALES[self.feature_scale]
         self.reward_mode = check_choice("reward_mode", reward_mode, REWARD_MODES)
         self.force_bound = check_positive("force_bound", force_bound)
         self.max_steps = check_positive_int("max_steps", max_steps)
@@ -209,7 +220,14 @@ class CartPoleCore(ScalarCore):
         )
 
     def features(self, obs: FloatArray) -> FloatArray:
-        return cartpole_features(obs)
+        """φ(s): the state over ``feature_scale``'s half-widths. ``failure`` (the default,
+        ch. 5: :func:`cartpole_features`) divides by the failure bounds; ``typical`` (the
+        ch. 6 preference task) by :meth:`typical_box`, where a balancing policy keeps the
+        system. A softmax policy that imitates the bang-bang target needs a logit contrast
+        of about 10–19 per unit of the failure-scaled features, several times what
+        θ* ~ N(0, 2 I) (sec. 6.4.1) puts on it; on the typical scale the features near
+        balance are 2–4 times larger and the needed contrast is within the prior's reach."""
+        return np.asarray(obs, dtype=np.float64) / self._scale
 
     def observation_box(self) -> tuple[FloatArray, FloatArray]:
         """x ∈ ±2.4, ẋ ∈ ±3, ω ∈ ±0.21 (the 12° failure angle), ω̇ ∈ ±3.5."""

@@ -33,6 +33,7 @@ and ``"nan"`` (:func:`bayesrl.utils.encode_json`) and read back as floats.
 from __future__ import annotations
 
 import fcntl
+import functools
 import hashlib
 import json
 import math
@@ -97,6 +98,7 @@ class StoredCell:
     posteriors: list[str]
     fingerprint: str | None = None
     path: Path | None = None
+    code: str | None = None
 
 
 def _number(value: Any) -> float:
@@ -107,6 +109,21 @@ def _number(value: Any) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise TypeError(f"expected a number, got {value!r}")
     return float(value)
+
+
+@functools.cache
+def code_version() -> str:
+    """The code a cell was computed with: bayesrl's version and, for a source checkout, its
+    commit (``git describe --always --dirty``; ``-dirty`` marks uncommitted changes).
+
+    A results directory grows over several sessions while the code moves on; the fingerprint
+    says the config is the same, this says which code made each cell. Read once per process,
+    when its modules were loaded.
+    """
+    from bayesrl import __version__
+
+    described = _git("describe", "--always", "--dirty", "--abbrev=12")
+    return f"{__version__} ({described})" if described else __version__
 
 
 def parse_cell(data: Any, path: Path) -> StoredCell:
@@ -140,6 +157,7 @@ def parse_cell(data: Any, path: Path) -> StoredCell:
             posteriors=posteriors,
             fingerprint=print_,
             path=path,
+            code=str(data["code"]) if data.get("code") is not None else None,
         )
     except (TypeError, ValueError) as err:
         raise DamagedFileError(f"{path} is not a cell: {err}") from None
@@ -316,6 +334,7 @@ class ResultsStore:
             "metrics": dict(result.metrics),
             "wall_time": wall_time,
             "posteriors": posterior_files,
+            "code": code_version(),
         }
         dump_json(self.cells_dir / f"{name}.json", record)
 
@@ -421,6 +440,7 @@ class ResultsStore:
             "versions": package_versions(),
             "python": platform.python_version(),
             "git_commit": git_commit(),
+            "code_per_cell": {f"{c.algorithm}/run{c.run}": c.code for c in cells},
             "wall_time_per_cell": {
                 f"{c.algorithm}/run{c.run}": round(c.wall_time, 3) for c in cells
             },
@@ -464,10 +484,15 @@ def package_versions() -> dict[str, str | None]:
 
 def git_commit() -> str | None:
     """The commit of the bayesrl source tree, when it is a git checkout."""
+    return _git("rev-parse", "HEAD")
+
+
+def _git(*args: str) -> str | None:
+    """``git args`` in the bayesrl source tree: its output, or None outside a checkout."""
     source = Path(__file__).resolve().parent
     try:
         out = subprocess.run(
-            ["git", "-C", str(source), "rev-parse", "HEAD"],
+            ["git", "-C", str(source), *args],
             capture_output=True,
             text=True,
             timeout=10,
