@@ -191,3 +191,13 @@ def test_pool_workers_die_with_a_killed_parent(tmp_path: Path) -> None:
         ]
         time.sleep(0.2)
     assert alive == []
+
+
+def test_cells_run_run_major(tmp_path: Path) -> None:
+    # Every algorithm's run 0 before any run 1: stopped part-way, a figure has about as
+    # many runs of each algorithm. The finished cells' files are written in that order.
+    out = tmp_path / "order"
+    _run(out, workers=1, runs=2)
+    cells = sorted((out / "cells").glob("*.json"), key=lambda p: p.stat().st_mtime_ns)
+    order = [(c["run"], c["algorithm"]) for c in map(lambda p: json.loads(p.read_text()), cells)]
+    assert order == [(0, "random-search"), (0, "cma-es"), (1, "random-search"), (1, "cma-es")]

@@ -178,7 +178,9 @@ def run_experiment(
         store.write_manifest(manifest)
         print_ = store.fingerprint()
         done = {(c.algorithm, c.run) for c in store.cells(repair=True)}
-        todo = [Cell(a, r) for a in algorithms for r in range(runs)]
+        # Run-major: an interrupted run leaves every algorithm with about as many runs, so
+        # a figure grown over several sessions compares like with like at each stop.
+        todo = [Cell(a, r) for r in range(runs) for a in algorithms]
         pending = [c for c in todo if (c.algorithm, c.run) not in done]
         skipped = len(todo) - len(pending)
         if skipped:
