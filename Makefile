@@ -16,13 +16,15 @@ export PIP_ROOT_USER_ACTION := ignore
 
 install: $(STAMP)
 
-$(STAMP): pyproject.toml $(CONSTRAINTS) scripts/install_blas.sh
+$(STAMP): pyproject.toml $(CONSTRAINTS) scripts/install_blas.sh scripts/precompile.py
 	bash scripts/install_blas.sh
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -c $(CONSTRAINTS) -e '.[dev,distributed,baselines,lab,render]'
 	$(BIN)/python scripts/write_pytensor_flags.py "$(PYTENSOR_BLAS)"
 	$(BIN)/python -c "import pytensor; assert 'openblas' in pytensor.config.blas__ldflags, pytensor.config.blas__ldflags"
+	# The PyMC models' C modules into PyTensor's disk cache, so no first run pays ~100 s.
+	$(BIN)/python scripts/precompile.py
 	touch $(STAMP)
 
 test: install

@@ -39,8 +39,8 @@ from bayesrl.experiments.claims import (
     Check,
     Claim,
     NotBelowAtEveryX,
+    at,
     cost_at,
-    final,
     metric,
     per_run,
 )
@@ -408,10 +408,14 @@ CLAIMS = (
             "according to the estimated posterior leads to consistently improved performance."
         ),
         metric="total reward per test episode (fig. 3.4's curves)",
-        predicate="hb-mtrl not below uninformed at any episode; its final value better",
+        # Not "its final value better": in domain 1 both agents reach the least-cost path
+        # within the figure's episodes ("convergence to the optimal policy occurs early",
+        # sec. 3.6), so the final values tie whatever the transfer; the improvement the
+        # sentence reports is before convergence, and largest in the first episode.
+        predicate="hb-mtrl not below uninformed at any episode; better in the first episode",
         checks=(
             NotBelowAtEveryX(_F34, _HB, _UN),
-            Check(final(_F34, _HB), "better", final(_F34, _UN)),
+            Check(at(_F34, _HB, 1), "better", at(_F34, _UN, 1)),
         ),
     ),
     Claim(
