@@ -70,3 +70,18 @@ def test_thesis_figures_plot_online_curves_and_the_thesis_bicycle() -> None:
     np.testing.assert_allclose(torques, [0.0, 1.0])  # T in {-1, 0, 1} (sec. 5.3.6)
     default = make_problem(_config(env="bicycle")).core
     np.testing.assert_allclose(np.unique(np.abs(default.actions[:, 0])), [0.0, 2.0])  # type: ignore[attr-defined]
+
+
+def test_fig54_starts_mountain_car_at_the_valley_floor() -> None:
+    # Sec. 5.3.2: "accelerate a car from a fixed position at the base of a hill". The
+    # figure's episodes all start at x = -pi/6 (the minimum of the hill's height sin 3x),
+    # v = 0; the experiment's default keeps Gymnasium's x ~ U[-0.6, -0.4].
+    fig = _config(**get_figure("fig5.4").settings)
+    starts = make_problem(fig).core.reset(64, np.random.default_rng(0))[:, :2]
+    np.testing.assert_array_equal(starts, np.tile([-np.pi / 6, 0.0], (64, 1)))
+    assert -np.pi / 6 == pytest.approx(
+        np.arange(-1.2, 0.6, 1e-4)[np.argmin(np.sin(3 * np.arange(-1.2, 0.6, 1e-4)))], abs=1e-4
+    )
+    default = make_problem(_config(env="mountain-car")).core.reset(64, np.random.default_rng(0))
+    assert default[:, 0].min() >= -0.6 and default[:, 0].max() <= -0.4
+    assert np.unique(default[:, 0]).size == 64

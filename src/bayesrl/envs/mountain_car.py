@@ -19,13 +19,16 @@ from bayesrl.envs.core import (
     env_metadata,
 )
 from bayesrl.envs.rendering import Canvas
-from bayesrl.utils import FloatArray, check_positive_int
+from bayesrl.utils import FloatArray, check_choice, check_positive_int
 
 MIN_POSITION = -1.2
 MAX_POSITION = 0.6
 MAX_SPEED = 0.07
 FORCE = 0.001
 GRAVITY = 0.0025
+#: The valley floor, where sin(3x) (the hill's height) is lowest: x = −π/6.
+VALLEY_BOTTOM = -math.pi / 6
+START_MODES = ("uniform", "fixed")
 POSITION_CENTRE = (MIN_POSITION + MAX_POSITION) / 2
 POSITION_HALF_RANGE = (MAX_POSITION - MIN_POSITION) / 2
 
@@ -89,8 +92,11 @@ class MountainCarCore(ScalarCore):
         {}, K=10, horizon=400, description="push in the direction of motion (energy pumping)"
     )
 
-    def __init__(self, max_steps: int = 400, goal_position: float = 0.5) -> None:
+    def __init__(
+        self, max_steps: int = 400, goal_position: float = 0.5, start: str = "uniform"
+    ) -> None:
         self.max_steps = check_positive_int("max_steps", max_steps)
+        self.start = check_choice("start", start, START_MODES)
         if not MIN_POSITION < goal_position <= MAX_POSITION:
             raise ValueError(
                 f"goal_position must lie in ({MIN_POSITION}, {MAX_POSITION}], got {goal_position!r}"
@@ -105,7 +111,12 @@ class MountainCarCore(ScalarCore):
         self.n_features = 8
 
     def reset(self, n: int, rng: np.random.Generator) -> FloatArray:
+        """x ~ U[−0.6, −0.4] (Gymnasium's, ``start="uniform"``) or x = −π/6, the valley floor
+        (``start="fixed"``: sec. 5.3.2, "from a fixed position at the base of a hill"); v = 0.
+        The fixed start draws nothing from ``rng``."""
         n = check_positive_int("n", n)
+        if self.start == "fixed":
+            return np.stack([np.full(n, VALLEY_BOTTOM), np.zeros(n)], axis=-1)
         return np.stack([rng.uniform(-0.6, -0.4, size=n), np.zeros(n)], axis=-1)
 
     def step(self, state: FloatArray, action: NDArray[Any], rng: np.random.Generator) -> StepResult:
@@ -224,7 +235,7 @@ class MountainCarEnv(CoreEnv):
 
     ## Starting State
 
-    x ~ U[−0.6, −0.4], v = 0.
+    x ~ U[−0.6, −0.4], v = 0 (``start="uniform"``); or x = −π/6, v = 0 (``start="fixed"``).
 
     ## Episode End
 
@@ -234,6 +245,8 @@ class MountainCarEnv(CoreEnv):
 
     - ``max_steps`` (int, default 400): episode cap (thesis sec. 5.3.2).
     - ``goal_position`` (float, default 0.5): the goal line.
+    - ``start`` (``"uniform"``, the default, or ``"fixed"``): x₀ ~ U[−0.6, −0.4] as in
+      Gymnasium, or x₀ = −π/6, the valley floor (the thesis's fixed start, sec. 5.3.2); v₀ = 0.
     - ``render_mode`` (``None``, ``"rgb_array"`` or ``"human"``).
 
     The policy features φ(s) are :func:`mountain_car_features`.
@@ -242,8 +255,13 @@ class MountainCarEnv(CoreEnv):
     metadata = env_metadata(MountainCarCore)
 
     def __init__(
-        self, max_steps: int = 400, goal_position: float = 0.5, render_mode: str | None = None
+        self,
+        max_steps: int = 400,
+        goal_position: float = 0.5,
+        start: str = "uniform",
+        render_mode: str | None = None,
     ) -> None:
         super().__init__(
-            MountainCarCore(max_steps=max_steps, goal_position=goal_position), render_mode
+            MountainCarCore(max_steps=max_steps, goal_position=goal_position, start=start),
+            render_mode,
         )

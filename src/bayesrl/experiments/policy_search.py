@@ -95,6 +95,9 @@ class PolicySearchConfig:
     bicycle_torque: float = 2.0
     """Bicycle: handlebar torque T of the (±T, 0) actions; 2 is LSPI's, 1 the thesis's
     (sec. 5.3.6: T in {-1, 0, 1}), used by fig5.8."""
+    mountain_car_start: Literal["uniform", "fixed"] = "uniform"
+    """Mountain car: x0 ~ U[-0.6, -0.4] (Gymnasium's) or x0 = -pi/6, the valley floor
+    (sec. 5.3.2: "a fixed position at the base of a hill"), used by fig5.4."""
     random_search: RandomSearchSettings = field(default_factory=RandomSearchSettings)
     """Settings of random-search."""
     cma_es: CMAESSettings = field(default_factory=CMAESSettings)
@@ -329,6 +332,8 @@ def make_problem(config: PolicySearchConfig) -> PolicySearchProblem:
     env_id, kwargs = ENV_SPECS[config.env]
     if config.env == "bicycle":
         kwargs = {**kwargs, "torque_scale": config.bicycle_torque}
+    if config.env == "mountain-car":
+        kwargs = {**kwargs, "start": config.mountain_car_start}
     core: BatchedCore = make_core(env_id, **kwargs)
     if config.value == "online":
         core = ExperienceRecorder(core, config.gamma)
@@ -464,7 +469,13 @@ FIGURES = (
         title="mountain car: BOA (SE, BBK), MBOA (poor, hand features), Combined; 40 runs",
         experiment="policy-search",
         algorithms=(*_THESIS_METHODS, "mboa-hand", "mboa-bbk", *_MODEL_FREE),
-        settings={"env": "mountain-car", "episodes": 200, "eval_every": 10, "value": "online"},
+        settings={
+            "env": "mountain-car",
+            "episodes": 200,
+            "eval_every": 10,
+            "value": "online",
+            "mountain_car_start": "fixed",
+        },
         runs=40,
         quick_settings={**_QUICK, "episodes": 40},
         quick_runs=4,
