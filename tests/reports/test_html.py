@@ -89,3 +89,24 @@ def test_report_table_has_mean_iqm_and_one_interval_column(results: Path) -> Non
     # The headline's final_value_mean repeats the final mean: it is left out.
     assert "final_value_mean" not in header
     assert "stratified-bootstrap" in page
+
+
+def test_one_chain_is_flagged_once_not_logged_per_variable(capfd) -> None:
+    # ArviZ logs "Shape validation failed" for every variable of a one-chain posterior; the
+    # report says it once, in its list of failures, and prints nothing; a constant variable
+    # raises no RuntimeWarning.
+    import warnings
+
+    rng = np.random.default_rng(0)
+    idata = az.from_dict(
+        posterior={"a": rng.normal(size=(1, 200)), "b": rng.normal(size=(1, 200, 3)),
+                   "c": np.ones((1, 200))}
+    )  # fmt: skip
+    capfd.readouterr()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        table, divergences, failures = posterior_diagnostics(idata)
+    out, err = capfd.readouterr()
+    assert "Shape validation" not in out + err
+    assert failures.count("one chain: R-hat is undefined (run 2 or more chains)") == 1
+    assert divergences == 0 and len(table) == 5
