@@ -43,6 +43,12 @@ def test_settings_are_parsed_by_type_and_nested() -> None:
         ({"eval_every": "500"}, "eval_every must not exceed episodes"),
         ({"cma_es.sigma0": "x"}, "cma_es.sigma0='x' is not a number"),
         ({"bo.acq.lbfgs_maxiter": "lots"}, "bo.acq.lbfgs_maxiter='lots' is not an integer"),
+        ({"ppo.net_arch": "64,x"}, r"ppo.net_arch='64,x' is not understood"),
+        ({"ppo.net_arch": "1.5,2"}, r"ppo.net_arch='1.5,2' is not a tuple"),
+        ({"lspi.observation_ranges": "(0, 1, 2),"}, "is not a tuple"),
+        ({"random_search.batch": "0"}, "random_search.batch must be a positive integer"),
+        ({"bo.rho": "inf"}, "bo.rho must be a positive finite number, got inf"),
+        ({"bo.acq.cma_sigma0": "inf"}, "bo.acq.cma_sigma0 must be a positive finite number"),
     ],
 )
 def test_bad_settings_name_the_key(settings: dict, message: str) -> None:
@@ -123,22 +129,6 @@ def test_tuple_keys_are_set_in_literal_syntax(settings: dict, expected: tuple) -
     config = apply_settings(PolicySearchConfig(), settings)
     assert getattr(getattr(config, group) if group else config, name) == value
     assert config_from_dict(PolicySearchConfig, config_to_dict(config)) == config
-
-
-@pytest.mark.parametrize(
-    ("settings", "message"),
-    [
-        ({"ppo.net_arch": "64,x"}, r"ppo.net_arch='64,x' is not understood"),
-        ({"ppo.net_arch": "1.5,2"}, r"ppo.net_arch='1.5,2' is not a tuple"),
-        ({"lspi.observation_ranges": "(0, 1, 2),"}, "is not a tuple"),
-        ({"random_search.batch": "0"}, "random_search.batch must be a positive integer"),
-        ({"bo.rho": "inf"}, "bo.rho must be a positive finite number, got inf"),
-        ({"bo.acq.cma_sigma0": "inf"}, "bo.acq.cma_sigma0 must be a positive finite number"),
-    ],
-)
-def test_bad_tuple_values_name_the_key(settings: dict, message: str) -> None:
-    with pytest.raises(ConfigError, match=message):
-        apply_settings(PolicySearchConfig(), settings)
 
 
 def test_non_finite_floats_survive_the_stored_json() -> None:
