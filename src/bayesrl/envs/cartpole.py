@@ -43,8 +43,9 @@ TYPICAL_SCALE = np.array([X_THRESHOLD / 2, 1.0, 0.1, 0.5])
 FEATURE_SCALES = {"failure": FEATURE_SCALE, "typical": TYPICAL_SCALE}
 
 
-def cartpole_features(obs: FloatArray) -> FloatArray:
-    """φ(s) = (x / 2.4, ẋ / 2, ω / 12°, ω̇ / 2): the state scaled by its failure bounds.
+def cartpole_features(obs: FloatArray, scale: FloatArray = FEATURE_SCALE) -> FloatArray:
+    """φ(s) = (x / 2.4, ẋ / 2, ω / 12°, ω̇ / 2): the state scaled by its failure bounds, or by
+    the half-widths ``scale`` (:data:`FEATURE_SCALES`).
 
     The thesis (sec. 5.3.4, 6.4.1) writes the features as (v, v′, ω, ω′) and calls v "the
     velocity"; we read (v, v′) as the cart's position and its rate of change, the two cart
@@ -52,7 +53,7 @@ def cartpole_features(obs: FloatArray) -> FloatArray:
     scaling is ours: holding the pole needs a force gain above (M + m)·g ≈ 10.8 N/rad on ω,
     out of reach of parameters in the thesis's box [−1, 1]^4 on the raw state.
     """
-    return np.asarray(obs, dtype=np.float64) / FEATURE_SCALE
+    return np.asarray(obs, dtype=np.float64) / scale
 
 
 def state_feedback(obs: FloatArray, force_bound: float = 5.0) -> FloatArray:
@@ -227,7 +228,7 @@ class CartPoleCore(ScalarCore):
         of about 10–19 per unit of the failure-scaled features, several times what
         θ* ~ N(0, 2 I) (sec. 6.4.1) puts on it; on the typical scale the features near
         balance are 2–4 times larger and the needed contrast is within the prior's reach."""
-        return np.asarray(obs, dtype=np.float64) / self._scale
+        return cartpole_features(obs, self._scale)
 
     def observation_box(self) -> tuple[FloatArray, FloatArray]:
         """x ∈ ±2.4, ẋ ∈ ±3, ω ∈ ±0.21 (the 12° failure angle), ω̇ ∈ ±3.5."""
@@ -237,8 +238,7 @@ class CartPoleCore(ScalarCore):
     def typical_box(self) -> tuple[FloatArray, FloatArray]:
         """Where a balancing policy keeps the system: half the track (±1.2 m), ±1 m/s,
         ±0.1 rad (about half the 12° failure angle) and ±0.5 rad/s."""
-        high = np.array([X_THRESHOLD / 2, 1.0, 0.1, 0.5])
-        return -high, high
+        return -TYPICAL_SCALE.copy(), TYPICAL_SCALE.copy()
 
     def reference_controller(self) -> Controller:
         """:func:`state_feedback`: as a force, or bang-bang on its sign (discrete actions)."""

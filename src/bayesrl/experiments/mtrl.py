@@ -173,14 +173,13 @@ def _mean(values: Sequence[float]) -> float | None:
 
 
 def _test_metrics(outcomes: Sequence[TaskOutcome], tolerance: float) -> dict[str, float | None]:
-    reached = [s for o in outcomes if (s := o.steps_to_optimal(tolerance)) is not None]
+    steps = [o.steps_to_optimal(tolerance) for o in outcomes]
     # A task whose episodes never come within the tolerance counts at all the steps it took:
     # a lower bound on its steps to optimal, so the mean errs against both readings of claim
     # 3a (at most ~100 steps for hb-mtrl, more than 2500 for uninformed) rather than
     # dropping the tasks that did worst.
     censored = [
-        float(o.steps.sum() if (s := o.steps_to_optimal(tolerance)) is None else s)
-        for o in outcomes
+        float(o.steps.sum() if s is None else s) for o, s in zip(outcomes, steps, strict=True)
     ]
     return {
         "first_episode_return": _mean([float(o.returns[0]) for o in outcomes]),
@@ -188,7 +187,7 @@ def _test_metrics(outcomes: Sequence[TaskOutcome], tolerance: float) -> dict[str
         "last_episode_return": _mean([float(o.returns[-1]) for o in outcomes]),
         "optimal_return": _mean([o.optimal for o in outcomes]),
         "steps_to_optimal": _mean(censored),
-        "fraction_reaching_optimal": len(reached) / len(outcomes),
+        "fraction_reaching_optimal": sum(s is not None for s in steps) / len(outcomes),
     }
 
 
