@@ -23,7 +23,7 @@ $(STAMP): pyproject.toml $(CONSTRAINTS) scripts/install_blas.sh scripts/precompi
 	$(BIN)/python -m pip install --quiet -c $(CONSTRAINTS) -e '.[dev,distributed,baselines,lab,render]'
 	$(BIN)/python scripts/write_pytensor_flags.py "$(PYTENSOR_BLAS)"
 	$(BIN)/python -c "import pytensor; assert 'openblas' in pytensor.config.blas__ldflags, pytensor.config.blas__ldflags"
-	# The PyMC models' C modules into PyTensor's disk cache, so no first run pays ~100 s.
+	# The ch. 3 and ch. 4 PyMC models' C modules into PyTensor's disk cache (~100 s once).
 	$(BIN)/python scripts/precompile.py
 	touch $(STAMP)
 
