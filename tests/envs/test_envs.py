@@ -143,6 +143,8 @@ BAD_ARGUMENTS = [
     ("bayesrl/PlanarArm-v0", {"target": (5.0, 0.0)}, "target"),
     ("bayesrl/PlanarArm-v0", {"damping": 1.5}, "damping"),
     ("bayesrl/PlanarArm-v0", {"max_steps": 2.5}, "max_steps"),
+    ("bayesrl/PlanarArm-v0", {"kinematics": "bent"}, "kinematics"),
+    ("bayesrl/PlanarArm-v0", {"reward_mode": "cubed"}, "reward_mode"),
     ("bayesrl/Bicycle-v0", {"reward_mode": "distance"}, "reward_mode"),
     ("bayesrl/Bicycle-v0", {"torque_scale": 0.0}, "torque_scale"),
     ("bayesrl/Bicycle-v0", {"n_features": 16}, "n_features"),

@@ -26,6 +26,7 @@ VARIANTS = [(env_id, {}) for env_id in ENV_IDS] + [
     ("bayesrl/Acrobot-v0", {"reward_mode": "handstand"}),
     ("bayesrl/Bicycle-v0", {"reward_mode": "lean", "init_noise": 0.5}),
     ("bayesrl/ColoredMaze-v0", {"size": 4, "sigma": 0.0}),
+    ("bayesrl/PlanarArm-v0", {"kinematics": "linear", "reward_mode": "squared-distance"}),
 ]
 
 

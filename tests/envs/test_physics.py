@@ -10,8 +10,9 @@ from bayesrl.envs import AcrobotCore, BicycleCore, CartPoleCore, MountainCarCore
 from bayesrl.envs.acrobot import _derivatives, foot_position
 from bayesrl.envs.bicycle import bicycle_features
 from bayesrl.envs.cartpole import state_feedback
-from bayesrl.envs.planar_arm import tip_position
+from bayesrl.envs.planar_arm import LINEAR_REST_POSE, tip_position
 from bayesrl.envs.rollout import run_controller
+from bayesrl.inference.linear_dynamics import fit_linear_dynamics
 
 
 def test_mountain_car_pumping_reaches_goal_and_push_left_never_does(rng) -> None:
@@ -180,3 +181,57 @@ def test_bicycle_keeps_frame_length_and_features() -> None:
     psi_bar = np.sign(psi) - psi
     np.testing.assert_allclose(phi[0, [0, 5, 13, 19]], [1.0, w * wd, w**2 * t, psi_bar * t])
     np.testing.assert_array_equal(bicycle_features(obs, 14), phi[:, :14])
+
+
+def _random_torques(obs, rng):
+    return rng.integers(0, 2, (len(obs), 3))
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "exact"),
+    [({"kinematics": "linear", "reward_mode": "squared-distance"}, True), ({}, False)],
+)
+def test_the_linear_arm_is_exactly_linear_in_mboas_generic_features(kwargs, exact, rng) -> None:
+    """Sec. 5.3.5: the arm's transition and reward are linear, so MBOA's least-squares fit on
+    the generic features (eq. 5.4) predicts fresh transitions exactly. Fitted on random
+    torques, which never reach the goal (the goal bonus is an indicator, outside the span);
+    the forward arm's kinematics and −‖d‖ are not in the span, and its fit is off."""
+    core = PlanarArmCore(**kwargs)
+    train = run_controller(core, _random_torques, 16, rng)
+    test = run_controller(core, _random_torques, 16, rng)
+    assert not (train.terminated.any() or test.terminated.any())
+    model = fit_linear_dynamics(train, core)
+    n = test.mask.shape[1]
+    s, s_next = test.observations[:, :n][test.mask], test.observations[:, 1 : n + 1][test.mask]
+    next_obs, reward = model.predict(s, test.actions[test.mask])
+    obs_error = np.abs(next_obs - s_next).max()
+    reward_error = np.abs(reward - test.rewards[test.mask]).max()
+    if exact:
+        assert obs_error < 1e-9 and reward_error < 1e-9
+    else:
+        assert obs_error > 1e-3 and reward_error > 1e-2
+
+
+def test_linear_arm_tip_is_forward_kinematics_to_first_order_at_the_rest_pose(rng) -> None:
+    core = PlanarArmCore(kinematics="linear")
+    rest = np.asarray(LINEAR_REST_POSE)
+    np.testing.assert_allclose(core.tip(rest[None]), tip_position(rest[None]), atol=1e-15)
+    step = 1e-4 * rng.standard_normal((8, 3))
+    # Forward kinematics and the linear tip differ by O(|step|^2), not O(|step|).
+    gap = np.abs(core.tip(rest + step) - tip_position(rest + step)).max()
+    assert gap < 1e-7 < np.abs(core.tip(rest + step) - core.rest_tip).max()
+    assert np.linalg.matrix_rank(core.rest_jacobian) == 2
+    assert np.linalg.matrix_rank(PlanarArmCore().rest_jacobian) == 1
+
+
+def test_linear_arm_reaches_target_with_its_constant_jacobian(rng) -> None:
+    core = PlanarArmCore(kinematics="linear", reward_mode="squared-distance")
+    traj = run_controller(core, core.reference_controller(), 32, rng)
+    assert traj.terminated.all()
+    # Reward -d^2 per step: the last step's bonus 10 minus at most 0.1^2.
+    last = traj.rewards[np.arange(32), traj.lengths - 1]
+    assert (last >= 10.0 - core.goal_radius**2).all()
+    state = core.reset(4, rng)
+    result = core.step(state, np.array([[1, 0, 1]] * 4), rng)
+    d = core.observe(result.state)[:, 6:8]
+    np.testing.assert_allclose(result.reward, -(d**2).sum(axis=1), rtol=1e-14)

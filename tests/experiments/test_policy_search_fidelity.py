@@ -1,14 +1,17 @@
-"""Ch. 5 fidelity: the thesis's online curves and the bicycle's torque in the thesis figures."""
+"""Ch. 5 fidelity: the thesis's online curves, the bicycle's torque, mountain car's start and
+the linear arm in the thesis figures."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from bayesrl.envs.rollout import rollout
+from bayesrl.envs.rollout import rollout, run_controller
 from bayesrl.experiments.base import apply_settings
 from bayesrl.experiments.policy_search import (
+    ARM_LINEAR_THRESHOLD,
     EXPERIMENT,
+    THRESHOLDS,
     ExperienceRecorder,
     make_problem,
     run_cell,
@@ -85,3 +88,19 @@ def test_fig54_starts_mountain_car_at_the_valley_floor() -> None:
     default = make_problem(_config(env="mountain-car")).core.reset(64, np.random.default_rng(0))
     assert default[:, 0].min() >= -0.6 and default[:, 0].max() <= -0.4
     assert np.unique(default[:, 0]).size == 64
+
+
+def test_fig57_runs_the_thesis_linear_arm_with_its_own_solved_return() -> None:
+    # Sec. 5.3.5: "the transition and reward function of the arm task are linear functions".
+    fig = _config(**get_figure("fig5.7").settings)
+    core = make_problem(fig).core.core  # inside the online curve's ExperienceRecorder
+    assert (core.kinematics, core.reward_mode) == ("linear", "squared-distance")
+    assert fig.solved_return == ARM_LINEAR_THRESHOLD
+    default = _config(env="arm")
+    assert make_problem(default).core.kinematics == "forward"
+    assert default.solved_return == THRESHOLDS["arm"]
+    # The threshold separates the reference controller from random torques on the linear arm.
+    rng = np.random.default_rng(3)
+    reference = run_controller(core, core.reference_controller(), 32, rng).rewards.sum(axis=1)
+    flips = run_controller(core, lambda obs, r: r.integers(0, 2, (len(obs), 3)), 32, rng)
+    assert reference.min() > ARM_LINEAR_THRESHOLD > flips.rewards.sum(axis=1).max()

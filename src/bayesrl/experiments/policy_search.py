@@ -68,6 +68,11 @@ THRESHOLDS: dict[str, float] = {
     "bicycle": -1.0,  # did not fall (a fall costs 10)
 }
 
+#: Solved return of the linear arm (``arm_dynamics="linear"``, reward −‖d‖² per step): the
+#: reference controller gets −141 on average (worst −176 in 64 episodes), uniformly random
+#: torques −1544; the forward arm's −100 is ~1.8x its reference's −57, and so is this.
+ARM_LINEAR_THRESHOLD = -250.0
+
 
 @dataclass(frozen=True)
 class PolicySearchConfig:
@@ -98,6 +103,10 @@ class PolicySearchConfig:
     mountain_car_start: Literal["uniform", "fixed"] = "uniform"
     """Mountain car: x0 ~ U[-0.6, -0.4] (Gymnasium's) or x0 = -pi/6, the valley floor
     (sec. 5.3.2: "a fixed position at the base of a hill"), used by fig5.4."""
+    arm_dynamics: Literal["forward", "linear"] = "forward"
+    """Planar arm: forward kinematics and reward -|d| (ours), or the thesis's linear arm
+    (sec. 5.3.5: "the transition and reward function of the arm task are linear"): the tip
+    moves by the rest pose's constant Jacobian and the reward is -|d|^2; used by fig5.7."""
     random_search: RandomSearchSettings = field(default_factory=RandomSearchSettings)
     """Settings of random-search."""
     cma_es: CMAESSettings = field(default_factory=CMAESSettings)
@@ -166,7 +175,11 @@ class PolicySearchConfig:
 
     @property
     def solved_return(self) -> float:
-        return THRESHOLDS[self.env] if math.isnan(self.threshold) else self.threshold
+        if not math.isnan(self.threshold):
+            return self.threshold
+        if self.env == "arm" and self.arm_dynamics == "linear":
+            return ARM_LINEAR_THRESHOLD
+        return THRESHOLDS[self.env]
 
 
 LEARNERS: dict[str, tuple[Learner, str]] = {
@@ -334,6 +347,8 @@ def make_problem(config: PolicySearchConfig) -> PolicySearchProblem:
         kwargs = {**kwargs, "torque_scale": config.bicycle_torque}
     if config.env == "mountain-car":
         kwargs = {**kwargs, "start": config.mountain_car_start}
+    if config.env == "arm" and config.arm_dynamics == "linear":
+        kwargs = {**kwargs, "kinematics": "linear", "reward_mode": "squared-distance"}
     core: BatchedCore = make_core(env_id, **kwargs)
     if config.value == "online":
         core = ExperienceRecorder(core, config.gamma)
@@ -505,7 +520,13 @@ FIGURES = (
         title="planar arm: BBK fixes on a near-optimal policy almost immediately",
         experiment="policy-search",
         algorithms=(*_THESIS_METHODS, *_MODEL_FREE),
-        settings={"env": "arm", "episodes": 1200, "eval_every": 10, "value": "online"},
+        settings={
+            "env": "arm",
+            "episodes": 1200,
+            "eval_every": 10,
+            "value": "online",
+            "arm_dynamics": "linear",
+        },
         runs=20,
         quick_settings={**_QUICK, "episodes": 60},
         quick_runs=4,
