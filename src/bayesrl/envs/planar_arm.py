@@ -156,7 +156,6 @@ class PlanarArmCore(BatchedCore):
         #: The constant Jacobian of the linear arm (the forward arm's varies with θ).
         self.rest_jacobian = arm_jacobian(self.rest_pose)
         vmax = self.dt / (1.0 - self.damping) if self.damping < 1.0 else np.inf
-        self._vmax = vmax
         if self.linear:
             # Unwrapped angles move at most max_steps * dt * vmax from the start.
             swing = self.init_noise + self.max_steps * self.dt * vmax
