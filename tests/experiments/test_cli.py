@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from bayesrl.experiments import cli
-from bayesrl.experiments.cli import main
+from bayesrl.experiments.cli import _results_table, main
 
 FAST = [
     "--set",
@@ -227,3 +227,23 @@ def test_the_default_algorithms_are_those_that_apply(monkeypatch) -> None:
     assert "mboa" not in seen[2] and "mboa-bbk" not in seen[2] and "boa-bbk" in seen[2]
     config = apply_settings(experiment.default_config(), {"env": "arm"})
     assert experiment.check_algorithms(seen[0], config) == seen[0]
+
+
+def test_the_solved_columns_appear_only_where_there_is_a_solved_return() -> None:
+    point = {"mean": -90.0, "iqm": -89.5, "ci95_low": -93.0, "ci95_high": -87.0}
+    summary = {
+        "algorithms": {"hb-mtrl": {"curve": [point], "runs": [0, 1]}},
+        "headline": {"hb-mtrl": {"steps_to_optimal": 55.0}},
+        "x_label": "test episode",
+    }
+    table = _results_table(summary)
+    assert "solved" not in table and "never" not in table
+    assert "-89.5" in table and "[-93.0, -87.0]" in table
+    summary["headline"] = {
+        "threshold": -200.0,
+        "hb-mtrl": {"median_episodes_to_threshold": 30.0, "fraction_reaching_threshold": 0.5},
+    }
+    table = _results_table(summary)
+    row = next(line for line in table.splitlines() if line.startswith("hb-mtrl"))
+    assert row.split()[-2:] == ["30", "50%"]
+    assert "(solved = value >= -200.0; x = test episode)" in table

@@ -112,26 +112,31 @@ def _print_report(report: RunReport) -> None:
 
 
 def _results_table(summary: dict[str, Any]) -> str:
+    """The run's table; the "solved" columns only for experiments with a solved return
+    (a ``threshold`` in the headline), where they have a meaning."""
     headline = summary.get("headline", {})
-    lines = [
-        f"{'algorithm':<16}{'runs':>5}{'final mean':>13}{'final IQM':>12}{'95% interval':>22}"
-        f"{'solved at (median)':>21}{'solved runs':>13}"
-    ]
+    solved_columns = "threshold" in headline
+    header = f"{'algorithm':<16}{'runs':>5}{'final mean':>13}{'final IQM':>12}{'95% interval':>22}"
+    lines = [header + (f"{'solved at (median)':>21}{'solved runs':>13}" if solved_columns else "")]
     for alg, stats in summary["algorithms"].items():
         last = stats["curve"][-1]
         interval = f"[{last['ci95_low']:.1f}, {last['ci95_high']:.1f}]"
-        h = headline.get(alg, {})
-        solved = h.get("median_episodes_to_threshold")
-        frac = h.get("fraction_reaching_threshold")
         iqm = last.get("iqm")
-        lines.append(
+        line = (
             f"{alg:<16}{len(stats['runs']):>5}{last['mean']:>13.1f}"
             f"{('' if iqm is None else format(iqm, '.1f')):>12}{interval:>22}"
-            f"{('never' if solved is None else format(solved, '.0f')):>21}"
-            f"{('' if frac is None else format(frac, '.0%')):>13}"
         )
+        if solved_columns:
+            h = headline.get(alg, {})
+            solved = h.get("median_episodes_to_threshold")
+            frac = h.get("fraction_reaching_threshold")
+            line += (
+                f"{('never' if solved is None else format(solved, '.0f')):>21}"
+                f"{('' if frac is None else format(frac, '.0%')):>13}"
+            )
+        lines.append(line)
     lines.append("(interval: the IQM's stratified-bootstrap 95% interval across runs)")
-    if "threshold" in headline:
+    if solved_columns:
         lines.append(f"(solved = value >= {headline['threshold']}; x = {summary['x_label']})")
     return "\n".join(lines)
 
