@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import dataclasses
 import warnings
+from typing import Any
 
 import numpy as np
 import torch
@@ -44,10 +45,12 @@ from bench_bo import SETTINGS, make_data
 
 torch.set_num_threads(1)
 
-DOMAINS = (
-    ("bayesrl/PlanarArm-v0", 60),
-    ("bayesrl/CartPole-v0", 60),
-    ("bayesrl/MountainCar-v0", 100),
+#: (env id, training policies, core arguments): the arm twice, ours and fig5.7's linear arm.
+DOMAINS: tuple[tuple[str, int, dict[str, Any]], ...] = (
+    ("bayesrl/PlanarArm-v0", 60, {}),
+    ("bayesrl/PlanarArm-v0", 60, {"kinematics": "linear", "reward_mode": "squared-distance"}),
+    ("bayesrl/CartPole-v0", 60, {}),
+    ("bayesrl/MountainCar-v0", 100, {}),
 )
 N_TEST = 100
 TEST_EPISODES = 5
@@ -62,8 +65,8 @@ KERNELS = (
 PREVIOUS = "importance/log-ratio"
 
 
-def evaluate(env_id: str, n: int) -> dict[str, dict[str, float]]:
-    data = make_data(env_id, n)
+def evaluate(env_id: str, n: int, core_kwargs: dict[str, Any]) -> dict[str, dict[str, float]]:
+    data = make_data(env_id, n, **core_kwargs)
     rng = np.random.default_rng(TEST_SEED)
     test = rng.uniform(-1.0, 1.0, size=(N_TEST, data.policy.dim))
     truth = rollout(data.core, data.policy, test, TEST_EPISODES, rng, data.horizon).mean_returns()
@@ -102,7 +105,8 @@ def evaluate(env_id: str, n: int) -> dict[str, dict[str, float]]:
             "top10": float(truth[np.argsort(-mean)[:10]].mean()),
         }
     print(
-        f"\n{env_id}, n = {n} training policies; held-out truth: mean {truth.mean():.1f}, "
+        f"\n{env_id}{''.join(f' {k}={v}' for k, v in core_kwargs.items())}, n = {n} training "
+        f"policies; held-out truth: mean {truth.mean():.1f}, "
         f"sd {truth.std():.1f}, best {truth.max():.1f}"
     )
     print(
@@ -123,7 +127,7 @@ def main() -> None:
         f"(bbk_gram={SETTINGS.bbk_gram!r}, bbk_divergence={SETTINGS.bbk_divergence!r}, "
         f"alpha_mode={SETTINGS.alpha_mode!r})"
     )
-    results = [evaluate(env_id, n) for env_id, n in DOMAINS]
+    results = [evaluate(env_id, n, kwargs) for env_id, n, kwargs in DOMAINS]
     default = f"{SETTINGS.bbk_gram}/{SETTINGS.bbk_divergence}"
     ratio = float(np.mean([r[default]["rmse"] / r[PREVIOUS]["rmse"] for r in results]))
     print(f"\nbench_bbk_model: {default} / {PREVIOUS} rmse ratio = {ratio:.3f}")

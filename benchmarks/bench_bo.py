@@ -53,6 +53,7 @@ import time
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 import torch
@@ -136,8 +137,8 @@ class Timing:
         return self.fit + self.acquisition
 
 
-def make_data(env_id: str, n: int, seed: int = DATA_SEED) -> Data:
-    core = make_core(env_id)
+def make_data(env_id: str, n: int, seed: int = DATA_SEED, **core_kwargs: Any) -> Data:
+    core = make_core(env_id, **core_kwargs)
     policy = policy_for(core)
     rng = np.random.default_rng(seed)
     thetas = rng.uniform(-1.0, 1.0, size=(n, policy.dim))
