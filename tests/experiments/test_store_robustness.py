@@ -363,6 +363,28 @@ def test_a_directory_written_before_fingerprints_still_counts_and_resumes(
     assert len(ResultsStore(out).cells()) == 2
 
 
+def test_a_directory_written_before_a_key_was_added_resumes_at_the_old_value_only(
+    tmp_path: Path, capsys
+) -> None:
+    """results/fig5.5 began before arm_dynamics existed: a manifest without the key
+    continues under arm_dynamics=forward (the code before it) and its cells still count,
+    with the manifest unchanged; arm_dynamics=linear is another config."""
+    out = tmp_path / "r"
+    assert main(_argv(out, runs=1)) == 0
+    manifest = json.loads((out / "manifest.json").read_text())
+    for key in get_experiment("policy-search").added_keys:
+        del manifest["config"][key]
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    assert main(_argv(out, runs=2)) == 0
+    assert "1 cells run, 1 skipped" in capsys.readouterr().out
+    assert json.loads((out / "manifest.json").read_text()) == manifest
+    assert len(ResultsStore(out).cells()) == 2
+    assert main(_argv(out, runs=2, arm_dynamics="linear")) == 2
+    assert "arm_dynamics='forward' there, 'linear' now" in capsys.readouterr().err
+    assert main(_argv(out, runs=2, gamma=0.5)) == 2  # a key that was always there
+    assert "gamma=1.0 there, 0.5 now" in capsys.readouterr().err
+
+
 # -- permissions ----------------------------------------------------------------------------
 @pytest.mark.parametrize("umask", [0o022, 0o077])
 def test_results_files_honour_the_umask(umask: int, tmp_path: Path) -> None:

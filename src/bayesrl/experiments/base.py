@@ -75,6 +75,11 @@ class Experiment:
         memory_estimate: optional ``memory_estimate(config, algorithm) -> (parts, advice)``,
             the estimated bytes of one cell's big allocations by name and the settings
             that lower them, checked against the memory budget before a run starts.
+        added_keys: config keys (dotted) added after results directories were written,
+            each with the value that reproduces the code before the key existed: a stored
+            config without the key continues under a config that sets it to that value
+            (any other value is another config). Only keys whose value truly reproduces the
+            old code belong here.
     """
 
     name: str
@@ -88,6 +93,7 @@ class Experiment:
     headline: HeadlineFn | None = None
     inapplicable: InapplicableFn | None = None
     memory_estimate: MemoryFn | None = None
+    added_keys: Mapping[str, Any] = field(default_factory=dict)
 
     def default_config(self) -> Any:
         return self.config_cls()

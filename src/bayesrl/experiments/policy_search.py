@@ -457,6 +457,9 @@ EXPERIMENT = Experiment(
     config_cls=PolicySearchConfig,
     algorithms=ALGORITHMS,
     run_cell=run_cell,
+    # Both were added after committed figure runs (fig5.4-uniform-start, fig5.5) began;
+    # these values are the code before them, so those runs continue.
+    added_keys={"mountain_car_start": "uniform", "arm_dynamics": "forward"},
     x_label="episodes of experience",
     value_label="return of the recommended policy",
     value_definition=(

@@ -172,9 +172,10 @@ def run_experiment(
     store = ResultsStore(out)
     manifest = {"experiment": experiment.name, "seed": seed, "config": config_to_dict(config)}
     store.check_usable()
-    store.check_compatible(manifest)
+    store.check_compatible(manifest, added_keys=experiment.added_keys)
     with store.locked():
-        store.check_compatible(manifest)  # again: another run may have begun meanwhile
+        # Again: another run may have begun meanwhile.
+        store.check_compatible(manifest, added_keys=experiment.added_keys)
         store.write_manifest(manifest)
         print_ = store.fingerprint()
         done = {(c.algorithm, c.run) for c in store.cells(repair=True)}

@@ -258,9 +258,15 @@ class ResultsStore:
         )
 
     # -- manifest ---------------------------------------------------------------------
-    def check_compatible(self, manifest: Mapping[str, Any]) -> None:
+    def check_compatible(
+        self, manifest: Mapping[str, Any], added_keys: Mapping[str, Any] | None = None
+    ) -> None:
         """Raise :class:`ConfigError` if the directory holds results of another config.
 
+        ``added_keys`` maps config keys (dotted) added to the code after the directory was
+        written to the value that reproduces the code before them: a stored config that
+        lacks such a key is read as holding that value, so the directory continues (its
+        manifest and fingerprint unchanged) under a config that sets it so, and only so.
         Compares without writing anything, so a refused run leaves the directory as it was.
         """
         path = self.root / MANIFEST
@@ -278,7 +284,8 @@ class ResultsStore:
                     f"--out {self.root} holds results of {key}={stored.get(key)!r}, "
                     f"not {wanted.get(key)!r}; use another --out"
                 )
-        diff = _first_difference(stored.get("config", {}), wanted.get("config", {}))
+        stored_config = _with_absent_keys(stored.get("config", {}), added_keys or {})
+        diff = _first_difference(stored_config, wanted.get("config", {}))
         if diff is not None:
             key, old, new = diff
             raise ConfigError(
@@ -501,6 +508,22 @@ def _git(*args: str) -> str | None:
     except (OSError, subprocess.SubprocessError):
         return None
     return out.stdout.strip() or None
+
+
+def _with_absent_keys(config: Any, added: Mapping[str, Any]) -> Any:
+    """``config`` with each dotted key of ``added`` it lacks set to its value there (as
+    stored JSON: non-finite floats as strings)."""
+    if not added or not isinstance(config, Mapping):
+        return config
+    config = json.loads(json.dumps(config))
+    for dotted, value in added.items():
+        *parents, last = dotted.split(".")
+        node = config
+        for part in parents:
+            node = node.get(part) if isinstance(node, dict) else None
+        if isinstance(node, dict) and last not in node:
+            node[last] = json.loads(dumps_json(value))
+    return config
 
 
 def _first_difference(old: Any, new: Any, prefix: str = "") -> tuple[str, Any, Any] | None:
