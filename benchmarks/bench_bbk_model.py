@@ -1,7 +1,8 @@
 """How well the return GP predicts held-out policies: SE kernel against the behaviour kernel
 with either estimator between evaluated policies (``bo.bbk_gram``: importance or own) and
 either estimator of the KLs (``bo.bbk_divergence``: log-ratio, the thesis's, or
-rao-blackwell, the per-state KL sums; a kernel row is named gram/divergence).
+rao-blackwell, the per-state KL sums; a kernel row is named gram/divergence), and the
+behaviour kernel over pooled states (``bo.bbk_states=pooled``, row ``pooled``).
 
 For each domain: n policies θ ~ U[−1, 1]^d with one episode each, generated as in
 ``bench_bo.py`` (same seed, horizon and data), are the training data. The GP is fitted
@@ -20,9 +21,9 @@ exactly as in one BO iteration (``BOSettings()`` defaults, α fitted). It then p
 - ``clamped``: the fraction whose predictive variance GPyTorch still clamped to its floor;
 - ``top-10``: the mean true return of the 10 test policies with the highest posterior mean.
 
-The last line is the RMSE of the default kernel (importance/rao-blackwell) over the previous
-default's (importance/log-ratio), averaged over the domains (both measured in the same run;
-below 1 is better).
+The last lines are the RMSE of the own-state kernel's default (importance/rao-blackwell) over
+its previous default's (importance/log-ratio), and of the pooled kernel over the own-state
+default's, averaged over the domains (measured in the same run; below 1 is better).
 
 Run: ``.venv/bin/python benchmarks/bench_bbk_model.py``.
 """
@@ -61,6 +62,7 @@ KERNELS = (
     "importance/log-ratio",
     "own/rao-blackwell",
     "importance/rao-blackwell",
+    "pooled",
 )
 PREVIOUS = "importance/log-ratio"
 
@@ -76,6 +78,9 @@ def evaluate(env_id: str, n: int, core_kwargs: dict[str, Any]) -> dict[str, dict
         kernel: Kernel
         if name == "se":
             kernel = squared_exponential_kernel(data.policy.dim, SETTINGS.rho)
+        elif name == "pooled":
+            settings = dataclasses.replace(SETTINGS, bbk_states="pooled")
+            kernel = ScaleKernel(behaviour_kernel_for(data.policy, data.bank, settings))
         else:
             gram, divergence = name.split("/")
             settings = dataclasses.replace(SETTINGS, bbk_gram=gram, bbk_divergence=divergence)
@@ -130,7 +135,9 @@ def main() -> None:
     results = [evaluate(env_id, n, kwargs) for env_id, n, kwargs in DOMAINS]
     default = f"{SETTINGS.bbk_gram}/{SETTINGS.bbk_divergence}"
     ratio = float(np.mean([r[default]["rmse"] / r[PREVIOUS]["rmse"] for r in results]))
+    pooled = float(np.mean([r["pooled"]["rmse"] / r[default]["rmse"] for r in results]))
     print(f"\nbench_bbk_model: {default} / {PREVIOUS} rmse ratio = {ratio:.3f}")
+    print(f"bench_bbk_model: pooled / {default} rmse ratio = {pooled:.3f}")
 
 
 if __name__ == "__main__":

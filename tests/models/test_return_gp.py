@@ -351,3 +351,129 @@ def test_candidates_cross_covariances_are_shrunk_to_a_valid_joint_covariance() -
     y_std = (y - means) / stdv
     energy = float(y_std.T @ torch.linalg.solve(gram, y_std))
     assert mean.abs().max() <= math.sqrt((1 - kernel.unexplained_floor) * energy) * (1 + 1e-6)
+
+
+# -- the pooled behaviour kernel ---------------------------------------------------------
+def _pooled(core, n: int = 6, seed: int = 0, **kwargs):
+    from bayesrl.envs.rollout import rollout
+    from bayesrl.models.policy import policy_for
+    from bayesrl.models.return_gp import PooledBehaviourKernel
+    from bayesrl.models.trajectory_bank import TrajectoryBank
+
+    policy = policy_for(core)
+    rng = np.random.default_rng(seed)
+    thetas = rng.uniform(-1, 1, size=(n, policy.dim))
+    record = rollout(core, policy, thetas, 1, rng)
+    bank = TrajectoryBank.from_trajectories(record, core.features)
+    return policy, bank, record, PooledBehaviourKernel(policy, bank, **kwargs), rng
+
+
+def test_pooled_divergence_of_gaussian_policies_is_the_mean_trajectory_kl_by_hand() -> None:
+    """Linear-Gaussian policies (cart-pole): with every visited state kept, D_S(θ, θ′) is
+    2√((1/N) Σ_s ‖(W − W′)φ(s)‖² / 2σ²), summed by hand over the bank's real steps."""
+    from bayesrl.envs import CartPoleCore
+
+    policy, bank, _, kernel, rng = _pooled(CartPoleCore(max_steps=25), max_states=10**6, eps=0)
+    a, b = (torch.as_tensor(rng.uniform(-1, 1, size=policy.dim)) for _ in range(2))
+    phi = bank.features[bank.mask]
+    delta = (a - b).reshape(policy.action_dim, policy.n_features)
+    kl = ((phi @ delta.T) ** 2).sum() / (2 * policy.noise_std**2) / bank.n_trajectories
+    d = kernel.distances(a[None], b[None])
+    assert float(d) == pytest.approx(2 * math.sqrt(float(kl)), rel=1e-12)
+    k = kernel(a[None], b[None]).to_dense()
+    assert float(k) == pytest.approx(math.exp(-2 * math.sqrt(float(kl))), rel=1e-12)
+
+
+def test_pooled_divergence_of_softmax_policies_is_the_kl_to_second_order() -> None:
+    """Softmax policies (acrobot): for θ′ = θ + δ, D_S² / 4 is the per-state KL sum over
+    the bank's states to O(δ³): the ratio tends to 1, its error shrinking with δ."""
+    from bayesrl.envs import AcrobotCore
+
+    policy, bank, _, kernel, rng = _pooled(AcrobotCore(max_steps=40), max_states=10**6, eps=0)
+    theta = torch.as_tensor(rng.uniform(-1, 1, size=policy.dim))
+    direction = torch.as_tensor(rng.standard_normal(policy.dim))
+    phi = bank.features[bank.mask]
+    errors = []
+    for step in (1e-2, 1e-3):
+        other = theta + step * direction
+        p, q = (policy.log_probs(t, phi) for t in (theta, other))
+        kl = float((p.exp() * (p - q)).sum()) / bank.n_trajectories
+        d = float(kernel.distances(theta[None], other[None]))
+        errors.append(abs(d**2 / 4 / kl - 1))
+    assert errors[1] < 0.2 * errors[0]
+    assert errors[1] < 1e-3
+
+
+def test_pooled_gram_is_positive_definite_for_untried_policies_too() -> None:
+    """Where the importance-sampled kernel has no covariance between two untried policies,
+    the pooled one is an exponential kernel on an embedding: the joint Gram matrix of the
+    bank's policies and 40 untried ones has no negative eigenvalue, and the GP's joint
+    posterior over two untried policies is a valid 2 x 2 covariance."""
+    from gpytorch.kernels import ScaleKernel
+
+    from bayesrl.envs import PlanarArmCore
+    from bayesrl.inference.return_gp import fit_return_gp
+
+    policy, bank, record, kernel, rng = _pooled(PlanarArmCore(), n=12, alpha=0.05)
+    untried = torch.as_tensor(rng.uniform(-1, 1, size=(40, policy.dim)))
+    everyone = torch.cat([bank.theta, untried])
+    gram = kernel(everyone, everyone).to_dense().detach()
+    assert torch.allclose(torch.diagonal(gram), torch.ones(52, dtype=gram.dtype))
+    assert float(torch.linalg.eigvalsh(gram).min()) > -1e-10
+    # The bank's rows come from a cache and the matrix is assembled block by block, as
+    # GPyTorch asks for it with a batch of candidates: the same numbers as directly.
+    embedded = kernel.embed(everyone)
+    squared = torch.cdist(embedded, embedded) ** 2
+    eps = kernel.eps
+    direct = torch.exp(-0.05 * 2 * (torch.sqrt(squared + eps) - math.sqrt(eps)))
+    torch.testing.assert_close(gram, direct, rtol=0, atol=1e-7)
+    batched = torch.cat([bank.theta.expand(40, -1, -1), untried[:, None, :]], dim=-2)
+    blocks = kernel(batched, batched).to_dense().detach()
+    torch.testing.assert_close(blocks[:, -1, :-1], direct[12:, :12], rtol=0, atol=1e-7)
+    y = torch.as_tensor(record.mean_returns())[:, None]
+    model = fit_return_gp(return_gp(bank.theta, y, ScaleKernel(kernel)), seed=0)
+    with torch.no_grad():
+        covariance = model.posterior(untried[None, :2]).mvn.covariance_matrix[0]
+    assert float(torch.linalg.eigvalsh(covariance).min()) > 0
+
+
+def test_pooled_state_sample_is_seeded_and_reweighted() -> None:
+    """A capped sample of the visited states: the same for the same seed and bank, another
+    for another seed, and reweighted so that the KL sum estimates the full one."""
+    from bayesrl.envs import MountainCarCore
+    from bayesrl.models.return_gp import PooledBehaviourKernel
+
+    policy, bank, _, full, rng = _pooled(
+        MountainCarCore(max_steps=200), n=10, eps=0, max_states=10**6
+    )
+    total = int(bank.mask.sum())
+    samples = [
+        PooledBehaviourKernel(policy, bank, max_states=500, seed=s, eps=0) for s in (0, 0, 1)
+    ]
+    assert full.states.shape[0] == total > 500
+    assert all(k.states.shape[0] == 500 for k in samples)
+    assert torch.equal(samples[0].states, samples[1].states)
+    assert not torch.equal(samples[0].states, samples[2].states)
+    x = torch.as_tensor(rng.uniform(-1, 1, size=(5, policy.dim)))
+    exact = full.distances(x, bank.theta) ** 2
+    estimate = torch.stack([k.distances(x, bank.theta) ** 2 for k in samples[::2]]).mean(0)
+    assert float((estimate / exact - 1).abs().median()) < 0.1
+
+
+def test_pooled_kernel_refuses_bad_arguments() -> None:
+    from bayesrl.envs import CartPoleCore
+    from bayesrl.models.policy import policy_for
+    from bayesrl.models.return_gp import PooledBehaviourKernel
+
+    policy, bank, *_ = _pooled(CartPoleCore(max_steps=10), n=2)
+    for kwargs, message in [
+        ({"alpha": 0.0}, "alpha must be positive"),
+        ({"max_states": 0}, "max_states must be a positive integer"),
+        ({"eps": -1.0}, "eps must be a non-negative"),
+    ]:
+        with pytest.raises(ValueError, match=message):
+            PooledBehaviourKernel(policy, bank, **kwargs)
+    with pytest.raises(ValueError, match="features must be S x"):
+        from bayesrl.models.divergence import behaviour_embedding
+
+        behaviour_embedding(policy_for(CartPoleCore()), bank.theta, bank.features[0, :, :2])

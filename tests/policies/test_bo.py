@@ -95,8 +95,9 @@ def test_bbk_and_mboa_run_on_cartpole_and_report_beta(monkeypatch: pytest.Monkey
     """Cart-pole, 6 episodes, seed 0. The behaviour kernel's GP follows its data (posterior
     mean at the evaluated policies within 0.5% of the return range, measured; a constant
     kernel gives one mean for all) and correlates most the two policies that both balance
-    the pole (0.78, measured, against at most 0.35 for any other pair; a constant kernel
-    makes every pair 1) — measured with the thesis's log-ratio estimator, whose search finds
+    the pole (0.78 and 0.96, measured on two machines whose floating point sends the search
+    apart; the least related pair below half that; a constant kernel makes every pair 1) —
+    measured with the thesis's log-ratio estimator, whose search finds
     two balancing policies in these 6 episodes; the default Rao-Blackwellised one finds none
     here, and its GP follows its data as closely (within 0.4%, measured). MBOA's β is the
     maximum of the GP's marginal likelihood in β (measured 0.99, -0.09, 0.01, -0.25 over its
@@ -135,7 +136,7 @@ def test_bbk_and_mboa_run_on_cartpole_and_report_beta(monkeypatch: pytest.Monkey
     balancing = torch.nonzero(y > 1000.0).squeeze(-1).tolist()
     assert len(balancing) == 2  # two evaluated policies balance for all 200 steps
     assert divmod(int(off.argmax()), len(x)) in (tuple(balancing), tuple(balancing[::-1]))
-    assert 0.5 < off.max() < 0.95
+    assert 0.5 < off.max() < 0.99  # a constant kernel: 1
     assert off[off >= 0].min() < 0.5 * off.max()
 
     fitted.clear()
@@ -231,6 +232,27 @@ def test_q_batches_are_distinct_policies_in_the_box(
     )
 
 
+def test_pooled_behaviour_kernel_batches_with_qlognei_not_fantasies(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """bbk_states=pooled has a joint posterior over untried policies: a q = 3 batch comes
+    from BoTorch's qLogNEI, never from the fantasised greedy batch of the own-state kernel."""
+    import bayesrl.policies.bo as bo
+
+    def refuse(*args: Any, **kwargs: Any) -> None:
+        raise AssertionError("the pooled kernel must not fantasise its batch")
+
+    monkeypatch.setattr(bo, "_kriging_believer_batch", refuse)
+    core = CartPoleCore(max_steps=50)
+    problem = PolicySearchProblem(core, policy_for(core), episodes=7)
+    fast = AcquisitionSettings(restarts=2, raw_samples=32, lbfgs_maxiter=30)
+    settings = BOSettings(q=3, bbk_states="pooled", acq=fast, q_mc_samples=32)
+    checkpoints = list(boa_bbk(problem, settings, np.random.default_rng(1)))
+    assert [c.episodes for c in checkpoints] == list(range(1, 8))
+    with pytest.raises(AssertionError, match="fantasise"):
+        list(boa_bbk(problem, BOSettings(q=3, acq=fast), np.random.default_rng(1)))
+
+
 def test_q_1_is_the_sequential_search() -> None:
     core = OneShotCore()
     policy = LinearGaussianPolicy(n_features=1, action_dim=2, noise_std=1e-3, low=-1.0, high=1.0)
@@ -255,7 +277,14 @@ def test_q_below_1_is_rejected_with_its_value() -> None:
 
 @pytest.mark.parametrize(
     ("field", "value"),
-    [("initial_policies", 0), ("rho", -1.0), ("rollouts", 0), ("max_policies", 0)],
+    [
+        ("initial_policies", 0),
+        ("rho", -1.0),
+        ("rollouts", 0),
+        ("max_policies", 0),
+        ("bbk_max_states", 0),
+        ("bbk_states", "shared"),
+    ],
 )
 def test_bad_bo_settings_name_the_field(field: str, value: float) -> None:
     with pytest.raises(ValueError, match=field):

@@ -313,7 +313,13 @@ class PlanarArmCore(BatchedCore):
         if not self.linear:
             return jacobian_transpose
         jacobian = self.rest_jacobian
-        return lambda obs, rng=None: jacobian_transpose(obs, rng, jacobian)
+
+        def linear_reference(
+            obs: FloatArray, rng: np.random.Generator | None = None
+        ) -> NDArray[np.int64]:
+            return jacobian_transpose(obs, rng, jacobian)
+
+        return linear_reference
 
 
 class PlanarArmEnv(CoreEnv):

@@ -29,7 +29,7 @@ from botorch.models import SingleTaskGP
 from gpytorch.mlls import ExactMarginalLogLikelihood
 
 from bayesrl.inference.linear_dynamics import model_based_beta
-from bayesrl.models.return_gp import BehaviourKernel, ModelBasedMean
+from bayesrl.models.return_gp import BehaviourKernel, ModelBasedMean, PooledBehaviourKernel
 
 
 def _set_beta(model: SingleTaskGP, mean: ModelBasedMean) -> float:
@@ -81,7 +81,7 @@ def _fit_return_gp(model: SingleTaskGP) -> SingleTaskGP:
         free = [
             m
             for m in model.modules()
-            if isinstance(m, BehaviourKernel) and m.raw_alpha.requires_grad
+            if isinstance(m, BehaviourKernel | PooledBehaviourKernel) and m.raw_alpha.requires_grad
         ]
         if not free:
             raise

@@ -773,3 +773,44 @@ def _cached_theta(bank: TrajectoryBank, n: int) -> torch.Tensor:
     if theta is None or theta.shape[0] < n:
         return torch.full((n, bank.theta.shape[1]), math.nan, dtype=torch.float64)
     return cast(torch.Tensor, theta[:n])
+
+
+def behaviour_embedding(
+    policy: Policy, theta: torch.Tensor, features: torch.Tensor
+) -> torch.Tensor:
+    """E(θ), the action distributions of π_θ at the states ``features``, embedded so that
+    ‖E(θ) − E(θ′)‖² is Σ_s KL(π_θ ‖ π_θ′)(s) over those states.
+
+    - Linear-Gaussian, exactly in both directions: with equal noise the KL is
+      ‖(W − W′)φ‖² / 2σ², so E(θ) = (Wφ(s) / (√2 σ))_s.
+    - Softmax, to second order in π_θ′ − π_θ: KL ≈ 2 Σ_a (√π_θ(a|s) − √π_θ′(a|s))², eight
+      times the squared Hellinger distance, so E(θ) = (√(2 π_θ(a|s)))_{s,a}; unlike the KL
+      this is a metric at any distance. Factored controllers contribute their KLs' sum.
+
+    A Euclidean embedding is what makes exp(−α · 2‖E(θ) − E(θ′)‖) a positive-definite
+    kernel (an exponential kernel on E), see
+    :class:`~bayesrl.models.return_gp.PooledBehaviourKernel`.
+
+    Args:
+        policy: the policy class.
+        theta: ``... x d`` parameters.
+        features: ``S x F`` φ(s) of the states.
+
+    Returns:
+        ``... x (S · A)`` embeddings (A: action components, or controllers × actions),
+        differentiable in θ.
+    """
+    if features.ndim != 2 or features.shape[-1] != policy.n_features:
+        raise ValueError(
+            f"features must be S x {policy.n_features}, got shape {tuple(features.shape)}"
+        )
+    batch = theta.shape[:-1]
+    # The policies' own θ·φ as one contraction, without their ... x S x A x F intermediate.
+    if isinstance(policy, SoftmaxPolicy):
+        logits = torch.einsum("...kaf,sf->...ska", policy.unflatten(theta), features)
+        embedded = math.sqrt(2.0) * torch.exp(0.5 * torch.log_softmax(logits, dim=-1))
+    else:
+        weights = theta.reshape(*batch, policy.action_dim, policy.n_features)
+        embedded = torch.einsum("...af,sf->...sa", weights, features)
+        embedded = embedded / (math.sqrt(2.0) * policy.noise_std)
+    return embedded.reshape(*batch, -1)

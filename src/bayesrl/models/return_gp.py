@@ -10,6 +10,9 @@ work on it unchanged:
 - :class:`BehaviourKernel` — the behaviour-based kernel of sec. 5.2.1,
   K(θ_i, θ_j) = exp(−α D(θ_i, θ_j)) with D the symmetrised root-KL divergence of the
   trajectory densities, estimated from the observed trajectories (sec. 5.2.2);
+- :class:`PooledBehaviourKernel` — the same kernel with both KLs of D taken over one pooled
+  sample of the observed states (ours): a proper, positive-definite kernel for any set of
+  policies, observed or not;
 - :class:`ModelBasedMean` — MBOA's mean β·m(θ), m(θ) the mean return of N roll-outs of π_θ
   in learned domain models (eq. 5.2), β by maximum likelihood (sec. 5.2.3);
 - :func:`return_gp` — the ``SingleTaskGP`` that combines them (zero mean: BOA; model mean:
@@ -39,12 +42,14 @@ from torch import Tensor
 from torch.nn import Module
 
 from bayesrl.models.divergence import (
+    DEFAULT_EPS,
     KL_ESTIMATORS,
+    behaviour_embedding,
     new_policy_divergence,
     observed_divergence,
     one_sided_divergences,
 )
-from bayesrl.models.policy import Policy
+from bayesrl.models.policy import LinearGaussianPolicy, Policy
 from bayesrl.models.trajectory_bank import TrajectoryBank
 
 
@@ -418,6 +423,178 @@ class BehaviourKernel(Kernel):
         if diag:
             return k.diagonal(dim1=-2, dim2=-1)
         return k
+
+
+class PooledBehaviourKernel(Kernel):
+    """The behaviour kernel with both KLs of D over one pooled state sample (ours).
+
+    K(θ, θ′) = exp(−α D_S(θ, θ′)), D_S = √KL_S(θ‖θ′) + √KL_S(θ′‖θ), where
+    KL_S(θ‖θ′) = (1/N) Σ_{s∈S} KL(π_θ ‖ π_θ′)(s) sums the per-state KLs over the states S
+    that the bank's N trajectories visited: the KL between the two trajectory densities
+    (sec. 5.2.1) if both policies visited the states of the bank's trajectories. The thesis
+    weights each KL by the trajectories of its own first policy, importance-sampled for a
+    policy never run (sec. 5.2.2, :class:`BehaviourKernel`); the pooled sample is one
+    fixed state distribution for every pair instead.
+
+    What it adds: with one state sample for every pair, D_S = 2‖E(θ) − E(θ′)‖ for the
+    embedding E of :func:`~bayesrl.models.divergence.behaviour_embedding` (exact for
+    linear-Gaussian policies, the Hellinger form of the KL for softmax ones), a Euclidean
+    distance, so K is an exponential (Matérn-1/2) kernel on E and positive definite for every
+    set of policies, tried or not. No projection of the Gram matrix, no shrinkage of the
+    candidates' cross-covariances and no importance weights are needed, the predictive
+    variance is the GP's own, and q untried policies have a joint posterior (qLogNEI).
+
+    The states: for a linear-Gaussian policy every real step of the bank, through the
+    sufficient statistic Σ_s φ(s)φ(s)ᵀ (E(θ) = W L with L Lᵀ = Σ_s φφᵀ / 2σ²N, d numbers).
+    For a softmax policy, whose E(θ) has |S| · A entries, at most ``max_states`` of them,
+    drawn without replacement by a generator seeded from ``seed`` and the bank's size (so a
+    run is reproducible) and the KL sum rescaled by |all| / |drawn|. The sample is drawn
+    when the kernel is built; the BO loop builds one per refit, as the bank grows.
+
+    Args:
+        policy: the policy class whose action distributions define π_θ.
+        bank: the observed policies' trajectories.
+        alpha: the width α; fixed unless ``fit_alpha``.
+        fit_alpha: whether α is a trainable hyper-parameter.
+        max_states: the largest state sample of a softmax policy.
+        seed: seed of the state sample.
+        eps: ε of the smoothed root r_ε(x) = √(x + ε) − √ε inside D_S (as for
+            :class:`BehaviourKernel`: the exponential kernel's derivative is unbounded
+            where two policies coincide, and L-BFGS-B differentiates through it).
+    """
+
+    has_lengthscale = False
+
+    def __init__(
+        self,
+        policy: Policy,
+        bank: TrajectoryBank,
+        alpha: float = 1.0,
+        fit_alpha: bool = False,
+        max_states: int = 1024,
+        seed: int = 0,
+        eps: float = DEFAULT_EPS,
+        **kwargs: Any,
+    ) -> None:
+        super().__init__(**kwargs)
+        if not alpha > 0:
+            raise ValueError(f"alpha must be positive, got {alpha!r}")
+        if not (isinstance(max_states, int) and max_states > 0):
+            raise ValueError(f"max_states must be a positive integer, got {max_states!r}")
+        if not (math.isfinite(eps) and eps >= 0):
+            raise ValueError(f"eps must be a non-negative finite number, got {eps!r}")
+        if bank.n_policies == 0:
+            raise ValueError("the pooled behaviour kernel needs a bank with at least one policy")
+        self.policy = policy
+        self.bank = bank
+        self.eps = float(eps)
+        states = bank.features[bank.mask]
+        weight = 1.0
+        self._factor: Tensor | None = None
+        if isinstance(policy, LinearGaussianPolicy):
+            values, vectors = torch.linalg.eigh(states.T @ states)
+            scale = 2.0 * policy.noise_std**2 * bank.n_trajectories
+            self._factor = vectors * torch.sqrt(values.clamp_min(0.0) / scale)
+        elif states.shape[0] > max_states:
+            generator = torch.Generator().manual_seed(int(seed) + bank.n_policies)
+            keep = torch.randperm(states.shape[0], generator=generator)[:max_states]
+            weight = states.shape[0] / max_states
+            states = states[keep]
+        #: The states S the KLs are summed over (all of them for a linear-Gaussian policy).
+        self.states = states
+        #: E(θ) of a softmax policy is multiplied by this, so that ‖ΔE‖² = KL_S: √(w / N).
+        self.scale = math.sqrt(weight / bank.n_trajectories)
+        self.register_parameter(
+            "raw_alpha", torch.nn.Parameter(torch.zeros(1, dtype=torch.float64))
+        )
+        self.register_constraint("raw_alpha", Positive())
+        self.alpha = alpha
+        self.raw_alpha.requires_grad_(fit_alpha)
+        # The bank's embedding, centred on its mean (the centre of every distance).
+        # The policies the cache holds (the bank may grow after the kernel is built).
+        self._observed = bank.theta.clone()
+        with torch.no_grad():
+            observed = self.embed(self._observed)
+        self._centre = observed.mean(dim=0)
+        self._bank_embedding = observed - self._centre
+
+    @property
+    def alpha(self) -> Tensor:
+        return self.raw_alpha_constraint.transform(self.raw_alpha)
+
+    @alpha.setter
+    def alpha(self, value: float) -> None:
+        self.initialize(
+            raw_alpha=self.raw_alpha_constraint.inverse_transform(
+                torch.tensor([float(value)], dtype=torch.float64)
+            )
+        )
+
+    def embed(self, theta: Tensor) -> Tensor:
+        """``... x d`` → ``... x e``, E(θ) with ‖E(θ) − E(θ′)‖² = KL_S(θ‖θ′)."""
+        if self._factor is not None:
+            weights = theta.reshape(*theta.shape[:-1], -1, self.policy.n_features)
+            return (weights @ self._factor).reshape(*theta.shape[:-1], -1)
+        return self.scale * behaviour_embedding(self.policy, theta, self.states)
+
+    def _blocks(self, theta: Tensor) -> list[Tensor]:
+        """E(θ) minus the bank's mean embedding, as row blocks: ``... x m x e`` — or, when the
+        leading rows of ``theta`` are the bank's policies in bank order (the training inputs,
+        which GPyTorch puts before the candidates of every batch), the cached ``n x e``
+        matrix for them and the candidates' block. No gradient flows to rows served from
+        the cache; they are the GP's data."""
+        observed = self._observed
+        n = observed.shape[0]
+        lead = theta[..., :n, :]
+        if theta.shape[-2] >= n and torch.equal(lead, observed.expand_as(lead)):
+            rest = theta[..., n:, :]
+            if rest.shape[-2] == 0:
+                return [self._bank_embedding]
+            return [self._bank_embedding, self.embed(rest) - self._centre]
+        return [self.embed(theta) - self._centre]
+
+    def distances(self, x1: Tensor, x2: Tensor, diag: bool = False) -> Tensor:
+        """D_S = 2 r_ε(‖E(x1) − E(x2)‖²): ``... x n x m`` (or ``... x n`` with ``diag``).
+
+        Computed block by block (:meth:`_blocks`), so that a batch of b candidates costs
+        b embeddings, not b copies of the bank's."""
+        batch = torch.broadcast_shapes(x1.shape[:-2], x2.shape[:-2])
+        if diag:
+            if x2 is x1 or torch.equal(x1, x2):
+                squared = torch.zeros(*batch, x1.shape[-2], dtype=x1.dtype)
+            else:
+                e1 = torch.cat([b.expand(*batch, *b.shape[-2:]) for b in self._blocks(x1)], -2)
+                e2 = torch.cat([b.expand(*batch, *b.shape[-2:]) for b in self._blocks(x2)], -2)
+                squared = ((e1 - e2) ** 2).sum(-1)
+        else:
+            blocks1 = self._blocks(x1)
+            blocks2 = blocks1 if x2 is x1 or torch.equal(x1, x2) else self._blocks(x2)
+            rows = []
+            for a in blocks1:
+                row = []
+                for b in blocks2:
+                    block = (
+                        (a**2).sum(-1)[..., :, None]
+                        + (b**2).sum(-1)[..., None, :]
+                        - 2.0 * a @ b.transpose(-1, -2)
+                    )
+                    row.append(block.expand(*batch, *block.shape[-2:]))
+                rows.append(torch.cat(row, dim=-1))
+            squared = torch.cat(rows, dim=-2)
+        return 2.0 * (torch.sqrt(squared.clamp_min(0.0) + self.eps) - math.sqrt(self.eps))
+
+    def median_distance(self) -> float:
+        """The median D_S over pairs of the bank's distinct policies (NaN with fewer than
+        two), for the median heuristic α = c / median (see :class:`BehaviourKernel`)."""
+        n = self.bank.n_policies
+        if n < 2:
+            return math.nan
+        with torch.no_grad():
+            d = self.distances(self.bank.theta, self.bank.theta)
+        return float(d[torch.triu_indices(n, n, offset=1).unbind()].median())
+
+    def forward(self, x1: Tensor, x2: Tensor, diag: bool = False, **params: Any) -> Tensor:
+        return torch.exp(-self.alpha * self.distances(x1, x2, diag=diag))
 
 
 def project_psd(gram: Tensor, floor: float) -> Tensor:

@@ -10,11 +10,12 @@ With ``q`` > 1 (ours, for parallel policy evaluation) each iteration proposes q 
 rolled out together (one batched roll-out of the q policies in the cell's process: cells
 are the runner's unit of parallelism). Parameter kernels (SE, ARD-linear, with or without
 MBOA's mean) give a joint posterior over untried policies and use BoTorch's
-``qLogNoisyExpectedImprovement``. The behaviour kernel has no covariance between two untried
-policies, so its batch is chosen greedily, q = 1 log EI at a time, each chosen θ fantasised
-before the next: its return believed at the posterior mean (the "kriging believer") and its
-trajectories taken to be those of the behaviourally nearest evaluated policy with the
-actions redrawn from π_θ (docs/decisions.md).
+``qLogNoisyExpectedImprovement``, and so does the behaviour kernel over pooled states
+(``bbk_states=pooled``). The importance-sampled behaviour kernel (``bbk_states=own``) has no
+covariance between two untried policies, so its batch is chosen greedily, q = 1 log EI at a
+time, each chosen θ fantasised before the next: its return believed at the posterior mean
+(the "kriging believer") and its trajectories taken to be those of the behaviourally
+nearest evaluated policy with the actions redrawn from π_θ (docs/decisions.md).
 
 The recommended policy is the incumbent, the evaluated θ with the highest η̂ — the
 thesis's η_max point that expected improvement is measured against.
@@ -55,6 +56,7 @@ from bayesrl.models.return_gp import (
     ARDLinearKernel,
     BehaviourKernel,
     ModelBasedMean,
+    PooledBehaviourKernel,
     return_gp,
     squared_exponential_kernel,
 )
@@ -101,6 +103,18 @@ class BOSettings:
     evaluated policies and of lower variance, so L-BFGS-B does not crawl along the
     log-ratio's kinks (62 acquisition calls instead of 1889 on mountain car, n = 100). See
     :func:`~bayesrl.models.divergence.new_policy_kl` and docs/decisions.md."""
+    bbk_states: Literal["own", "pooled"] = "own"
+    """Whose states the behaviour kernel's KLs are taken over: own (the thesis) or pooled (ours).
+
+    own: each KL over the trajectories of its first policy, importance-sampled for a policy
+    never run (sec. 5.2.2; ``bbk_gram`` and ``bbk_divergence`` choose the estimators).
+    pooled: both KLs over one sample of the states the bank's trajectories visited, which
+    makes the kernel an exponential kernel on the policies' action distributions there:
+    positive definite for tried and untried policies alike, so no projection or shrinkage
+    and a joint posterior for q > 1. See
+    :class:`~bayesrl.models.return_gp.PooledBehaviourKernel` and docs/decisions.md."""
+    bbk_max_states: int = 1024
+    """bbk_states=pooled: the most visited states the KLs are summed over (a seeded sample)."""
     se_kernel: Literal["se", "se-ard", "linear-ard"] = "se"
     """Kernel of BOA/MBOA: se (fixed ρ), se-ard (fitted lengthscales), linear-ard (bicycle)."""
     acquisition: Literal["ei", "logei"] = "logei"
@@ -121,11 +135,12 @@ class BOSettings:
     """Policies proposed per BO iteration and rolled out together (ours; thesis: 1).
 
     q > 1: qLogNEI over a joint q-batch for the parameter kernels (SE, ARD-linear, MBOA's
-    mean); for the behaviour kernel, greedy q = 1 log EI with each pick fantasised (its
-    return believed at the posterior mean, its trajectories the nearest evaluated policy's
-    states with actions redrawn). The q policies of an iteration are one batched roll-out."""
+    mean) and the pooled behaviour kernel; for the importance-sampled behaviour kernel,
+    greedy q = 1 log EI with each pick fantasised (its return believed at the posterior mean,
+    its trajectories the nearest evaluated policy's states with actions redrawn). The q
+    policies of an iteration are one batched roll-out."""
     q_mc_samples: int = 128
-    """Quasi-Monte-Carlo samples of qLogNEI (q > 1 with a parameter kernel)."""
+    """Quasi-Monte-Carlo samples of qLogNEI (q > 1 with a kernel that has a joint posterior)."""
     acq: AcquisitionSettings = field(default_factory=AcquisitionSettings)
     """How expected improvement is maximised."""
 
@@ -138,6 +153,8 @@ class BOSettings:
             )
         if self.bbk_gram not in ("importance", "own"):
             raise ValueError(f"bbk_gram must be 'importance' or 'own', got {self.bbk_gram!r}")
+        if self.bbk_states not in ("own", "pooled"):
+            raise ValueError(f"bbk_states must be 'own' or 'pooled', got {self.bbk_states!r}")
         if self.alpha_mode not in ("fixed", "median", "fitted"):
             raise ValueError(
                 f"alpha_mode must be 'fixed', 'median' or 'fitted', got {self.alpha_mode!r}"
@@ -145,7 +162,7 @@ class BOSettings:
         for name in ("rho", "alpha"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)!r}")
-        for name in ("rollouts", "max_policies", "q", "q_mc_samples"):
+        for name in ("rollouts", "max_policies", "q", "q_mc_samples", "bbk_max_states"):
             check_positive_int(name, getattr(self, name))
 
 
@@ -161,16 +178,27 @@ def _parameter_kernel(name: str, dim: int, rho: float) -> Kernel:
 
 def behaviour_kernel_for(
     policy: Policy, bank: TrajectoryBank, settings: BOSettings
-) -> BehaviourKernel:
-    """The behaviour kernel over ``bank`` with α set by ``settings.alpha_mode``."""
-    kernel = BehaviourKernel(
-        policy,
-        bank,
-        settings.alpha,
-        fit_alpha=settings.alpha_mode == "fitted",
-        gram_estimator=settings.bbk_gram,
-        divergence=settings.bbk_divergence,
-    )
+) -> BehaviourKernel | PooledBehaviourKernel:
+    """The behaviour kernel over ``bank`` (``settings.bbk_states``) with α set by
+    ``settings.alpha_mode``."""
+    kernel: BehaviourKernel | PooledBehaviourKernel
+    if settings.bbk_states == "pooled":
+        kernel = PooledBehaviourKernel(
+            policy,
+            bank,
+            settings.alpha,
+            fit_alpha=settings.alpha_mode == "fitted",
+            max_states=settings.bbk_max_states,
+        )
+    else:
+        kernel = BehaviourKernel(
+            policy,
+            bank,
+            settings.alpha,
+            fit_alpha=settings.alpha_mode == "fitted",
+            gram_estimator=settings.bbk_gram,
+            divergence=settings.bbk_divergence,
+        )
     if settings.alpha_mode != "fixed":
         median = kernel.median_distance()
         if median > 0:  # NaN (one policy) or 0 (identical behaviour): keep α = alpha
@@ -262,7 +290,8 @@ def bayesian_optimisation(
                 acq, dim, settings.acq, rng, differentiable=not model_based
             )
             batch = theta[None]
-        elif behaviour_kernel:
+        elif behaviour_kernel and settings.bbk_states == "own":
+            # The importance-sampled kernel has no covariance between two untried policies.
             batch = _kriging_believer_batch(
                 problem, settings, rng, fit_seeds, model, mean, thetas, values, bank, sources, count
             )
