@@ -366,22 +366,31 @@ def test_a_directory_written_before_fingerprints_still_counts_and_resumes(
 def test_a_directory_written_before_a_key_was_added_resumes_at_the_old_value_only(
     tmp_path: Path, capsys
 ) -> None:
-    """results/fig5.5 began before arm_dynamics existed: a manifest without the key
-    continues under arm_dynamics=forward (the code before it) and its cells still count,
-    with the manifest unchanged; arm_dynamics=linear is another config."""
+    """results/fig5.5 began before arm_dynamics and bo.bbk_states existed: a manifest without
+    the added keys continues under their old values (the code before them: forward,
+    own, ...) and its cells still count, with the manifest unchanged; any other value of an
+    added key is another config, as is a change to a key that was always there."""
+    added = get_experiment("policy-search").added_keys
+    old = dict(added)
     out = tmp_path / "r"
-    assert main(_argv(out, runs=1)) == 0
+    assert main(_argv(out, runs=1, **old)) == 0
     manifest = json.loads((out / "manifest.json").read_text())
-    for key in get_experiment("policy-search").added_keys:
-        del manifest["config"][key]
+    for key in added:
+        *parents, last = key.split(".")
+        node = manifest["config"]
+        for part in parents:
+            node = node[part]
+        del node[last]
     (out / "manifest.json").write_text(json.dumps(manifest))
-    assert main(_argv(out, runs=2)) == 0
+    assert main(_argv(out, runs=2, **old)) == 0
     assert "1 cells run, 1 skipped" in capsys.readouterr().out
     assert json.loads((out / "manifest.json").read_text()) == manifest
     assert len(ResultsStore(out).cells()) == 2
-    assert main(_argv(out, runs=2, arm_dynamics="linear")) == 2
+    assert main(_argv(out, runs=2, **{**old, "arm_dynamics": "linear"})) == 2
     assert "arm_dynamics='forward' there, 'linear' now" in capsys.readouterr().err
-    assert main(_argv(out, runs=2, gamma=0.5)) == 2  # a key that was always there
+    assert main(_argv(out, runs=2, **{**old, "bo.bbk_states": "pooled"})) == 2
+    assert "bo.bbk_states='own' there, 'pooled' now" in capsys.readouterr().err
+    assert main(_argv(out, runs=2, **{**old, "gamma": 0.5})) == 2  # always there
     assert "gamma=1.0 there, 0.5 now" in capsys.readouterr().err
 
 

@@ -229,6 +229,35 @@ def test_nuts_reuses_its_compiled_step_and_agrees_with_the_reference(
     assert posterior.history[-1].r_hat_max < 1.1
 
 
+def test_a_flagged_update_is_sampled_again_at_twice_the_length(
+    learned: dict[str, Any],
+) -> None:
+    """retry_r_hat = 1 flags every update (an R-hat is never exactly 1): the update is
+    sampled twice, the second run twice as long and thinned back to ``draws`` per chain, its
+    diagnostics those of the second run; with retry_r_hat = inf the first run is kept and is
+    the default learner's run bit for bit (the retry draws nothing from the learner's rng)."""
+    import dataclasses
+
+    domain = learned["domain"]
+    runs = {}
+    for name, threshold in (("always", 1.0), ("never", float("inf"))):
+        settings = dataclasses.replace(SMALL, retry_r_hat=threshold)
+        rng = np.random.default_rng(7)  # as the fixture's learner
+        posterior = PreferencePosterior(domain.bank_spec, settings=settings, rng=rng)
+        queries, ys = ask(domain, posterior, 20, rng)
+        runs[name] = (posterior, posterior.update(queries[:6], ys[:6]))
+    (always, diag_always), (never, diag_never) = runs["always"], runs["never"]
+    assert diag_always.attempts == 2 and diag_never.attempts == 1
+    assert always.idata.posterior["theta"].shape == (2, SMALL.draws, 4)
+    assert always.samples.shape == never.samples.shape
+    assert not np.array_equal(always.samples, never.samples)
+    assert learned["diag_6"].attempts == 1  # the default kept its first run: the same draws
+    np.testing.assert_array_equal(never.samples, learned["samples_6"])
+    assert diag_always.r_hat_max < 1.1
+    with pytest.raises(ValueError, match="retry_r_hat must be at least 1"):
+        SamplerSettings(retry_r_hat=0.5).validate()
+
+
 def test_bad_settings_are_named() -> None:
     with pytest.raises(ValueError, match="prior_fraction"):
         SamplerSettings(prior_fraction=2.0).validate()

@@ -109,7 +109,10 @@ def test_bbk_and_mboa_run_on_cartpole_and_report_beta(monkeypatch: pytest.Monkey
     fitted = _recorded_fits(monkeypatch)
     core = CartPoleCore(max_steps=200)
     problem = PolicySearchProblem(core, policy_for(core), episodes=6)
-    settings = BOSettings(initial_policies=2, rollouts=4)
+    # The importance-sampled kernel with a fitted α, the defaults these numbers were measured
+    # under (the pooled kernel has its own tests in tests/models/test_return_gp.py).
+    own = {"bbk_states": "own", "alpha_mode": "fitted"}
+    settings = BOSettings(initial_policies=2, rollouts=4, **own)
     list(boa_bbk(problem, settings, np.random.default_rng(0)))
     assert len(fitted) == 4
     for model in fitted:
@@ -118,7 +121,7 @@ def test_bbk_and_mboa_run_on_cartpole_and_report_beta(monkeypatch: pytest.Monkey
         y = _observed_returns(model)
         assert (mean - y).abs().max() < 0.01 * (y.max() - y.min())
     fitted.clear()
-    settings = BOSettings(initial_policies=2, rollouts=4, bbk_divergence="log-ratio")
+    settings = BOSettings(initial_policies=2, rollouts=4, bbk_divergence="log-ratio", **own)
     bbk = list(boa_bbk(problem, settings, np.random.default_rng(0)))
     assert [c.episodes for c in bbk] == list(range(1, 7))
     assert len(fitted) == 4  # one fit per policy after the two random ones
@@ -246,11 +249,13 @@ def test_pooled_behaviour_kernel_batches_with_qlognei_not_fantasies(
     core = CartPoleCore(max_steps=50)
     problem = PolicySearchProblem(core, policy_for(core), episodes=7)
     fast = AcquisitionSettings(restarts=2, raw_samples=32, lbfgs_maxiter=30)
-    settings = BOSettings(q=3, bbk_states="pooled", acq=fast, q_mc_samples=32)
+    settings = BOSettings(q=3, acq=fast, q_mc_samples=32)  # bbk_states=pooled, the default
     checkpoints = list(boa_bbk(problem, settings, np.random.default_rng(1)))
     assert [c.episodes for c in checkpoints] == list(range(1, 8))
     with pytest.raises(AssertionError, match="fantasise"):
-        list(boa_bbk(problem, BOSettings(q=3, acq=fast), np.random.default_rng(1)))
+        list(
+            boa_bbk(problem, BOSettings(q=3, bbk_states="own", acq=fast), np.random.default_rng(1))
+        )
 
 
 def test_q_1_is_the_sequential_search() -> None:

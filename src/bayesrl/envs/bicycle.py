@@ -89,6 +89,26 @@ def _sign(x: float) -> float:
     return 1.0 if x > 0 else (-1.0 if x < 0 else 0.0)
 
 
+# The one-system step's tan, arctan, arcsin and arctan2 are numpy's, on one float: numpy
+# builds for AVX-512 use their own SIMD versions of these, which differ from the C library's
+# (math's) in the last bit (0.1–8% of arguments, measured), while numpy on one value runs
+# the same loop as on a batch. sin, cos and sqrt are the C library's in numpy too.
+def _tan(x: float) -> float:
+    return float(np.tan(x))
+
+
+def _atan(x: float) -> float:
+    return float(np.arctan(x))
+
+
+def _asin(x: float) -> float:
+    return float(np.arcsin(x))
+
+
+def _atan2(y: float, x: float) -> float:
+    return float(np.arctan2(y, x))
+
+
 def lean_correcting(obs: FloatArray, rng: np.random.Generator | None = None) -> NDArray[np.int64]:
     """The reference controller: steer into the fall.
 
@@ -259,12 +279,12 @@ class BicycleCore(ScalarCore):
             # rng.uniform(-1, 1) is -1 + 2·U: the same draw as the batched step's.
             displacement = displacement + self.displacement_noise * (-1.0 + 2.0 * rng.random())
 
-        sin_t, tan_t = math.sin(theta), abs(math.tan(theta))
+        sin_t, tan_t = math.sin(theta), abs(_tan(theta))
         inv_r_f = abs(sin_t) / L
         inv_r_b = tan_t / L
         inv_r_cm = tan_t / math.sqrt((L - C) ** 2 * (tan_t * tan_t) + L**2)
 
-        phi = omega + math.atan(displacement / H)
+        phi = omega + _atan(displacement / H)
         omega_ddot = (
             H * M * G * math.sin(phi)
             - math.cos(phi)
@@ -285,9 +305,9 @@ class BicycleCore(ScalarCore):
         front = (
             psi
             + new_theta
-            + _sign(psi + new_theta) * math.asin(min(step_len * abs(sin_nt) / (2 * L), 1.0))
+            + _sign(psi + new_theta) * _asin(min(step_len * abs(sin_nt) / (2 * L), 1.0))
         )
-        back = psi + _sign(psi) * math.asin(min(step_len * abs(math.tan(new_theta)) / (2 * L), 1.0))
+        back = psi + _sign(psi) * _asin(min(step_len * abs(_tan(new_theta)) / (2 * L), 1.0))
         x_f = x_f - step_len * math.sin(front)
         y_f = y_f + step_len * math.cos(front)
         x_b = x_b - step_len * math.sin(back)
@@ -296,7 +316,7 @@ class BicycleCore(ScalarCore):
         length = float(np.hypot(x_f - x_b, y_f - y_b))
         x_b = x_f - (x_f - x_b) * L / length
         y_b = y_f - (y_f - y_b) * L / length
-        new_psi = math.atan2(-(x_f - x_b), y_f - y_b)
+        new_psi = _atan2(-(x_f - x_b), y_f - y_b)
 
         fell = abs(new_omega) > FALL_ANGLE
         if self.reward_mode == "squared-change":
@@ -311,7 +331,7 @@ class BicycleCore(ScalarCore):
         return next_state, reward, fell
 
     def _goal_angle_one(self, state: tuple[float, ...]) -> float:
-        to_goal = math.atan2(-(self._goal_x - state[X_B]), self._goal_y - state[Y_B])
+        to_goal = _atan2(-(self._goal_x - state[X_B]), self._goal_y - state[Y_B])
         return (to_goal - state[PSI] + math.pi) % (2.0 * math.pi) - math.pi
 
     def observe_one(self, state: tuple[float, ...]) -> FloatArray:

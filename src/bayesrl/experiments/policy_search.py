@@ -457,9 +457,15 @@ EXPERIMENT = Experiment(
     config_cls=PolicySearchConfig,
     algorithms=ALGORITHMS,
     run_cell=run_cell,
-    # Both were added after committed figure runs (fig5.4-uniform-start, fig5.5) began;
-    # these values are the code before them, so those runs continue.
-    added_keys={"mountain_car_start": "uniform", "arm_dynamics": "forward"},
+    # Added after committed figure runs (fig5.4-uniform-start, fig5.5) began; these values
+    # are the code before them, so those runs continue under them (bbk_max_states has no
+    # effect with bbk_states=own).
+    added_keys={
+        "mountain_car_start": "uniform",
+        "arm_dynamics": "forward",
+        "bo.bbk_states": "own",
+        "bo.bbk_max_states": 1024,
+    },
     x_label="episodes of experience",
     value_label="return of the recommended policy",
     value_definition=(

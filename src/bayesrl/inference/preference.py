@@ -89,6 +89,12 @@ class SamplerSettings:
     max_treedepth: int = 7
     """NUTS tree-depth cap, nutpie's and PyMC's (at most 2**depth leapfrog steps per draw;
     their default is 10)."""
+    retry_r_hat: float = 1.05
+    """An update whose largest R-hat exceeds this is sampled once more, from the same
+    starts, with twice the tuning and draws, thinned back to ``draws`` (inf: never). Now and
+    then 300 tuning steps do not adapt both chains (R-hat 1.41 at one of 24 mountain-car
+    updates; 1.006 at twice the length); a posterior that is truly multimodal keeps its high
+    R-hat, which the diagnostics report."""
 
     def validate(self) -> None:
         for name in ("draws", "tune", "chains", "bank_size", "max_treedepth"):
@@ -101,6 +107,8 @@ class SamplerSettings:
             )
         if not 0.0 < self.target_accept < 1.0:
             raise ValueError(f"target_accept must lie in (0, 1), got {self.target_accept!r}")
+        if not self.retry_r_hat >= 1.0:
+            raise ValueError(f"retry_r_hat must be at least 1 (or inf), got {self.retry_r_hat!r}")
 
 
 @dataclass(frozen=True)
@@ -113,9 +121,17 @@ class UpdateDiagnostics:
     ess_tail_min: float
     divergences: int
     seconds: float
+    attempts: int = 1
+    """Sampler runs of the update: 2 when the first run's R-hat exceeded ``retry_r_hat``."""
 
     def as_dict(self) -> dict[str, float]:
         return {k: float(v) for k, v in self.__dict__.items()}
+
+
+def _r_hat_max(idata: Any) -> float:
+    with quiet_pymc():
+        summary = az.summary(idata, var_names=["theta"], kind="diagnostics", round_to="none")
+    return float(summary["r_hat"].max())
 
 
 @dataclass
@@ -215,53 +231,16 @@ class PreferencePosterior:
         # Each chain starts at its own draw of the previous posterior: a chain started between
         # two modes of a multimodal posterior would otherwise inflate R-hat for nothing.
         starts = self.samples[self.rng.choice(len(self.samples), self.settings.chains)]
-        initvals = [{"theta": start} for start in starts]
-        logp_draws = None
-        if self.settings.sampler == "nutpie":
-            idata = self._sample_nutpie(bank, starts, seed)
-            logp_draws = idata.sample_stats["logp"].values.reshape(-1)
-        elif self.settings.sampler == "smc":
-            model = preference_model(
-                bank, self.spec.policy, self.prior_mu, self.prior_sigma, self.sigma_r
-            )
-            try:
-                with model, quiet_pymc():
-                    idata = pm.sample_smc(
-                        draws=self.settings.draws,
-                        chains=self.settings.chains,
-                        cores=1,
-                        random_seed=seed,
-                        progressbar=False,
-                        compute_convergence_checks=False,
-                    )
-            except ValueError as err:  # NaN tempering weights: PyMC's message says nothing
-                ll = self.log_likelihood(self.samples, bank).sum(axis=1)
-                raise RuntimeError(
-                    f"SMC failed after {len(queries)} queries ({err}): its tempering weights "
-                    "are NaN, so the compiled log-likelihood returned NaN or inf for some "
-                    f"particle; the numpy log-likelihood of the current sample spans "
-                    f"[{np.nanmin(ll):.3g}, {np.nanmax(ll):.3g}] with "
-                    f"{int((~np.isfinite(ll)).sum())} non-finite values"
-                ) from err
-        else:
-            model = self._compiled(bank)
-            with model, quiet_pymc():
-                idata = pm.sample(
-                    draws=self.settings.draws,
-                    tune=self.settings.tune,
-                    chains=self.settings.chains,
-                    cores=1,
-                    step=self._step,
-                    initvals=initvals,
-                    random_seed=seed,
-                    progressbar=False,
-                    compute_convergence_checks=False,
-                )
+        idata = self._sample(bank, starts, seed, len(queries), 1)
+        attempts = 1
+        if _r_hat_max(idata) > self.settings.retry_r_hat:
+            idata = self._sample(bank, starts, seed + 1, len(queries), 2)
+            attempts = 2
         theta = idata.posterior["theta"].values  # chains x draws x d
         self.samples = theta.reshape(-1, self.dim)
         self.bank, self.idata = bank, idata
-        if logp_draws is not None:  # nutpie's log-density is the energy (prior normalised)
-            self.energy = np.asarray(logp_draws, dtype=np.float64)
+        if self.settings.sampler == "nutpie":  # its log-density is the energy (prior normalised)
+            self.energy = np.asarray(idata.sample_stats["logp"].values.reshape(-1), np.float64)
         else:
             self.energy = self.log_prior(self.samples) + self.log_likelihood(self.samples).sum(
                 axis=1
@@ -278,11 +257,64 @@ class PreferencePosterior:
             ess_tail_min=float(summary["ess_tail"].min()),
             divergences=divergences,
             seconds=time.perf_counter() - start,
+            attempts=attempts,
         )
         self.history.append(diag)
         return diag
 
-    def _sample_nutpie(self, bank: PreferenceBank, starts: FloatArray, seed: int) -> Any:
+    def _sample(
+        self, bank: PreferenceBank, starts: FloatArray, seed: int, n_queries: int, scale: int
+    ) -> Any:
+        """One run of the chosen sampler at ``scale`` times the tuning and draws, thinned
+        back to ``draws`` per chain."""
+        draws, tune = self.settings.draws * scale, self.settings.tune * scale
+        initvals = [{"theta": start} for start in starts]
+        if self.settings.sampler == "nutpie":
+            idata = self._sample_nutpie(bank, starts, seed, draws, tune)
+        elif self.settings.sampler == "smc":
+            model = preference_model(
+                bank, self.spec.policy, self.prior_mu, self.prior_sigma, self.sigma_r
+            )
+            try:
+                with model, quiet_pymc():
+                    idata = pm.sample_smc(
+                        draws=draws,
+                        chains=self.settings.chains,
+                        cores=1,
+                        random_seed=seed,
+                        progressbar=False,
+                        compute_convergence_checks=False,
+                    )
+            except ValueError as err:  # NaN tempering weights: PyMC's message says nothing
+                ll = self.log_likelihood(self.samples, bank).sum(axis=1)
+                raise RuntimeError(
+                    f"SMC failed after {n_queries} queries ({err}): its tempering weights "
+                    "are NaN, so the compiled log-likelihood returned NaN or inf for some "
+                    f"particle; the numpy log-likelihood of the current sample spans "
+                    f"[{np.nanmin(ll):.3g}, {np.nanmax(ll):.3g}] with "
+                    f"{int((~np.isfinite(ll)).sum())} non-finite values"
+                ) from err
+        else:
+            model = self._compiled(bank)
+            with model, quiet_pymc():
+                idata = pm.sample(
+                    draws=draws,
+                    tune=tune,
+                    chains=self.settings.chains,
+                    cores=1,
+                    step=self._step,
+                    initvals=initvals,
+                    random_seed=seed,
+                    progressbar=False,
+                    compute_convergence_checks=False,
+                )
+        if scale > 1:
+            idata = idata.isel(draw=slice(scale - 1, None, scale))
+        return idata
+
+    def _sample_nutpie(
+        self, bank: PreferenceBank, starts: FloatArray, seed: int, draws: int, tune: int
+    ) -> Any:
         """nutpie's NUTS on log P(θ) + :func:`bank_log_likelihood_and_gradient` (sec. 6.2.2).
 
         What this adds over ``nutpie.compile_pymc_model``: the log-density and gradient are
@@ -335,8 +367,8 @@ class PreferencePosterior:
         with quiet_pymc():
             return nutpie.sample(
                 self._nutpie.with_data(bank=packed),
-                draws=self.settings.draws,
-                tune=self.settings.tune,
+                draws=draws,
+                tune=tune,
                 chains=self.settings.chains,
                 cores=1,
                 seed=seed,

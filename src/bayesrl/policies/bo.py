@@ -79,23 +79,24 @@ class BOSettings:
     """α of the behaviour kernel exp(−αD) (thesis: 1), or c of α = c / median D̂.
 
     The second reading holds under ``alpha_mode`` median or fitted."""
-    alpha_mode: Literal["fixed", "median", "fitted"] = "fitted"
-    """How the behaviour kernel's α is set at each refit: fixed, median or fitted (ours).
+    alpha_mode: Literal["fixed", "median", "fitted"] = "median"
+    """How the behaviour kernel's α is set at each refit: fixed, median (ours) or fitted.
 
-    fixed: α = ``alpha``, the thesis's choice. median: α = ``alpha`` / median D̂ over the
-    observed pairs (the median heuristic). fitted (the default): maximum marginal likelihood
-    with the output scale and noise, started at median. D̂ grows with the horizon and the
-    policy's determinism, so a fixed α that suits one domain can make the kernel ≈ 0 off the
-    diagonal in another (docs/decisions.md)."""
+    fixed: α = ``alpha``, the thesis's choice. median (the default): α = ``alpha`` / median
+    D̂ over the observed pairs (the median heuristic). fitted: maximum marginal likelihood
+    with the output scale and noise, started at median; it drives α to either end on flat
+    or smooth data (docs/decisions.md). D̂ grows with the horizon and the policy's
+    determinism, so a fixed α that suits one domain can make the kernel ≈ 0 off the
+    diagonal in another."""
     bbk_gram: Literal["importance", "own"] = "importance"
-    """Behaviour-kernel estimator between two evaluated policies: importance (ours) or own.
+    """bbk_states=own: estimator between two evaluated policies, importance (ours) or own.
 
     importance (the default): the candidates' importance-sampled estimator, symmetrised.
     own: each KL from its own trajectories, the thesis's formula; with one episode per
     policy it makes the predictive variance negative at most candidates. See
     :class:`~bayesrl.models.return_gp.BehaviourKernel` and docs/decisions.md."""
     bbk_divergence: Literal["rao-blackwell", "log-ratio"] = "rao-blackwell"
-    """Estimator of the KLs inside the behaviour kernel's D̂: rao-blackwell (ours) or log-ratio.
+    """bbk_states=own: estimator of the KLs in D̂, rao-blackwell (ours) or log-ratio.
 
     log-ratio: the thesis's importance-sampled log-ratios of whole trajectories (sec. 5.2.2).
     rao-blackwell (the default): the same importance weights, each trajectory's log-ratio
@@ -103,15 +104,15 @@ class BOSettings:
     evaluated policies and of lower variance, so L-BFGS-B does not crawl along the
     log-ratio's kinks (62 acquisition calls instead of 1889 on mountain car, n = 100). See
     :func:`~bayesrl.models.divergence.new_policy_kl` and docs/decisions.md."""
-    bbk_states: Literal["own", "pooled"] = "own"
-    """Whose states the behaviour kernel's KLs are taken over: own (the thesis) or pooled (ours).
+    bbk_states: Literal["own", "pooled"] = "pooled"
+    """Whose states the behaviour kernel's KLs are taken over: pooled (ours) or own (the thesis).
 
-    own: each KL over the trajectories of its first policy, importance-sampled for a policy
-    never run (sec. 5.2.2; ``bbk_gram`` and ``bbk_divergence`` choose the estimators).
-    pooled: both KLs over one sample of the states the bank's trajectories visited, which
-    makes the kernel an exponential kernel on the policies' action distributions there:
-    positive definite for tried and untried policies alike, so no projection or shrinkage
-    and a joint posterior for q > 1. See
+    pooled (the default): both KLs over one sample of the states the bank's trajectories
+    visited, which makes the kernel an exponential kernel on the policies' action
+    distributions there: positive definite for tried and untried policies alike, so no
+    projection or shrinkage, and a joint posterior for q > 1. own: each KL over the
+    trajectories of its first policy, importance-sampled for a policy never run (sec. 5.2.2;
+    ``bbk_gram`` and ``bbk_divergence`` choose its estimators). See
     :class:`~bayesrl.models.return_gp.PooledBehaviourKernel` and docs/decisions.md."""
     bbk_max_states: int = 1024
     """bbk_states=pooled: the most visited states the KLs are summed over (a seeded sample)."""
