@@ -6,8 +6,8 @@ behaviour kernel over pooled states (``bo.bbk_states=pooled``, row ``pooled``).
 
 For each domain: n policies θ ~ U[−1, 1]^d with one episode each, generated as in
 ``bench_bo.py`` (same seed, horizon and data), are the training data. The GP is fitted
-exactly as in one BO iteration (``BOSettings()`` defaults, α fitted). It then predicts
-``N_TEST`` new uniformly random policies, whose "true" return is the mean of
+exactly as in one BO iteration (``BOSettings()`` defaults, α by its ``alpha_mode``). It then
+predicts ``N_TEST`` new uniformly random policies, whose "true" return is the mean of
 ``TEST_EPISODES`` fresh episodes. Printed per kernel:
 
 - ``corr``, ``rmse``: Pearson correlation and root-mean-square error of the posterior mean
@@ -83,7 +83,9 @@ def evaluate(env_id: str, n: int, core_kwargs: dict[str, Any]) -> dict[str, dict
             kernel = ScaleKernel(behaviour_kernel_for(data.policy, data.bank, settings))
         else:
             gram, divergence = name.split("/")
-            settings = dataclasses.replace(SETTINGS, bbk_gram=gram, bbk_divergence=divergence)
+            settings = dataclasses.replace(
+                SETTINGS, bbk_states="own", bbk_gram=gram, bbk_divergence=divergence
+            )
             kernel = ScaleKernel(behaviour_kernel_for(data.policy, data.bank, settings))
         model = fit_return_gp(return_gp(data.train_x, data.train_y, kernel, None))
         shrunk = 0.0

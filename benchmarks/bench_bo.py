@@ -25,10 +25,11 @@ median. A cell whose time, extrapolated linearly in n from the previous n of its
 would exceed CELL_BUDGET seconds is printed as "skipped (reason)", except the two target
 cells, which are always measured.
 
-The behaviour kernel runs with its default KL estimator (``BOSettings.bbk_divergence``,
-"rao-blackwell") in the table; the target cell is also timed with the thesis's "log-ratio"
-estimator, the previous default, whose kinks at every evaluated policy make L-BFGS-B crawl
-(docs/decisions.md). The "evals" column counts acquisition calls (batches of starts).
+The behaviour kernel runs at its defaults in the table (``BOSettings.bbk_states``, "pooled");
+the target cell is also timed with the importance-sampled own-state kernel, the previous
+default, with the thesis's "log-ratio" KL estimator, whose kinks at every evaluated policy
+make L-BFGS-B crawl, and with "rao-blackwell" (docs/decisions.md). The "evals" column
+counts acquisition calls (batches of starts).
 
 Targets: BBK at n = 100, d = 16 within 3x the SE iteration on the same data (the ratio of
 the last line: BBK and SE timed alternately, RATIO_REPEATS times each, median over median);
@@ -254,7 +255,7 @@ def main() -> None:
         f"acquisition '{SETTINGS.acquisition}', optimiser 'auto' (lbfgs for se/bbk, cma-es "
         f"for mboa), rho={SETTINGS.rho}, alpha={SETTINGS.alpha} ({SETTINGS.alpha_mode}), "
         f"{SETTINGS.rollouts} model roll-outs; torch threads {torch.get_num_threads()}; "
-        f"bbk_divergence {SETTINGS.bbk_divergence}; load average "
+        f"bbk_states {SETTINGS.bbk_states}; load average "
         + ", ".join(f"{x:.2f}" for x in os.getloadavg())
     )
     data = {(d, n): make_data(env_id, n) for d, env_id in DOMAINS.items() for n in SIZES}
@@ -350,15 +351,18 @@ def main() -> None:
             seconds = results[(method, n, d)].total
             print(f"{method} n={n} d={d}: {seconds:.2f} s (target < {target:.0f} s)")
     target_data = data[(16, 100)]
-    thesis = replace(SETTINGS, bbk_divergence="log-ratio")
-    old = bo_iteration(target_data, "bbk", settings=thesis)
-    print(
-        f"bbk n=100 d=16, bbk_divergence=log-ratio (the thesis's estimator, the previous "
-        f"default): {old.total:.2f} s, max acq {old.value:.4g}, {old.evaluations} evaluations"
-    )
+    # The importance-sampled (own-state) kernel with either KL estimator, the previous
+    # defaults, on the same cell (their log EI is another model's: compare times).
+    for divergence in ("log-ratio", "rao-blackwell"):
+        own = replace(SETTINGS, bbk_states="own", bbk_divergence=divergence)
+        old = bo_iteration(target_data, "bbk", settings=own)
+        print(
+            f"bbk n=100 d=16, bbk_states=own bbk_divergence={divergence}: {old.total:.2f} s, "
+            f"max acq {old.value:.4g}, {old.evaluations} evaluations"
+        )
     values = [bo_iteration(target_data, "bbk", seed=s).value for s in range(OPTIMISER_SEEDS)]
     print(
-        f"bbk n=100 d=16, bbk_divergence={SETTINGS.bbk_divergence} (default), max acq over "
+        f"bbk n=100 d=16, bbk_states={SETTINGS.bbk_states} (default), max acq over "
         f"{OPTIMISER_SEEDS} optimiser seeds: " + ", ".join(f"{v:.4g}" for v in values)
     )
     bbk_times, se_times = [], []
