@@ -116,6 +116,28 @@ def test_the_source_at_scale_is_preferred(tmp_path: Path) -> None:
     assert gaps == ("episodes=300 (thesis 1500)",)
 
 
+def test_results_under_a_superseded_default_are_named_and_ranked_below(tmp_path: Path) -> None:
+    """A directory computed before boa-bbk's default became the pooled kernel: at the
+    figure's settings and runs, yet not the figure as it runs today; the gap names the key,
+    the claim is partial, and a smaller directory under today's defaults is preferred. A
+    key added since the directory was written (absent from its manifest) counts at the value
+    that reproduces the old code."""
+    runs = get_figure("fig5.6").runs
+    solved = {"mboa": [20.0] * runs, "boa-bbk": [30.0] * runs, "q-cmac": [None] * runs}
+    solved["olpomdp"] = [1300.0] * runs
+    old = _write_fig56(tmp_path / "old", solved, **{"bo.bbk_states": "own"})
+    manifest = json.loads((old / "manifest.json").read_text())
+    del manifest["config"]["bo"]["bbk_max_states"]  # written before the key existed
+    (old / "manifest.json").write_text(json.dumps(manifest))
+    result = _claim(evaluate_claims([tmp_path / "old"]), "5g")
+    assert result.sources[0].gaps == ("bo.bbk_states='own' (now 'pooled')",)
+    assert result.verdict == "partial"
+    old.rename(tmp_path / "fig5.6-own-bbk")
+    _write_fig56(tmp_path, {"mboa": [1.0, 2.0]})
+    found = find_results([tmp_path])
+    assert pick(get_figure("fig5.6"), found).name == "fig5.6"  # type: ignore[union-attr]
+
+
 def test_no_negative_transfer_fails_at_one_bad_point(tmp_path: Path) -> None:
     check = NotBelowAtEveryX("fig3.4", "hb-mtrl", "uninformed")
     from bayesrl.experiments.store import StoredCell

@@ -13,9 +13,10 @@ across runs by its IQM (or median) with a stratified-bootstrap 95% interval
 
 Results are found by directory name: a claim resting on ``fig5.6`` uses ``DIR/fig5.6`` or
 ``DIR/fig5.6-<anything>`` (e.g. ``fig4.5-scaled``) whose manifest is of the figure's
-experiment; the one at the figure's scale is preferred, then the one with most runs. A
-source below the figure's scale (its settings or run count differ from the thesis's) is
-named with the gaps.
+experiment; the one at the figure's scale is preferred, then one computed under the
+figure's config of today, then the one with most runs. A source below the figure's scale
+(its settings or run count differ from the thesis's), or computed under a default that has
+changed since (``bo.bbk_states='own' (now 'pooled')``), is named with the gaps.
 
 Verdicts: *reproduced* (every part holds, every source at the stated scale), *partial*
 (every part holds below the stated scale, or only some parts hold), *not reproduced* (no
@@ -25,6 +26,7 @@ part holds), *not run* (no results for any part).
 from __future__ import annotations
 
 import importlib
+import json
 import math
 import pkgutil
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -385,13 +387,19 @@ def _flatten(config: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
 
 
 def scale_gaps(spec: Figure, results: ResultsDir) -> list[str]:
-    """How ``results`` falls short of ``spec``'s settings and runs (empty: at scale)."""
+    """How ``results`` falls short of ``spec``'s settings and runs (empty: at scale), and
+    where it was computed under other values of the figure's remaining keys than the
+    figure runs with today (a default changed since: ``bo.bbk_states='own' (now
+    'pooled')``)."""
     config = _flatten(results.config)
+    for key, value in _added_keys(spec).items():
+        config.setdefault(key, value)
     gaps = [
         f"{key}={config.get(key)!r} (thesis {value!r})"
         for key, value in spec.settings.items()
         if config.get(key) != value
     ]
+    gaps.extend(_superseded(spec, results))
     present = [len(results.cells[a]) for a in spec.algorithms if a in results.cells]
     runs = min(present) if present else 0
     if runs < spec.runs:
@@ -399,9 +407,41 @@ def scale_gaps(spec: Figure, results: ResultsDir) -> list[str]:
     return gaps
 
 
+def _added_keys(spec: Figure) -> dict[str, Any]:
+    """The experiment's keys added after results were written, at their old values (JSON)."""
+    from bayesrl.experiments import registry
+    from bayesrl.utils import dumps_json
+
+    added = registry.get_experiment(spec.experiment).added_keys
+    return {key: json.loads(dumps_json(value)) for key, value in added.items()}
+
+
+def _superseded(spec: Figure, results: ResultsDir) -> list[str]:
+    """The keys outside ``spec.settings`` whose stored value is not the figure's config of
+    today (keys added since the directory was written count at their old values)."""
+    from bayesrl.experiments import registry
+    from bayesrl.experiments.base import apply_settings, config_to_dict
+    from bayesrl.utils import dumps_json
+
+    experiment = registry.get_experiment(spec.experiment)
+    today = apply_settings(experiment.default_config(), dict(spec.settings))
+    current = _flatten(json.loads(dumps_json(config_to_dict(today))))
+    stored = _flatten(results.config)
+    for key, value in _added_keys(spec).items():
+        stored.setdefault(key, value)
+    return [
+        f"{key}={stored.get(key)!r} (now {value!r})"
+        for key, value in current.items()
+        if key not in spec.settings
+        and stored.get(key) != value
+        and not (stored.get(key) is None and value == "nan")  # NaN stored as null once
+    ]
+
+
 def pick(spec: Figure, found: Sequence[ResultsDir]) -> ResultsDir | None:
     """The results directory standing for ``spec``: named ``spec.id`` or ``spec.id-*``, of
-    its experiment; at scale first, then most runs, then by name."""
+    its experiment; at scale first, then computed under today's defaults, then most runs,
+    then by name."""
     matching = [
         r
         for r in found
@@ -411,9 +451,9 @@ def pick(spec: Figure, found: Sequence[ResultsDir]) -> ResultsDir | None:
     if not matching:
         return None
 
-    def key(r: ResultsDir) -> tuple[int, int, str]:
+    def key(r: ResultsDir) -> tuple[int, int, int, str]:
         runs = sum(len(c) for c in r.cells.values())
-        return (len(scale_gaps(spec, r)) > 0, -runs, r.name)
+        return (len(scale_gaps(spec, r)) > 0, len(_superseded(spec, r)) > 0, -runs, r.name)
 
     return min(matching, key=key)
 
