@@ -258,6 +258,35 @@ def test_pooled_behaviour_kernel_batches_with_qlognei_not_fantasies(
         )
 
 
+def test_combined_runs_the_pooled_kernel_with_the_model_based_mean(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """mboa-bbk at the defaults: every fit pairs the pooled behaviour kernel with MBOA's
+    model-based mean, α is the median heuristic's (α · median D_S = alpha), and the GP
+    follows its data (posterior mean at the evaluated policies within 5% of the return
+    range; a kernel that explained nothing would leave the mean's residuals)."""
+    from bayesrl.models.return_gp import ModelBasedMean, PooledBehaviourKernel
+    from bayesrl.policies.bo import mboa_bbk
+
+    fitted = _recorded_fits(monkeypatch)
+    core = CartPoleCore(max_steps=100)
+    problem = PolicySearchProblem(core, policy_for(core), episodes=6)
+    settings = BOSettings(initial_policies=3, rollouts=2)
+    assert [c.episodes for c in mboa_bbk(problem, settings, np.random.default_rng(2))] == [
+        1, 2, 3, 4, 5, 6
+    ]  # fmt: skip
+    assert len(fitted) == 3
+    for model in fitted:
+        kernel = model.covar_module.base_kernel
+        assert isinstance(kernel, PooledBehaviourKernel)
+        assert isinstance(model.mean_module, ModelBasedMean)
+        assert float(kernel.alpha) * kernel.median_distance() == pytest.approx(settings.alpha)
+        with torch.no_grad():
+            mean = model.posterior(model.train_inputs[0]).mean.squeeze(-1)
+        y = _observed_returns(model)
+        assert (mean - y).abs().max() < 0.05 * (y.max() - y.min())
+
+
 def test_q_1_is_the_sequential_search() -> None:
     core = OneShotCore()
     policy = LinearGaussianPolicy(n_features=1, action_dim=2, noise_std=1e-3, low=-1.0, high=1.0)

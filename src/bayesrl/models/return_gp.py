@@ -585,12 +585,13 @@ class PooledBehaviourKernel(Kernel):
 
     def median_distance(self) -> float:
         """The median D_S over pairs of the bank's distinct policies (NaN with fewer than
-        two), for the median heuristic α = c / median (see :class:`BehaviourKernel`)."""
-        n = self.bank.n_policies
+        two) when the kernel was built, for the median heuristic α = c / median (see
+        :class:`BehaviourKernel`)."""
+        n = self._observed.shape[0]
         if n < 2:
             return math.nan
         with torch.no_grad():
-            d = self.distances(self.bank.theta, self.bank.theta)
+            d = self.distances(self._observed, self._observed)
         return float(d[torch.triu_indices(n, n, offset=1).unbind()].median())
 
     def forward(self, x1: Tensor, x2: Tensor, diag: bool = False, **params: Any) -> Tensor:
