@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from typing import Any
 
 import numpy as np
@@ -191,3 +192,30 @@ def test_hand_features_without_a_hand_model_fail_before_any_episode(rng) -> None
     problem = PolicySearchProblem(core, policy_for(core), episodes=1)
     with pytest.raises(ValueError, match='kind="hand" is not defined for CartPoleCore'):
         next(dyna_q(problem, DynaQSettings(model_features="hand"), rng))
+
+
+def test_action_values_that_diverge_in_planning_stop_the_run_naming_the_episode(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A model predicting rewards near the float limit: the first planning batches drive the
+    CMAC's weights to inf and NaN, and the learner stops after that episode with an error
+    that names it and the discount, instead of acting greedily on NaN values."""
+    import bayesrl.policies.baselines.dyna_q as dq
+
+    real_fit = dq.fit_linear_dynamics
+
+    class Exploding:
+        def __init__(self, model: Any) -> None:
+            self.model = model
+
+        def predict(self, s: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            s_next, r = self.model.predict(s, a)
+            return s_next, np.full_like(r, -1e308)
+
+    monkeypatch.setattr(dq, "fit_linear_dynamics", lambda *a, **k: Exploding(real_fit(*a, **k)))
+    core = CartPoleCore(max_steps=20)
+    problem = PolicySearchProblem(core, policy_for(core), episodes=3)
+    settings = DynaQSettings(planning_samples=2000, planning_batch=500)
+    message = re.escape("after episode 1's planning (discount 1.0)")
+    with pytest.raises(FloatingPointError, match=message):
+        list(dyna_q(problem, settings, np.random.default_rng(0)))

@@ -174,6 +174,8 @@ def dyna_q(
     Raises:
         ValueError: for ``model_features="hand"`` on a domain without hand features, or bad
             tile-coder ranges, before any episode is run.
+        FloatingPointError: the action values became non-finite in planning (an
+            undiscounted task whose model never ends), naming the episode.
     """
     core = problem.core
     qs = settings.q
@@ -213,6 +215,14 @@ def dyna_q(
                     qs.discount, qs.learning_rate,
                 )  # fmt: skip
             mean_abs_delta = float(np.abs(delta).mean())
+            if not np.isfinite(q.weights).all():
+                raise FloatingPointError(
+                    f"dyna-q: the action values are no longer finite after episode "
+                    f"{episode}'s planning (discount {qs.discount}): planning bootstraps "
+                    "from the model's next states, and where the model never predicts a "
+                    "terminal state an undiscounted value has no bound; set "
+                    "dyna_q.q.discount below 1"
+                )
         info = {
             "return": run.ret,
             "steps": float(run.steps),
