@@ -103,7 +103,33 @@ class ARDLinearKernel(Kernel):
         return scaled @ x2.transpose(-1, -2)
 
 
-class BehaviourKernel(Kernel):
+class _AlphaKernel(Kernel):
+    """exp(−α D) kernels: the width α, positive, a hyper-parameter fitted or fixed."""
+
+    def _register_alpha(self, alpha: float, fit_alpha: bool) -> None:
+        if not alpha > 0:
+            raise ValueError(f"alpha must be positive, got {alpha!r}")
+        self.register_parameter(
+            "raw_alpha", torch.nn.Parameter(torch.zeros(1, dtype=torch.float64))
+        )
+        self.register_constraint("raw_alpha", Positive())
+        self.alpha = alpha
+        self.raw_alpha.requires_grad_(fit_alpha)
+
+    @property
+    def alpha(self) -> Tensor:
+        return self.raw_alpha_constraint.transform(self.raw_alpha)
+
+    @alpha.setter
+    def alpha(self, value: float) -> None:
+        self.initialize(
+            raw_alpha=self.raw_alpha_constraint.inverse_transform(
+                torch.tensor([float(value)], dtype=torch.float64)
+            )
+        )
+
+
+class BehaviourKernel(_AlphaKernel):
     """The behaviour-based kernel (BBK), K(θ_i, θ_j) = exp(−α D(θ_i, θ_j)) (sec. 5.2.1).
 
     D = √KL(P(ξ|θ_i)‖P(ξ|θ_j)) + √KL(P(ξ|θ_j)‖P(ξ|θ_i)) compares policies by the
@@ -186,8 +212,6 @@ class BehaviourKernel(Kernel):
                 f"divergence must be one of {', '.join(KL_ESTIMATORS)}, got {divergence!r}"
             )
         self.divergence = divergence
-        if not alpha > 0:
-            raise ValueError(f"alpha must be positive, got {alpha!r}")
         if gram_estimator not in ("importance", "own"):
             raise ValueError(
                 f"gram_estimator must be 'importance' or 'own', got {gram_estimator!r}"
@@ -202,27 +226,10 @@ class BehaviourKernel(Kernel):
         self.policy = policy
         self.bank = bank
         self.psd_floor = float(psd_floor)
-        self.register_parameter(
-            "raw_alpha", torch.nn.Parameter(torch.zeros(1, dtype=torch.float64))
-        )
-        self.register_constraint("raw_alpha", Positive())
-        self.alpha = alpha
-        self.raw_alpha.requires_grad_(fit_alpha)
+        self._register_alpha(alpha, fit_alpha)
         self._observed_cache: tuple[int, Tensor] | None = None
         self._gram_cache: tuple[tuple[int, float, bool], Tensor] | None = None
         self._index_cache: tuple[int, dict[bytes, int]] | None = None
-
-    @property
-    def alpha(self) -> Tensor:
-        return self.raw_alpha_constraint.transform(self.raw_alpha)
-
-    @alpha.setter
-    def alpha(self, value: float) -> None:
-        self.initialize(
-            raw_alpha=self.raw_alpha_constraint.inverse_transform(
-                torch.tensor([float(value)], dtype=torch.float64)
-            )
-        )
 
     def observed_distances(self) -> Tensor:
         """``n x n`` D̂ between the bank's policies by ``gram_estimator`` (cached until the
@@ -425,7 +432,7 @@ class BehaviourKernel(Kernel):
         return k
 
 
-class PooledBehaviourKernel(Kernel):
+class PooledBehaviourKernel(_AlphaKernel):
     """The behaviour kernel with both KLs of D over one pooled state sample (ours).
 
     K(θ, θ′) = exp(−α D_S(θ, θ′)), D_S = √KL_S(θ‖θ′) + √KL_S(θ′‖θ), where
@@ -477,8 +484,6 @@ class PooledBehaviourKernel(Kernel):
         **kwargs: Any,
     ) -> None:
         super().__init__(**kwargs)
-        if not alpha > 0:
-            raise ValueError(f"alpha must be positive, got {alpha!r}")
         if not (isinstance(max_states, int) and max_states > 0):
             raise ValueError(f"max_states must be a positive integer, got {max_states!r}")
         if not (math.isfinite(eps) and eps >= 0):
@@ -504,31 +509,14 @@ class PooledBehaviourKernel(Kernel):
         self.states = states
         #: E(θ) of a softmax policy is multiplied by this, so that ‖ΔE‖² = KL_S: √(w / N).
         self.scale = math.sqrt(weight / bank.n_trajectories)
-        self.register_parameter(
-            "raw_alpha", torch.nn.Parameter(torch.zeros(1, dtype=torch.float64))
-        )
-        self.register_constraint("raw_alpha", Positive())
-        self.alpha = alpha
-        self.raw_alpha.requires_grad_(fit_alpha)
-        # The bank's embedding, centred on its mean (the centre of every distance).
-        # The policies the cache holds (the bank may grow after the kernel is built).
+        self._register_alpha(alpha, fit_alpha)
+        # The bank's embedding, centred on its mean (the centre of every distance), of the
+        # policies it was built on (the bank may grow after the kernel is built).
         self._observed = bank.theta.clone()
         with torch.no_grad():
             observed = self.embed(self._observed)
         self._centre = observed.mean(dim=0)
         self._bank_embedding = observed - self._centre
-
-    @property
-    def alpha(self) -> Tensor:
-        return self.raw_alpha_constraint.transform(self.raw_alpha)
-
-    @alpha.setter
-    def alpha(self, value: float) -> None:
-        self.initialize(
-            raw_alpha=self.raw_alpha_constraint.inverse_transform(
-                torch.tensor([float(value)], dtype=torch.float64)
-            )
-        )
 
     def embed(self, theta: Tensor) -> Tensor:
         """``... x d`` → ``... x e``, E(θ) with ‖E(θ) − E(θ′)‖² = KL_S(θ‖θ′)."""
