@@ -128,10 +128,10 @@ class UpdateDiagnostics:
         return {k: float(v) for k, v in self.__dict__.items()}
 
 
-def _r_hat_max(idata: Any) -> float:
+def _diagnostics(idata: Any) -> Any:
+    """ArviZ's R-hat and ESS of θ, one row per component."""
     with quiet_pymc():
-        summary = az.summary(idata, var_names=["theta"], kind="diagnostics", round_to="none")
-    return float(summary["r_hat"].max())
+        return az.summary(idata, var_names=["theta"], kind="diagnostics", round_to="none")
 
 
 @dataclass
@@ -232,9 +232,11 @@ class PreferencePosterior:
         # two modes of a multimodal posterior would otherwise inflate R-hat for nothing.
         starts = self.samples[self.rng.choice(len(self.samples), self.settings.chains)]
         idata = self._sample(bank, starts, seed, len(queries), 1)
+        summary = _diagnostics(idata)
         attempts = 1
-        if _r_hat_max(idata) > self.settings.retry_r_hat:
+        if float(summary["r_hat"].max()) > self.settings.retry_r_hat:
             idata = self._sample(bank, starts, seed + 1, len(queries), 2)
+            summary = _diagnostics(idata)
             attempts = 2
         theta = idata.posterior["theta"].values  # chains x draws x d
         self.samples = theta.reshape(-1, self.dim)
@@ -245,8 +247,6 @@ class PreferencePosterior:
             self.energy = self.log_prior(self.samples) + self.log_likelihood(self.samples).sum(
                 axis=1
             )
-        with quiet_pymc():
-            summary = az.summary(idata, var_names=["theta"], kind="diagnostics", round_to="none")
         divergences = (
             int(idata.sample_stats["diverging"].sum()) if "diverging" in idata.sample_stats else 0
         )
