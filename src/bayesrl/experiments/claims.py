@@ -38,7 +38,13 @@ import numpy as np
 
 from bayesrl.errors import ConfigError
 from bayesrl.experiments.base import Figure
-from bayesrl.experiments.store import MANIFEST, ResultsStore, StoredCell, group_by_algorithm
+from bayesrl.experiments.store import (
+    MANIFEST,
+    ResultsStore,
+    StoredCell,
+    group_by_algorithm,
+    with_added_keys,
+)
 from bayesrl.reports.statistics import iqm, stratified_bootstrap_interval
 
 Verdict = Literal["reproduced", "partial", "not reproduced", "not run"]
@@ -391,9 +397,7 @@ def scale_gaps(spec: Figure, results: ResultsDir) -> list[str]:
     where it was computed under other values of the figure's remaining keys than the
     figure runs with today (a default changed since: ``bo.bbk_states='own' (now
     'pooled')``)."""
-    config = _flatten(results.config)
-    for key, value in _added_keys(spec).items():
-        config.setdefault(key, value)
+    config = _stored_config(spec, results)
     gaps = [
         f"{key}={config.get(key)!r} (thesis {value!r})"
         for key, value in spec.settings.items()
@@ -407,13 +411,13 @@ def scale_gaps(spec: Figure, results: ResultsDir) -> list[str]:
     return gaps
 
 
-def _added_keys(spec: Figure) -> dict[str, Any]:
-    """The experiment's keys added after results were written, at their old values (JSON)."""
+def _stored_config(spec: Figure, results: ResultsDir) -> dict[str, Any]:
+    """``results``' config, flat, with the keys added since it was written at their old
+    values (as the store reads it to resume)."""
     from bayesrl.experiments import registry
-    from bayesrl.utils import dumps_json
 
     added = registry.get_experiment(spec.experiment).added_keys
-    return {key: json.loads(dumps_json(value)) for key, value in added.items()}
+    return _flatten(with_added_keys(results.config, added))
 
 
 def _superseded(spec: Figure, results: ResultsDir) -> list[str]:
@@ -426,9 +430,7 @@ def _superseded(spec: Figure, results: ResultsDir) -> list[str]:
     experiment = registry.get_experiment(spec.experiment)
     today = apply_settings(experiment.default_config(), dict(spec.settings))
     current = _flatten(json.loads(dumps_json(config_to_dict(today))))
-    stored = _flatten(results.config)
-    for key, value in _added_keys(spec).items():
-        stored.setdefault(key, value)
+    stored = _stored_config(spec, results)
     return [
         f"{key}={stored.get(key)!r} (now {value!r})"
         for key, value in current.items()

@@ -284,7 +284,7 @@ class ResultsStore:
                     f"--out {self.root} holds results of {key}={stored.get(key)!r}, "
                     f"not {wanted.get(key)!r}; use another --out"
                 )
-        stored_config = _with_absent_keys(stored.get("config", {}), added_keys or {})
+        stored_config = with_added_keys(stored.get("config", {}), added_keys or {})
         diff = _first_difference(stored_config, wanted.get("config", {}))
         if diff is not None:
             key, old, new = diff
@@ -510,9 +510,10 @@ def _git(*args: str) -> str | None:
     return out.stdout.strip() or None
 
 
-def _with_absent_keys(config: Any, added: Mapping[str, Any]) -> Any:
+def with_added_keys(config: Any, added: Mapping[str, Any]) -> Any:
     """``config`` with each dotted key of ``added`` it lacks set to its value there (as
-    stored JSON: non-finite floats as strings)."""
+    stored JSON: non-finite floats as strings): a stored config read as the code of today
+    reads it (:attr:`~bayesrl.experiments.base.Experiment.added_keys`)."""
     if not added or not isinstance(config, Mapping):
         return config
     config = json.loads(json.dumps(config))
