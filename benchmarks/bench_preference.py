@@ -31,6 +31,12 @@ new JIT compile. PyMC's NUTS runs 250 draws after 200 tuning iterations (its ESS
 is what is compared; at the default 500 + 300 it alone would take minutes). Part 3: the
 default and SMC with 1000 particles again at 50 queries on one bank.
 
+Part 4 — are the posteriors unimodal? Four chains of the default sampler on the acrobot (30
+Random queries, banks of 16 and 64 trajectories per query) and cart-pole (20): R-hat, ESS and
+each chain's mean bank log-likelihood. Part 5 — a candidate measured and not adopted:
+nutpie on θ whitened by the previous posterior's mean and covariance, 100 tuning steps and a
+diagonal mass matrix, against the default on the same banks.
+
 The last line is the target cell: the QBD/PairwiseGP seconds-per-query ratio at 50 (bar 3).
 
 Run: ``.venv/bin/python benchmarks/bench_preference.py``.
@@ -55,6 +61,7 @@ from bayesrl.policies.preference.domains import make_domain
 from bayesrl.policies.preference.expert import AutomatedExpert
 from bayesrl.policies.preference.learning import pairwise_gp_step
 from bayesrl.policies.preference.queries import QuerySettings, paired_queries, qbd_query
+from bayesrl.utils import FloatArray
 
 SIZES = (10, 50, 100)
 BAR_RATIO, BAR_R_HAT, BAR_ESS = 3.0, 1.01, 400.0
@@ -268,7 +275,7 @@ def smc_against_default_at_50() -> None:
     )
     posterior = PreferencePosterior(domain.bank_spec, rng=np.random.default_rng(10))
     t0 = time.perf_counter()
-    idata = posterior._sample_nutpie(bank, probe.samples[:2], 1)
+    idata = posterior._sample(bank, probe.samples[:2], 1, 50, 1)
     seconds = time.perf_counter() - t0
     r_hat, ess = _diagnostics(idata)
     div = int(idata.sample_stats["diverging"].sum())
@@ -295,6 +302,132 @@ def smc_against_default_at_50() -> None:
     )
 
 
+def _previous_posterior(
+    domain: Any, n: int, settings: SamplerSettings, seed: int
+) -> tuple[PreferencePosterior, Any, FloatArray]:
+    """The default posterior after n Random queries, and a bank for n + 1 (as the next update
+    would build it) with ``settings``'s bank size and draws of that posterior as starts."""
+    rng = np.random.default_rng(seed)
+    queries, ys, _ = answered(domain, n + 1, rng)
+    posterior = PreferencePosterior(domain.bank_spec, rng=rng)
+    posterior.update(queries[:2], ys[:2])
+    posterior.update(queries[:n], ys[:n])
+    posterior.settings = settings
+    bank = build_bank(domain.bank_spec, queries, ys, posterior.proposals(), posterior.rng)
+    starts = posterior.samples[posterior.rng.choice(len(posterior.samples), settings.chains)]
+    return posterior, bank, starts
+
+
+def modes() -> None:
+    """Part 4: are the acrobot's and cart-pole's posteriors unimodal? Four chains of the
+    default sampler (1000 draws each) from four draws of the previous posterior, on one bank
+    of 16 or 64 trajectories per query: R-hat, bulk ESS, and each chain's mean bank
+    log-likelihood log P(D | θ). Chains that agree in R-hat but not in log-likelihood sit in
+    different modes."""
+    print(
+        f"\nmodes: 4 chains x 1000 draws of the default sampler, one bank\n"
+        f"{'domain':<14}{'n':>4}{'bank':>6}{'seconds':>9}{'R-hat':>8}{'ESS':>6}{'div':>5}"
+        f"  per-chain mean log P(D|θ)  load"
+    )
+    for name, n, bank_size in (("acrobot", 30, 16), ("acrobot", 30, 64), ("cartpole", 20, 16)):
+        domain = make_domain(name)
+        settings = replace(SamplerSettings(), chains=4, draws=1000, bank_size=bank_size)
+        posterior, bank, starts = _previous_posterior(domain, n, settings, 0)
+        t0 = time.perf_counter()
+        idata = posterior._sample(bank, starts, 99, n + 1, 1)
+        seconds = time.perf_counter() - t0
+        r_hat, ess = _diagnostics(idata)
+        div = int(idata.sample_stats["diverging"].sum())
+        theta = idata.posterior["theta"].values
+        per_chain = [posterior.log_likelihood(t[::10], bank).sum(axis=1).mean() for t in theta]
+        print(
+            f"{name:<14}{n + 1:>4}{bank_size:>6}{seconds:>9.1f}{r_hat:>8.3f}{ess:>6.0f}{div:>5}"
+            f"  {' '.join(f'{v:6.2f}' for v in per_chain)}  {load()}"
+        )
+
+
+def whitened_candidate() -> None:
+    """Part 5: a candidate that was measured and not adopted (docs/decisions.md): nutpie on
+    θ = m + L x, m and L L' the previous posterior's sample mean and covariance, with a
+    diagonal mass matrix and 100 tuning steps instead of 300, against the default, on the
+    same bank and starts (two seeds each): seconds, gradient evaluations, R-hat, bulk ESS,
+    ESS/s and divergences."""
+    import nutpie
+    from nutpie.compiled_pyfunc import from_pyfunc
+
+    from bayesrl.models.preference import bank_log_likelihood_and_gradient, pack_bank
+
+    def whitened(posterior: PreferencePosterior, bank: Any, starts: FloatArray, seed: int) -> Any:
+        packed = pack_bank(bank, posterior.spec.policy, posterior.sigma_r)
+        d, mu, sigma = posterior.dim, posterior.prior_mu, posterior.prior_sigma
+        m = posterior.samples.mean(axis=0)
+        chol = np.linalg.cholesky(np.cov(posterior.samples.T) + 1e-9 * np.eye(d))
+        xs = np.linalg.solve(chol, (starts - m).T).T
+
+        def make_logp() -> Any:
+            def logp(x: FloatArray, bank: Any) -> tuple[float, FloatArray]:
+                theta = m + chol @ x
+                ll, grad = bank_log_likelihood_and_gradient(theta, bank)
+                z = (theta - mu) / sigma
+                return ll - 0.5 * float(z @ z), chol.T @ (grad - z / sigma)
+
+            return logp
+
+        def make_expand(seed1: int, seed2: int, chain: int) -> Any:
+            return lambda x, bank: {"theta": m + chol @ x}
+
+        model = from_pyfunc(
+            d,
+            make_logp,
+            make_expand,
+            [np.dtype("float64")],
+            [(d,)],
+            ["theta"],
+            coords={"param": np.arange(d)},
+            dims={"theta": ("param",)},
+            shared_data={"bank": packed},
+            make_initial_point_fn=lambda s: np.array(xs[int(s) % len(xs)]),
+        )
+        with quiet_pymc():
+            return nutpie.sample(
+                model,
+                draws=500,
+                tune=100,
+                chains=2,
+                cores=1,
+                seed=seed,
+                progress_bar=False,
+                target_accept=0.8,
+                maxdepth=7,
+            )
+
+    print(
+        f"\nwhitened by the previous posterior (tune 100, diagonal mass matrix) against the "
+        f"default\n{'domain':<14}{'n':>4} {'sampler':<10}{'seconds':>9}{'grads':>7}"
+        f"{'R-hat':>8}{'ESS':>6}{'ESS/s':>8}{'div':>5}  load"
+    )
+    for name, n in (("mountain-car", 50), ("mountain-car", 100), ("acrobot", 30)):
+        domain = make_domain(name)
+        posterior, bank, starts = _previous_posterior(domain, n, SamplerSettings(), 0)
+        for seed in (7, 8):
+            for label in ("default", "whitened"):
+                t0 = time.perf_counter()
+                if label == "default":
+                    idata = posterior._sample(bank, starts, seed, n + 1, 1)
+                else:
+                    idata = whitened(posterior, bank, starts, seed)
+                seconds = time.perf_counter() - t0
+                grads = int(
+                    idata.sample_stats["n_steps"].sum() + idata.warmup_sample_stats["n_steps"].sum()
+                )
+                r_hat, ess = _diagnostics(idata)
+                div = int(idata.sample_stats["diverging"].sum())
+                print(
+                    f"{name:<14}{n + 1:>4} {label:<10}{seconds:>9.2f}{grads:>7}{r_hat:>8.4f}"
+                    f"{ess:>6.0f}{ess / seconds:>8.1f}{div:>5}  {load()}"
+                )
+
+
 def main() -> None:
     import torch
 
@@ -302,6 +435,8 @@ def main() -> None:
     ratio_at_50, quality = time_per_query()
     sampler_comparison()
     smc_against_default_at_50()
+    modes()
+    whitened_candidate()
     ok = all(r <= BAR_R_HAT and e >= BAR_ESS for _, r, e in quality)
     print(
         "default posterior at 10/50/100 queries: "
