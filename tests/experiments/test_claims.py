@@ -133,6 +133,12 @@ def test_results_under_a_superseded_default_are_named_and_ranked_below(tmp_path:
     assert result.sources[0].gaps == ("bo.bbk_states='own' (now 'pooled')",)
     assert result.verdict == "partial"
     old.rename(tmp_path / "fig5.6-own-bbk")
+    # A run under today's defaults that has only written its manifest is not preferred: the
+    # claim keeps resting on the results there are.
+    _write_fig56(tmp_path, {})
+    found = find_results([tmp_path])
+    assert pick(get_figure("fig5.6"), found).name == "fig5.6-own-bbk"  # type: ignore[union-attr]
+    assert _claim(evaluate_claims([tmp_path]), "5g").verdict == "partial"
     _write_fig56(tmp_path, {"mboa": [1.0, 2.0]})
     found = find_results([tmp_path])
     assert pick(get_figure("fig5.6"), found).name == "fig5.6"  # type: ignore[union-attr]

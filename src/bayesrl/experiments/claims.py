@@ -442,8 +442,9 @@ def _superseded(spec: Figure, results: ResultsDir) -> list[str]:
 
 def pick(spec: Figure, found: Sequence[ResultsDir]) -> ResultsDir | None:
     """The results directory standing for ``spec``: named ``spec.id`` or ``spec.id-*``, of
-    its experiment; at scale first, then computed under today's defaults, then most runs,
-    then by name."""
+    its experiment; one with no finished cell only if no other has any (a run just
+    started writes its manifest first), then at scale first, then computed under today's
+    defaults, then most runs, then by name."""
     matching = [
         r
         for r in found
@@ -453,9 +454,10 @@ def pick(spec: Figure, found: Sequence[ResultsDir]) -> ResultsDir | None:
     if not matching:
         return None
 
-    def key(r: ResultsDir) -> tuple[int, int, int, str]:
+    def key(r: ResultsDir) -> tuple[bool, bool, bool, int, str]:
         runs = sum(len(c) for c in r.cells.values())
-        return (len(scale_gaps(spec, r)) > 0, len(_superseded(spec, r)) > 0, -runs, r.name)
+        gaps, superseded = scale_gaps(spec, r), _superseded(spec, r)
+        return (runs == 0, len(gaps) > 0, len(superseded) > 0, -runs, r.name)
 
     return min(matching, key=key)
 
