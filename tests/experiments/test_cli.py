@@ -247,3 +247,18 @@ def test_the_solved_columns_appear_only_where_there_is_a_solved_return() -> None
     row = next(line for line in table.splitlines() if line.startswith("hb-mtrl"))
     assert row.split()[-2:] == ["30", "50%"]
     assert "(solved = value >= -200.0; x = test episode)" in table
+
+
+def test_the_table_widens_to_the_longest_algorithm_name() -> None:
+    """Preference cells are named ``strategy@domain``: ``pairwise-gp@mountain-car`` is longer
+    than the 16 characters the column had, which pushed its numbers out of line."""
+    point = {"mean": -215.5, "iqm": -215.5, "ci95_low": -215.5, "ci95_high": -215.5}
+    names = ("pairwise-gp@mountain-car", "qbd@acrobot")
+    summary = {
+        "algorithms": {name: {"curve": [point], "runs": [0]} for name in names},
+        "headline": {},
+        "x_label": "queries",
+    }
+    lines = _results_table(summary).splitlines()
+    ends = {line.index("]") + 1 for line in lines[1:3]}
+    assert len(ends) == 1 and lines[0].index("interval") + len("interval") == ends.pop()

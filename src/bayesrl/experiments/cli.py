@@ -116,14 +116,17 @@ def _results_table(summary: dict[str, Any]) -> str:
     (a ``threshold`` in the headline), where they have a meaning."""
     headline = summary.get("headline", {})
     solved_columns = "threshold" in headline
-    header = f"{'algorithm':<16}{'runs':>5}{'final mean':>13}{'final IQM':>12}{'95% interval':>22}"
+    width = max([15, *(len(alg) for alg in summary["algorithms"])]) + 1
+    header = (
+        f"{'algorithm':<{width}}{'runs':>5}{'final mean':>13}{'final IQM':>12}{'95% interval':>22}"
+    )
     lines = [header + (f"{'solved at (median)':>21}{'solved runs':>13}" if solved_columns else "")]
     for alg, stats in summary["algorithms"].items():
         last = stats["curve"][-1]
         interval = f"[{last['ci95_low']:.1f}, {last['ci95_high']:.1f}]"
         iqm = last.get("iqm")
         line = (
-            f"{alg:<16}{len(stats['runs']):>5}{last['mean']:>13.1f}"
+            f"{alg:<{width}}{len(stats['runs']):>5}{last['mean']:>13.1f}"
             f"{('' if iqm is None else format(iqm, '.1f')):>12}{interval:>22}"
         )
         if solved_columns:
