@@ -397,18 +397,24 @@ def scale_gaps(spec: Figure, results: ResultsDir) -> list[str]:
     where it was computed under other values of the figure's remaining keys than the
     figure runs with today (a default changed since: ``bo.bbk_states='own' (now
     'pooled')``)."""
+    below, superseded = _gaps(spec, results)
+    return below + superseded
+
+
+def _gaps(spec: Figure, results: ResultsDir) -> tuple[list[str], list[str]]:
+    """(the runs and settings ``results`` falls short of ``spec`` by, the defaults it was
+    computed under that have changed since), from one read of its stored config."""
     config = _stored_config(spec, results)
-    gaps = [
+    below = [
         f"{key}={config.get(key)!r} (thesis {value!r})"
         for key, value in spec.settings.items()
         if config.get(key) != value
     ]
-    gaps.extend(_superseded(spec, results))
     present = [len(results.cells[a]) for a in spec.algorithms if a in results.cells]
     runs = min(present) if present else 0
     if runs < spec.runs:
-        gaps.insert(0, f"{runs} runs (thesis {spec.runs})")
-    return gaps
+        below.insert(0, f"{runs} runs (thesis {spec.runs})")
+    return below, _superseded(spec, config)
 
 
 def _stored_config(spec: Figure, results: ResultsDir) -> dict[str, Any]:
@@ -420,9 +426,10 @@ def _stored_config(spec: Figure, results: ResultsDir) -> dict[str, Any]:
     return _flatten(with_added_keys(results.config, added))
 
 
-def _superseded(spec: Figure, results: ResultsDir) -> list[str]:
-    """The keys outside ``spec.settings`` whose stored value is not the figure's config of
-    today (keys added since the directory was written count at their old values)."""
+def _superseded(spec: Figure, stored: Mapping[str, Any]) -> list[str]:
+    """The keys outside ``spec.settings`` whose value in ``stored`` (a directory's flat
+    config, from :func:`_stored_config`: keys added since it was written at their old
+    values) is not the figure's config of today."""
     from bayesrl.experiments import registry
     from bayesrl.experiments.base import apply_settings, config_to_dict
     from bayesrl.utils import dumps_json
@@ -430,7 +437,6 @@ def _superseded(spec: Figure, results: ResultsDir) -> list[str]:
     experiment = registry.get_experiment(spec.experiment)
     today = apply_settings(experiment.default_config(), dict(spec.settings))
     current = _flatten(json.loads(dumps_json(config_to_dict(today))))
-    stored = _stored_config(spec, results)
     return [
         f"{key}={stored.get(key)!r} (now {value!r})"
         for key, value in current.items()
@@ -456,8 +462,8 @@ def pick(spec: Figure, found: Sequence[ResultsDir]) -> ResultsDir | None:
 
     def key(r: ResultsDir) -> tuple[bool, bool, bool, int, str]:
         runs = sum(len(c) for c in r.cells.values())
-        gaps, superseded = scale_gaps(spec, r), _superseded(spec, r)
-        return (runs == 0, len(gaps) > 0, len(superseded) > 0, -runs, r.name)
+        below, superseded = _gaps(spec, r)
+        return (runs == 0, bool(below or superseded), bool(superseded), -runs, r.name)
 
     return min(matching, key=key)
 
