@@ -49,10 +49,10 @@ import time
 from dataclasses import replace
 from typing import Any
 
-import arviz as az
 import numpy as np
 
 from bayesrl.inference.preference import PreferencePosterior, SamplerSettings
+from bayesrl.inference.preference import _diagnostics as theta_diagnostics
 from bayesrl.inference.preference_bank import build_bank
 from bayesrl.inference.preference_reference import compare_with_reference, reference_posterior
 from bayesrl.inference.sampling import quiet_pymc
@@ -134,8 +134,8 @@ def time_per_query() -> tuple[float, list[tuple[int, float, float]]]:
 
 
 def _diagnostics(idata: Any) -> tuple[float, float]:
-    with quiet_pymc():
-        s = az.summary(idata, var_names=["theta"], kind="diagnostics", round_to="none")
+    """The largest R-hat and the smallest bulk ESS of θ, as the update reports them."""
+    s = theta_diagnostics(idata)
     return float(s["r_hat"].max()), float(s["ess_bulk"].min())
 
 
