@@ -486,6 +486,18 @@ EXPERIMENT = Experiment(
 _MODEL_FREE = ("random-search", "cma-es", "olpomdp", "q-cmac", "ppo")
 _THESIS_METHODS = ("boa-se", "boa-bbk", "mboa", "dyna-q")
 _QUICK = {"eval_every": 10, "eval_episodes": 4, "bo.max_policies": 40}
+_FIG57_SETTINGS = {
+    "env": "arm",
+    "episodes": 1200,
+    "eval_every": 10,
+    "value": "online",
+    "arm_dynamics": "linear",
+}
+#: DYNA-Q's planning discount on fig5.7's arm. The thesis gives none; undiscounted planning
+#: bootstraps from model states that never terminate, and its action values overflowed
+#: within a 1200-episode cell (docs/decisions.md, "DYNA-Q on the linear arm plans with
+#: discount 0.99"). 0.99 is the discount LSPI uses.
+DYNA_Q_ARM_DISCOUNT = 0.99
 
 FIGURES = (
     Figure(
@@ -526,16 +538,11 @@ FIGURES = (
     ),
     Figure(
         id="fig5.7",
-        title="planar arm: BBK fixes on a near-optimal policy almost immediately",
+        title="planar arm: BBK fixes on a near-optimal policy almost immediately "
+        "(DYNA-Q: claim5j-dyna-q)",
         experiment="policy-search",
-        algorithms=(*_THESIS_METHODS, *_MODEL_FREE),
-        settings={
-            "env": "arm",
-            "episodes": 1200,
-            "eval_every": 10,
-            "value": "online",
-            "arm_dynamics": "linear",
-        },
+        algorithms=tuple(a for a in (*_THESIS_METHODS, *_MODEL_FREE) if a != "dyna-q"),
+        settings=_FIG57_SETTINGS,
         runs=20,
         quick_settings={**_QUICK, "episodes": 60},
         quick_runs=4,
@@ -562,6 +569,22 @@ FIGURES = (
 )
 
 _MC, _AC, _CP, _ARM, _BI = "fig5.4", "fig5.5", "fig5.6", "fig5.7", "fig5.8"
+_ARM_DYNA_Q = "claim5j-dyna-q"
+
+#: Runs behind claims that no figure shows (``bayesrl claims`` reads them from results/).
+CLAIM_RUNS = (
+    Figure(
+        id=_ARM_DYNA_Q,
+        title=f"planar arm (fig5.7's settings): DYNA-Q planning with discount "
+        f"{DYNA_Q_ARM_DISCOUNT} (claim 5j)",
+        experiment="policy-search",
+        algorithms=("dyna-q",),
+        settings={**_FIG57_SETTINGS, "dyna_q.q.discount": DYNA_Q_ARM_DISCOUNT},
+        runs=20,
+        quick_settings={**_QUICK, "episodes": 60},
+        quick_runs=4,
+    ),
+)
 
 CLAIMS = (
     Claim(
@@ -697,10 +720,11 @@ CLAIMS = (
         thesis="DYNA-Q found a policy comparable to the MBOA algorithm, but required more "
         "experience.",
         metric="planar arm: final return; episodes until the solved return",
-        predicate="dyna-q's final return comparable to mboa's; its median episodes >= mboa's",
+        predicate="dyna-q's final return comparable to mboa's; its median episodes >= mboa's "
+        f"(dyna-q planning with discount {DYNA_Q_ARM_DISCOUNT}, its own run)",
         checks=(
-            Check(final(_ARM, "dyna-q"), "comparable", final(_ARM, "mboa")),
-            Check(solved_at(_ARM, "dyna-q"), ">=", solved_at(_ARM, "mboa")),
+            Check(final(_ARM_DYNA_Q, "dyna-q"), "comparable", final(_ARM, "mboa")),
+            Check(solved_at(_ARM_DYNA_Q, "dyna-q"), ">=", solved_at(_ARM, "mboa")),
         ),
     ),
     Claim(
