@@ -106,22 +106,31 @@ def test_fig57_runs_the_thesis_linear_arm_with_its_own_solved_return() -> None:
     assert reference.min() > ARM_LINEAR_THRESHOLD > flips.rewards.sum(axis=1).max()
 
 
-def test_dyna_q_on_the_linear_arm_is_its_own_run_with_a_discounted_plan() -> None:
-    # Undiscounted planning on fig5.7's arm overflows (the model never terminates), so
-    # `reproduce fig5.7` does not run dyna-q; claim 5j reads it from claim5j-dyna-q, which
-    # is fig5.7's settings with a planning discount of 0.99, and mboa from fig5.7.
+@pytest.mark.parametrize(
+    ("figure", "run_id", "claim_id"),
+    [
+        ("fig5.6", "claim5h-dyna-q", "5h"),
+        ("fig5.7", "claim5j-dyna-q", "5j"),
+    ],
+)
+def test_dyna_q_is_its_own_run_with_a_discounted_plan(
+    figure: str, run_id: str, claim_id: str
+) -> None:
+    # Undiscounted planning on fig5.6's cart-pole and fig5.7's arm overflows (the model never
+    # terminates), so `reproduce` does not run dyna-q there; the claim reads it from its own
+    # run, the figure's settings with a planning discount of 0.99, and the rest from the
+    # figure.
     from bayesrl.experiments.claims import claim_specs
-    from bayesrl.experiments.policy_search import CLAIM_RUNS, CLAIMS, DYNA_Q_ARM_DISCOUNT
+    from bayesrl.experiments.policy_search import CLAIM_RUNS, CLAIMS, DYNA_Q_PLANNING_DISCOUNT
 
-    fig = get_figure("fig5.7")
+    fig = get_figure(figure)
     assert "dyna-q" not in fig.algorithms and "mboa" in fig.algorithms
-    (run,) = (r for r in CLAIM_RUNS if r.id == "claim5j-dyna-q")
+    (run,) = (r for r in CLAIM_RUNS if r.id == run_id)
     assert run.algorithms == ("dyna-q",) and run.runs == fig.runs
     assert {k: v for k, v in run.settings.items() if k != "dyna_q.q.discount"} == fig.settings
     config = _config(**run.settings)
-    assert config.dyna_q.q.discount == DYNA_Q_ARM_DISCOUNT == 0.99
+    assert config.dyna_q.q.discount == DYNA_Q_PLANNING_DISCOUNT == 0.99
     assert _config(**fig.settings).dyna_q.q.discount == 1.0
-    assert make_problem(config).core.core.kinematics == "linear"
-    (claim,) = (c for c in CLAIMS if c.id == "5j")
-    assert set(claim.sources) == {"claim5j-dyna-q", "fig5.7"}
-    assert "claim5j-dyna-q" in claim_specs()[1]
+    (claim,) = (c for c in CLAIMS if c.id == claim_id)
+    assert set(claim.sources) == {run_id, figure}
+    assert run_id in claim_specs()[1]

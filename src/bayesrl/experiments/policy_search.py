@@ -493,11 +493,12 @@ _FIG57_SETTINGS = {
     "value": "online",
     "arm_dynamics": "linear",
 }
-#: DYNA-Q's planning discount on fig5.7's arm. The thesis gives none; undiscounted planning
-#: bootstraps from model states that never terminate, and its action values overflowed
-#: within a 1200-episode cell (docs/decisions.md, "DYNA-Q on the linear arm plans with
-#: discount 0.99"). 0.99 is the discount LSPI uses.
-DYNA_Q_ARM_DISCOUNT = 0.99
+_FIG56_SETTINGS = {"env": "cartpole", "episodes": 1500, "eval_every": 10, "value": "online"}
+#: DYNA-Q's planning discount on fig5.6's cart-pole and fig5.7's arm. The thesis gives none;
+#: undiscounted planning bootstraps from model states that never terminate, and its action
+#: values overflowed within a cell of each figure (docs/decisions.md, "DYNA-Q on the
+#: cart-pole and the linear arm plans with discount 0.99"). 0.99 is the discount LSPI uses.
+DYNA_Q_PLANNING_DISCOUNT = 0.99
 
 FIGURES = (
     Figure(
@@ -528,10 +529,11 @@ FIGURES = (
     ),
     Figure(
         id="fig5.6",
-        title="cart-pole: MBOA and BOA-BBK balance in ~30 episodes, Q/OLPOMDP need >= 1250",
+        title="cart-pole: MBOA and BOA-BBK balance in ~30 episodes, Q/OLPOMDP need >= 1250 "
+        "(DYNA-Q: claim5h-dyna-q)",
         experiment="policy-search",
-        algorithms=(*_THESIS_METHODS, *_MODEL_FREE, "lspi"),
-        settings={"env": "cartpole", "episodes": 1500, "eval_every": 10, "value": "online"},
+        algorithms=(*(a for a in _THESIS_METHODS if a != "dyna-q"), *_MODEL_FREE, "lspi"),
+        settings=_FIG56_SETTINGS,
         runs=20,
         quick_settings={**_QUICK, "episodes": 60},
         quick_runs=4,
@@ -569,17 +571,28 @@ FIGURES = (
 )
 
 _MC, _AC, _CP, _ARM, _BI = "fig5.4", "fig5.5", "fig5.6", "fig5.7", "fig5.8"
-_ARM_DYNA_Q = "claim5j-dyna-q"
+_CP_DYNA_Q, _ARM_DYNA_Q = "claim5h-dyna-q", "claim5j-dyna-q"
 
 #: Runs behind claims that no figure shows (``bayesrl claims`` reads them from results/).
 CLAIM_RUNS = (
     Figure(
-        id=_ARM_DYNA_Q,
-        title=f"planar arm (fig5.7's settings): DYNA-Q planning with discount "
-        f"{DYNA_Q_ARM_DISCOUNT} (claim 5j)",
+        id=_CP_DYNA_Q,
+        title=f"cart-pole (fig5.6's settings): DYNA-Q planning with discount "
+        f"{DYNA_Q_PLANNING_DISCOUNT} (claim 5h)",
         experiment="policy-search",
         algorithms=("dyna-q",),
-        settings={**_FIG57_SETTINGS, "dyna_q.q.discount": DYNA_Q_ARM_DISCOUNT},
+        settings={**_FIG56_SETTINGS, "dyna_q.q.discount": DYNA_Q_PLANNING_DISCOUNT},
+        runs=20,
+        quick_settings={**_QUICK, "episodes": 60},
+        quick_runs=4,
+    ),
+    Figure(
+        id=_ARM_DYNA_Q,
+        title=f"planar arm (fig5.7's settings): DYNA-Q planning with discount "
+        f"{DYNA_Q_PLANNING_DISCOUNT} (claim 5j)",
+        experiment="policy-search",
+        algorithms=("dyna-q",),
+        settings={**_FIG57_SETTINGS, "dyna_q.q.discount": DYNA_Q_PLANNING_DISCOUNT},
         runs=20,
         quick_settings={**_QUICK, "episodes": 60},
         quick_runs=4,
@@ -689,11 +702,12 @@ CLAIMS = (
         "MBOA algorithm. [...] After 30 episodes the DYNA-Q algorithm has found a solution "
         "comparable to that of MBOA.",
         metric="cart-pole: return after 1500 episodes; return at 30 episodes",
-        predicate="lspi worse than boa-bbk and mboa; dyna-q comparable to mboa at x=30",
+        predicate="lspi worse than boa-bbk and mboa; dyna-q comparable to mboa at x=30 "
+        f"(dyna-q planning with discount {DYNA_Q_PLANNING_DISCOUNT}, its own run)",
         checks=(
             Check(final(_CP, "lspi"), "worse", final(_CP, "boa-bbk")),
             Check(final(_CP, "lspi"), "worse", final(_CP, "mboa")),
-            Check(at(_CP, "dyna-q", 30), "comparable", at(_CP, "mboa", 30)),
+            Check(at(_CP_DYNA_Q, "dyna-q", 30), "comparable", at(_CP, "mboa", 30)),
         ),
     ),
     Claim(
@@ -721,7 +735,7 @@ CLAIMS = (
         "experience.",
         metric="planar arm: final return; episodes until the solved return",
         predicate="dyna-q's final return comparable to mboa's; its median episodes >= mboa's "
-        f"(dyna-q planning with discount {DYNA_Q_ARM_DISCOUNT}, its own run)",
+        f"(dyna-q planning with discount {DYNA_Q_PLANNING_DISCOUNT}, its own run)",
         checks=(
             Check(final(_ARM_DYNA_Q, "dyna-q"), "comparable", final(_ARM, "mboa")),
             Check(solved_at(_ARM_DYNA_Q, "dyna-q"), ">=", solved_at(_ARM, "mboa")),
