@@ -65,6 +65,47 @@ def test_hpd_draw_and_summaries_on_a_hand_made_posterior() -> None:
     assert h.n_classes == 2 and h.counts.tolist() == [1.0, 1.0]
 
 
+def test_a_class_of_the_hierarchy_is_its_predictive_with_the_mean_integrated_out() -> None:
+    """A new task's M̂ in class c given the draw's assignments and σ²_c: y_1..y_n, y_new are
+    jointly Gaussian (mean m, covariance s²·11ᵀ + σ²I), so its predictive is that Gaussian
+    conditioned on the class's estimates (computed here by conditioning, not by the
+    conjugate update the code uses)."""
+    class_var = np.array([[[[0.04, 0.09], [0.25, 0.01]]]])  # 1 chain, 1 draw, K=2, D=2
+    idata = az.from_dict(
+        posterior={
+            "stick": np.array([[[0.5]]]),
+            "class_mean": np.array([[[[-1.0, 0.5], [2.0, 3.0]]]]),
+            "class_var": class_var,
+            "alpha": np.ones((1, 1)),
+        },
+    )
+    y = np.array([[-1.1, 0.4], [-0.8, 0.7], [-1.3, 0.55], [2.2, 3.05]])  # 3 tasks + 1
+    prior = ClassPrior(
+        mean_loc=np.array([0.0, 1.0]),
+        mean_scale=np.array([1.5, 0.5]),
+        var_shape=np.full(2, 3.0),
+        var_rate=np.full(2, 0.1),
+    )
+    h = Hierarchy.from_draw(idata, y, 0, prior, class_params="predictive")
+    assert h.counts.tolist() == [3.0, 1.0]
+    for k, rows in ((0, y[:3]), (1, y[3:])):
+        for d in range(2):
+            m, s2, v = prior.mean_loc[d], prior.mean_scale[d] ** 2, class_var[0, 0, k, d]
+            n = len(rows)
+            cov = s2 * np.ones((n + 1, n + 1)) + v * np.eye(n + 1)
+            gain = np.linalg.solve(cov[:n, :n], cov[:n, n])
+            mean = m + gain @ (rows[:, d] - m)
+            var = cov[n, n] - gain @ cov[:n, n]
+            assert h.means[k, d] == pytest.approx(mean, rel=1e-10)
+            assert h.variances[k, d] == pytest.approx(var, rel=1e-10)
+            assert h.variances[k, d] > v  # wider than the plug-in by the mean's uncertainty
+    plug = Hierarchy.from_draw(idata, y, 0, prior)  # the default: the thesis's plug-in
+    np.testing.assert_array_equal(plug.means, [[-1.0, 0.5], [2.0, 3.0]])
+    np.testing.assert_array_equal(plug.variances, class_var[0, 0])
+    with pytest.raises(ValueError, match="class_params must be 'predictive' or 'draw', got 'x'"):
+        Hierarchy.from_draw(idata, y, 0, prior, class_params="x")  # type: ignore[arg-type]
+
+
 def _three_classes(per_class: int) -> tuple[np.ndarray, np.ndarray, ClassPrior]:
     """3 well-separated classes in 3 dimensions, ``per_class`` tasks each (seed 11)."""
     rng = np.random.default_rng(11)

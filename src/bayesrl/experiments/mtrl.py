@@ -105,6 +105,10 @@ class MTRLConfig:
     class_rule: Literal["sample", "map"] = "sample"
     """Class of each sampled MDP: drawn from its posterior (Thompson sampling), or the
     posterior mode (map: the thesis's rule, sec. 3.5, used by the thesis figures)."""
+    class_params: Literal["draw", "predictive"] = "draw"
+    """A class of the hierarchy for a new task: the HPD draw's mean and variance plugged in
+    (draw: the thesis's Ψ̂), or the draw's assignments and variances with the class mean
+    integrated out (predictive; ``Hierarchy.from_draw``)."""
     tolerance: float = 0.02
     """Relative gap to the least-cost path's expected return that counts as optimal."""
 
@@ -221,6 +225,7 @@ def run_cell(
         tune=config.tune,
         chains=config.chains,
         sampler=config.sampler,
+        class_params=config.class_params,
     )
     rows: list[tuple[float, float]] = []
     bar = tqdm(
@@ -305,6 +310,7 @@ EXPERIMENT = Experiment(
         "the test MDPs after x training MDPs (uninformed: evaluated once, repeated at each x)"
     ),
     headline=headline,
+    added_keys={"class_params": "draw"},
 )
 
 _QUICK_FIT = {"draws": 150, "tune": 150}

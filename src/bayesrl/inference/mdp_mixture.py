@@ -44,6 +44,8 @@ from bayesrl.utils import FloatArray, IntArray, check_positive_int
 
 #: How a new task's new class enters its class posterior (:meth:`Hierarchy.candidates`).
 NewClass = Literal["predictive", "auxiliary"]
+#: What a class of the hierarchy is for a new task (:meth:`Hierarchy.from_draw`).
+ClassParams = Literal["predictive", "draw"]
 
 # ------------------------------------------------------------------------------ between tasks
 
@@ -539,15 +541,45 @@ class Hierarchy:
         prior: ClassPrior,
         aux_classes: int = 3,
         new_class: NewClass = "predictive",
+        class_params: ClassParams = "draw",
     ) -> Hierarchy:
-        """The occupied classes of one posterior draw; assignments argmax of that draw."""
+        """The occupied classes of one posterior draw; assignments argmax of that draw.
+
+        ``class_params`` says what a class of Ψ̂ is for a new task:
+
+        - ``"draw"`` (the default, the thesis's Ψ̂): the draw's μ_c and σ²_c plugged in.
+        - ``"predictive"``: the draw's assignments and variances σ²_c, with the class mean
+          integrated out. Given them, μ_cd's conditional posterior is Gaussian (prior
+          N(m_d, s²_d), the n_c assigned estimates y_i ~ N(μ_cd, σ²_cd)), so a new task's M̂
+          in class c is N(μ̃_cd, σ²_cd + τ²_cd) with τ²_cd = 1 / (1/s²_d + n_c/σ²_cd) and
+          μ̃_cd = τ²_cd (m_d/s²_d + Σ_i y_id/σ²_cd): the new class's rule (G0's predictive)
+          applied to the occupied classes.
+
+        What the predictive adds: with two or three tasks per class the plug-in leaves out
+        μ_c's uncertainty (τ² ≈ σ²/n_c), so a new task of that class looks too unlike it. In
+        domain 2 the reward evidence then moves the task to the new class, and the agent
+        leaves the class's goal region. The predictive lowered the first-episode cost in
+        7 of 9 seeds, not in all (docs/decisions.md, "Domain 2's transfer falls short of the
+        thesis's: where the cost goes").
+        """
+        if class_params not in ("predictive", "draw"):
+            raise ValueError(f"class_params must be 'predictive' or 'draw', got {class_params!r}")
         p = assignment_probabilities(idata, estimates)[draw]
         c = p.argmax(axis=-1)
         occupied = np.unique(c)
         mean, var = _stack(idata, "class_mean")[draw], _stack(idata, "class_var")[draw]
+        mean, var = mean[occupied], var[occupied]
+        if class_params == "predictive":
+            y = np.asarray(estimates, dtype=float)
+            prior_prec = 1.0 / np.asarray(prior.mean_scale, dtype=float) ** 2
+            counts = np.array([np.sum(c == k) for k in occupied], dtype=float)[:, None]
+            sums = np.array([y[c == k].sum(axis=0) for k in occupied])
+            tau2 = 1.0 / (prior_prec + counts / var)
+            mean = tau2 * (prior_prec * np.asarray(prior.mean_loc, dtype=float) + sums / var)
+            var = var + tau2
         return cls(
-            means=mean[occupied],
-            variances=var[occupied],
+            means=mean,
+            variances=var,
             counts=np.array([np.sum(c == k) for k in occupied], dtype=float),
             alpha=float(_stack(idata, "alpha")[draw]),
             prior=prior,

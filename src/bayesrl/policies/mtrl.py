@@ -43,6 +43,7 @@ from bayesrl.envs.colored_maze import (
     shortest_path_values,
 )
 from bayesrl.inference.mdp_mixture import (
+    ClassParams,
     Hierarchy,
     MixtureFitter,
     NewClass,
@@ -274,6 +275,9 @@ class MTRLLearner:
         truncation, draws, tune, chains, sampler: the hb-mtrl fit
             (:class:`~bayesrl.inference.mdp_mixture.MixtureFitter`, whose defaults these are).
         refit_every: refit after every this many tasks (1: after each task, as alg. 3).
+        class_params: a class of Ψ̂ as the HPD draw's parameters plugged in (default, the
+            thesis's), or as its predictive with the mean integrated out
+            (:meth:`Hierarchy.from_draw`).
     """
 
     agent: str
@@ -286,6 +290,7 @@ class MTRLLearner:
     chains: int = 2
     sampler: Assignments = "marginal"
     refit_every: int = 1
+    class_params: ClassParams = "draw"
     estimates: list[FloatArray] = field(default_factory=list)
     idata: az.InferenceData | None = None
     hierarchy: Hierarchy = field(init=False)
@@ -336,6 +341,7 @@ class MTRLLearner:
             self.prior,
             self.settings.aux_classes,
             self.settings.new_class,
+            self.class_params,
         )
 
     def evaluate(
