@@ -96,3 +96,23 @@ def test_figures() -> None:
         config = apply_settings(MTRLConfig(), {**fig.settings, **fig.quick_settings})
         assert config.n_classes == 4 and config.n_colors == 8
     assert get_figure("fig3.6").settings["size"] == 30
+
+
+def test_class_params_reaches_the_hierarchy(monkeypatch: pytest.MonkeyPatch) -> None:
+    from bayesrl.inference.mdp_mixture import Hierarchy
+
+    seen: list[str] = []
+    original = Hierarchy.from_draw.__func__  # type: ignore[attr-defined]
+
+    def spy(cls, idata, y, draw, prior, aux=3, new="predictive", class_params="draw"):  # type: ignore[no-untyped-def]
+        seen.append(class_params)
+        return original(cls, idata, y, draw, prior, aux, new, class_params)
+
+    monkeypatch.setattr(Hierarchy, "from_draw", classmethod(spy))
+    for value in ("predictive", "draw"):
+        seen.clear()
+        config = apply_settings(MTRLConfig(), {**TINY, "train_tasks": 1, "class_params": value})
+        run_cell(config, "hb-mtrl", np.random.default_rng(0))
+        assert seen == [value]
+    assert MTRLConfig().class_params == "draw"  # the thesis's plug-in Ψ̂
+    assert EXPERIMENT.added_keys["class_params"] == "draw"  # older results resume as they were
