@@ -134,3 +134,43 @@ def test_dyna_q_is_its_own_run_with_a_discounted_plan(
     (claim,) = (c for c in CLAIMS if c.id == claim_id)
     assert set(claim.sources) == {run_id, figure}
     assert run_id in claim_specs()[1]
+
+
+@pytest.mark.parametrize("after_stop", ["incumbent", "carry"])
+def test_online_curve_after_an_early_stop_is_the_kept_policy(
+    monkeypatch: pytest.MonkeyPatch, after_stop: str
+) -> None:
+    """A search that stops early (as BO does at bo.max_policies) runs its kept policy from
+    then on: the online curve's later points are that policy's return on eval_episodes fresh
+    episodes, and the window that straddles the stop mixes the two."""
+    from bayesrl.envs.rollout import evaluate
+    from bayesrl.experiments import policy_search
+
+    def stops_after_25(problem, settings, rng):  # type: ignore[no-untyped-def]
+        for checkpoint in random_search(problem, settings, rng):
+            if checkpoint.episodes > 25:
+                return
+            yield checkpoint
+
+    monkeypatch.setitem(policy_search.LEARNERS, "random-search", (stops_after_25, "random_search"))
+    settings = {"env": "cartpole", "episodes": 50, "eval_every": 10, "value": "online",
+                "gamma": 0.97, "random_search.batch": 4}  # fmt: skip
+    config = _config(**settings, online_after_stop=after_stop)
+    rows = dict(run_cell(config, "random-search", np.random.default_rng(4)).rows)
+    # The same learner and seeds again, by hand: its experience and the policy it keeps.
+    problem = make_problem(_config(**settings))
+    learn_rng, eval_rng = np.random.default_rng(4).spawn(2)
+    last = list(stops_after_25(problem, config.random_search, learn_rng))[-1]
+    returns = problem.core.returns
+    assert last.episodes == 25 and len(returns) == 28  # batches of 4: episodes 25-28 ran
+    np.testing.assert_allclose(rows[20.0], returns[10:20].mean())
+    if after_stop == "carry":  # the code before the key: the last, partial window repeated
+        np.testing.assert_allclose([rows[30.0], rows[40.0], rows[50.0]], returns[20:28].mean())
+        return
+    kept = evaluate(
+        problem.core.core, last.controller, config.eval_episodes, eval_rng,
+        problem.max_steps, problem.gamma,
+    )  # fmt: skip
+    np.testing.assert_allclose(rows[30.0], (returns[20:28].sum() + 2 * kept) / 10)
+    np.testing.assert_allclose([rows[40.0], rows[50.0]], kept)
+    assert kept != pytest.approx(returns[20:28].mean())

@@ -97,6 +97,12 @@ class PolicySearchConfig:
     value: Literal["incumbent", "online"] = "incumbent"
     """Curve value: the recommended policy's return on fresh episodes (incumbent), or the
     mean return of the experience episodes themselves (online: the thesis's curves)."""
+    online_after_stop: Literal["incumbent", "carry"] = "incumbent"
+    """value=online, after a learner stops before the episode budget (BO at
+    bo.max_policies): the episodes it would run from then on are its last recommendation's,
+    so the curve continues with that policy's return on eval_episodes fresh episodes
+    (incumbent). carry repeats the last window of experience instead (the code before this
+    key): a return of exploration episodes, not of the policy kept."""
     bicycle_torque: float = 2.0
     """Bicycle: handlebar torque T of the (±T, 0) actions; 2 is LSPI's, 1 the thesis's
     (sec. 5.3.6: T in {-1, 0, 1}), used by fig5.8."""
@@ -369,7 +375,10 @@ def run_cell(
 
     ``value=incumbent``: the value at x is the mean return of ``eval_episodes`` fresh
     episodes of the policy recommended by the last checkpoint with at most x episodes of
-    experience. ``value=online``: the mean return of experience episodes (x − eval_every, x].
+    experience. ``value=online``: the mean return of experience episodes (x − eval_every, x];
+    episodes past a learner's early stop (BO at ``bo.max_policies``) are those of the policy
+    it keeps, each valued at that policy's mean return on ``eval_episodes`` fresh episodes
+    (``online_after_stop=incumbent``), or the last window is repeated (``carry``).
     """
     problem = make_problem(config)
     recorder = problem.core if isinstance(problem.core, ExperienceRecorder) else None
@@ -379,12 +388,8 @@ def run_cell(
     grid = list(range(config.eval_every, config.episodes + 1, config.eval_every))
     rows: list[tuple[float, float]] = []
 
-    def record(x: int, checkpoint: Checkpoint) -> None:
-        if recorder is not None:
-            window = recorder.returns[max(0, x - config.eval_every) : x]
-            rows.append((float(x), float(window.mean()) if window.size else rows[-1][1]))
-            return
-        value = evaluate(
+    def fresh(checkpoint: Checkpoint) -> float:
+        return evaluate(
             eval_core,
             checkpoint.controller,
             config.eval_episodes,
@@ -392,7 +397,26 @@ def run_cell(
             problem.max_steps,
             problem.gamma,
         )
-        rows.append((float(x), value))
+
+    kept: dict[int, float] = {}  # value=online: the kept policy's return, by checkpoint
+
+    def record(x: int, checkpoint: Checkpoint) -> None:
+        if recorder is None:
+            rows.append((float(x), fresh(checkpoint)))
+            return
+        start = max(0, x - config.eval_every)
+        window = recorder.returns[start:x]
+        missing = (x - start) - window.size  # episodes past the learner's stop
+        if missing and config.online_after_stop == "carry":
+            rows.append((float(x), float(window.mean()) if window.size else rows[-1][1]))
+            return
+        if missing:
+            if id(checkpoint) not in kept:
+                kept[id(checkpoint)] = fresh(checkpoint)
+            total = float(window.sum()) + missing * kept[id(checkpoint)]
+            rows.append((float(x), total / (x - start)))
+            return
+        rows.append((float(x), float(window.mean())))
 
     latest: Checkpoint | None = None
     bar = tqdm(total=config.episodes, desc=algorithm, unit="ep", leave=False, disable=not progress)
@@ -465,12 +489,15 @@ EXPERIMENT = Experiment(
         "arm_dynamics": "forward",
         "bo.bbk_states": "own",
         "bo.bbk_max_states": 1024,
+        "online_after_stop": "carry",
     },
     x_label="episodes of experience",
     value_label="return of the recommended policy",
     value_definition=(
         "value=online: mean return (discounted by gamma) of the experience episodes "
-        "(x - eval_every, x] the algorithm ran (the thesis's curves); value=incumbent: "
+        "(x - eval_every, x] the algorithm ran (the thesis's curves; once a search has "
+        "stopped, as BO does at bo.max_policies, the episodes it runs are its kept policy's, "
+        "valued on eval_episodes fresh episodes); value=incumbent: "
         "mean return (discounted by gamma) of eval_episodes fresh episodes of the policy "
         "the algorithm recommends after x episodes of experience: the incumbent (highest "
         "estimated return so far) for random-search, cma-es and the BO searches, the current "
