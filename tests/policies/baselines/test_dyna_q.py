@@ -194,8 +194,12 @@ def test_hand_features_without_a_hand_model_fail_before_any_episode(rng) -> None
         next(dyna_q(problem, DynaQSettings(model_features="hand"), rng))
 
 
+@pytest.mark.parametrize(
+    ("discount", "advice"),
+    [(1.0, "set dyna_q.q.discount below 1"), (0.99, "lower dyna_q.q.learning_rate")],
+)
 def test_action_values_that_diverge_in_planning_stop_the_run_naming_the_episode(
-    monkeypatch: pytest.MonkeyPatch,
+    monkeypatch: pytest.MonkeyPatch, discount: float, advice: str
 ) -> None:
     """A model predicting rewards near the float limit: the first planning batches drive the
     CMAC's weights to inf and NaN, and the learner stops after that episode with an error
@@ -215,7 +219,9 @@ def test_action_values_that_diverge_in_planning_stop_the_run_naming_the_episode(
     monkeypatch.setattr(dq, "fit_linear_dynamics", lambda *a, **k: Exploding(real_fit(*a, **k)))
     core = CartPoleCore(max_steps=20)
     problem = PolicySearchProblem(core, policy_for(core), episodes=3)
-    settings = DynaQSettings(planning_samples=2000, planning_batch=500)
-    message = re.escape("after episode 1's planning (discount 1.0)")
+    settings = DynaQSettings(
+        planning_samples=2000, planning_batch=500, q=QCMACSettings(discount=discount)
+    )
+    message = re.escape(f"after episode 1's planning (discount {discount}): ") + ".*" + advice
     with pytest.raises(FloatingPointError, match=message):
         list(dyna_q(problem, settings, np.random.default_rng(0)))

@@ -216,12 +216,17 @@ def dyna_q(
                 )  # fmt: skip
             mean_abs_delta = float(np.abs(delta).mean())
             if not np.isfinite(q.weights).all():
+                why = (
+                    "planning bootstraps from the model's next states, and where the model "
+                    "never predicts a terminal state an undiscounted value has no bound; set "
+                    "dyna_q.q.discount below 1"
+                    if qs.discount >= 1.0
+                    else "off-policy TD with a function approximator can diverge at any "
+                    "discount; lower dyna_q.q.learning_rate or dyna_q.planning_samples"
+                )
                 raise FloatingPointError(
                     f"dyna-q: the action values are no longer finite after episode "
-                    f"{episode}'s planning (discount {qs.discount}): planning bootstraps "
-                    "from the model's next states, and where the model never predicts a "
-                    "terminal state an undiscounted value has no bound; set "
-                    "dyna_q.q.discount below 1"
+                    f"{episode}'s planning (discount {qs.discount}): {why}"
                 )
         info = {
             "return": run.ret,
