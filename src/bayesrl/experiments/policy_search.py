@@ -600,30 +600,28 @@ FIGURES = (
 _MC, _AC, _CP, _ARM, _BI = "fig5.4", "fig5.5", "fig5.6", "fig5.7", "fig5.8"
 _CP_DYNA_Q, _ARM_DYNA_Q = "claim5h-dyna-q", "claim5j-dyna-q"
 
+
+def _dyna_q_run(
+    run_id: str, claim: str, domain: str, figure: str, settings: dict[str, Any]
+) -> Figure:
+    """DYNA-Q alone on ``figure``'s settings, planning with DYNA_Q_PLANNING_DISCOUNT."""
+    return Figure(
+        id=run_id,
+        title=f"{domain} ({figure}'s settings): DYNA-Q planning with discount "
+        f"{DYNA_Q_PLANNING_DISCOUNT} (claim {claim})",
+        experiment="policy-search",
+        algorithms=("dyna-q",),
+        settings={**settings, "dyna_q.q.discount": DYNA_Q_PLANNING_DISCOUNT},
+        runs=20,
+        quick_settings={**_QUICK, "episodes": 60},
+        quick_runs=4,
+    )
+
+
 #: Runs behind claims that no figure shows (``bayesrl claims`` reads them from results/).
 CLAIM_RUNS = (
-    Figure(
-        id=_CP_DYNA_Q,
-        title=f"cart-pole (fig5.6's settings): DYNA-Q planning with discount "
-        f"{DYNA_Q_PLANNING_DISCOUNT} (claim 5h)",
-        experiment="policy-search",
-        algorithms=("dyna-q",),
-        settings={**_FIG56_SETTINGS, "dyna_q.q.discount": DYNA_Q_PLANNING_DISCOUNT},
-        runs=20,
-        quick_settings={**_QUICK, "episodes": 60},
-        quick_runs=4,
-    ),
-    Figure(
-        id=_ARM_DYNA_Q,
-        title=f"planar arm (fig5.7's settings): DYNA-Q planning with discount "
-        f"{DYNA_Q_PLANNING_DISCOUNT} (claim 5j)",
-        experiment="policy-search",
-        algorithms=("dyna-q",),
-        settings={**_FIG57_SETTINGS, "dyna_q.q.discount": DYNA_Q_PLANNING_DISCOUNT},
-        runs=20,
-        quick_settings={**_QUICK, "episodes": 60},
-        quick_runs=4,
-    ),
+    _dyna_q_run(_CP_DYNA_Q, "5h", "cart-pole", _CP, _FIG56_SETTINGS),
+    _dyna_q_run(_ARM_DYNA_Q, "5j", "planar arm", _ARM, _FIG57_SETTINGS),
 )
 
 CLAIMS = (
