@@ -481,7 +481,7 @@ EXPERIMENT = Experiment(
     config_cls=PolicySearchConfig,
     algorithms=ALGORITHMS,
     run_cell=run_cell,
-    # Added after committed figure runs (fig5.4-uniform-start, fig5.5) began; these values
+    # Added after committed figure runs began; these values
     # are the code before them, so those runs continue under them (bbk_max_states has no
     # effect with bbk_states=own).
     added_keys={
@@ -490,6 +490,7 @@ EXPERIMENT = Experiment(
         "bo.bbk_states": "own",
         "bo.bbk_max_states": 1024,
         "online_after_stop": "carry",
+        "dyna_q.planning_actions": "uniform",
     },
     x_label="episodes of experience",
     value_label="return of the recommended policy",

@@ -374,9 +374,10 @@ CLAIMS = (
         "advantage over QBD in all domains other than Bicycle. [...] The price that EBC pays "
         "for the improved performance is in computation time, as it is about an order of "
         "magnitude slower.",
-        metric="final MAP return; seconds per query (selection + posterior update)",
-        predicate="ebc not below qbd on acrobot, mountain car and cart-pole; ebc's seconds per "
-        "query >= 5 × qbd's",
+        metric="final MAP return; seconds per query selection (the posterior update that "
+        "follows is the same computation for every strategy)",
+        predicate="ebc not below qbd on acrobot, mountain car and cart-pole; ebc's selection "
+        "seconds >= 5 × qbd's",
         checks=(
             *(
                 Check(final(fig, f"ebc@{env}"), "not below", final(fig, f"qbd@{env}"))
@@ -385,9 +386,9 @@ CLAIMS = (
             ),
             *(
                 Check(
-                    metric(fig, f"ebc@{env}", "seconds_per_query"),
+                    metric(fig, f"ebc@{env}", "select_seconds_mean"),
                     ">=",
-                    metric(fig, f"qbd@{env}", "seconds_per_query"),
+                    metric(fig, f"qbd@{env}", "select_seconds_mean"),
                     5.0,
                 )
                 for env, fig in _PANELS.items()

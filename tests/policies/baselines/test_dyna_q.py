@@ -133,6 +133,60 @@ def test_checkpoints_snapshots_and_determinism() -> None:
         np.testing.assert_array_equal(_weights(c), _weights(d))
 
 
+@pytest.mark.parametrize("mode", ["taken", "uniform"])
+def test_planning_replays_the_actions_taken_at_the_sampled_states(
+    monkeypatch: pytest.MonkeyPatch, mode: str
+) -> None:
+    """Sutton's Dyna-Q plans with "a random action previously taken in S": every planning
+    sample pairs a visited state with the real action taken there. The uniform draw pairs it
+    with either of mountain car's two actions, and disagrees with the real one half the time."""
+    import bayesrl.policies.baselines.dyna_q as dq
+
+    queried: list[tuple[np.ndarray, np.ndarray]] = []  # (s, a) of every planning sample
+    real_fit = dq.fit_linear_dynamics
+
+    class Spy:
+        def __init__(self, model: Any) -> None:
+            self.model = model
+
+        def predict(self, s: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            queried.append((s.copy(), np.asarray(a).copy()))
+            return self.model.predict(s, a)
+
+    taken: dict[bytes, set[float]] = {}  # real (s, a) pairs
+    real_episode = dq.q_learning_episode
+
+    def recording(problem: Any, q: Any, actions: np.ndarray, *args: Any) -> Any:
+        run = real_episode(problem, q, actions, *args)
+        for s, a in zip(run.observations[:-1], actions[run.actions], strict=True):
+            taken.setdefault(s.tobytes(), set()).add(float(a))
+        return run
+
+    monkeypatch.setattr(dq, "fit_linear_dynamics", lambda *a, **k: Spy(real_fit(*a, **k)))
+    monkeypatch.setattr(dq, "q_learning_episode", recording)
+    core = MountainCarCore(max_steps=60)
+    problem = PolicySearchProblem(core, policy_for(core), episodes=3)
+    settings = DynaQSettings(planning_samples=600, planning_batch=200, planning_actions=mode)
+    list(dyna_q(problem, settings, np.random.default_rng(2)))
+    assert len(queried) == 9
+    rows = [
+        (row.tobytes(), float(a))
+        for s, acts in queried
+        for row, a in zip(s, acts.ravel(), strict=True)
+    ]
+    assert len(rows) == 1800
+    agree = np.mean([a in taken[row] for row, a in rows])
+    if mode == "taken":
+        assert agree == 1.0
+    else:
+        # A uniform action agrees with probability |taken(s)| / 2 (the thesis's mountain
+        # car has two actions; a state visited twice may have both).
+        assert core.action_space.n == 2
+        expected = np.mean([len(taken[row]) / 2 for row, _ in rows])
+        assert expected < 0.6
+        assert abs(agree - expected) < 4 * np.sqrt(expected * (1 - expected) / len(rows))
+
+
 @pytest.mark.parametrize("env_id", SINGLE_AGENT_ENV_IDS)
 def test_every_domain_runs_and_the_greedy_controller_is_vectorised(env_id: str, rng) -> None:
     core = make_core(env_id, max_steps=30)
@@ -179,6 +233,7 @@ def test_an_exact_model_solves_mountain_car_in_fewer_real_steps() -> None:
         ({"planning_samples": True}, "planning_samples"),
         ({"planning_batch": 0}, "planning_batch"),
         ({"model_features": "exact"}, "model_features"),
+        ({"planning_actions": "greedy"}, "planning_actions"),
         ({"q": {"n_tilings": 4}}, "q must be a QCMACSettings"),
     ],
 )

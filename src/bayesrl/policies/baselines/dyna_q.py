@@ -46,6 +46,8 @@ from bayesrl.policies.baselines.q_cmac import (
 from bayesrl.policies.learners import Checkpoint, PolicySearchProblem
 from bayesrl.utils import FloatArray, check_choice, check_integer, check_positive_int
 
+PLANNING_ACTIONS = ("uniform", "taken")
+
 
 @dataclass(frozen=True)
 class DynaQSettings:
@@ -67,6 +69,18 @@ class DynaQSettings:
     """Simulated transitions per vectorised planning update (see :func:`planning_update`).
 
     The last batch of an episode takes the remainder of ``planning_samples``."""
+    planning_actions: Literal["uniform", "taken"] = "uniform"
+    """The action of a planning sample: a uniform draw from the action set, or the one taken.
+
+    The thesis says only that planning samples visited states from a dictionary (sec. 5.3.1).
+    ``"uniform"`` asks the linear model about every action at those states, which is what a
+    model that generalises over actions is for (mountain car's exact model solves in two
+    episodes with it). ``"taken"`` is the literal rule of tabular Dyna-Q (Sutton & Barto
+    1998, fig. 9.4: "a random action previously taken in S"); a continuous state is visited
+    once, so planning replays the real (s, a) pairs through the model, on the behaviour's
+    own distribution. Planning with uniform actions is off-policy TD on pairs the behaviour
+    never visits, and on the linear arm it diverges (docs/decisions.md, "DYNA-Q on the arm
+    plans with the actions it took")."""
     model_features: Literal["poor", "hand"] = "poor"
     """Features of the linear model (sec. 5.3.2): poor (generic) or hand (mountain car only).
 
@@ -78,6 +92,7 @@ class DynaQSettings:
             raise ValueError(f"q must be a QCMACSettings, got {self.q!r}")
         check_integer("planning_samples", self.planning_samples, 0)
         check_positive_int("planning_batch", self.planning_batch)
+        check_choice("planning_actions", self.planning_actions, PLANNING_ACTIONS)
         check_choice("model_features", self.model_features, FEATURE_KINDS)
 
 
@@ -152,7 +167,8 @@ def dyna_q(
     2. ``settings.planning_samples`` simulated transitions are drawn in batches of
        ``settings.planning_batch``: states uniformly from the dictionary of past observations
        (every observation at which a real action was taken), actions uniformly from the
-       action set, (s′, r) predicted by the model, s′ terminal where ``core.terminal`` holds;
+       action set or, with ``settings.planning_actions="taken"``, the real action taken at
+       the state, (s′, r) predicted by the model, s′ terminal where ``core.terminal`` holds;
        each batch updates Q by :func:`planning_update`.
 
     Planning does not anneal ε, which counts real steps. ``problem``'s policy class is not
@@ -190,6 +206,7 @@ def dyna_q(
     epsilon = qs.epsilon
     history: list[Trajectories] = []
     visited: list[FloatArray] = []
+    taken: list[NDArray[np.int64]] = []
 
     for episode in range(1, problem.episodes + 1):
         run = q_learning_episode(problem, q, actions, qs, epsilon, rng)
@@ -198,17 +215,24 @@ def dyna_q(
             _episode_record(run.observations, actions[run.actions], run.rewards, run.terminated)
         )
         visited.append(run.observations[:-1])
+        taken.append(np.asarray(run.actions, dtype=np.int64))
 
         mean_abs_delta = 0.0
         if settings.planning_samples > 0:
             model = fit_linear_dynamics(history, core, features)
             states = np.concatenate(visited)
+            state_actions = np.concatenate(taken)
             remaining = settings.planning_samples
             while remaining > 0:
                 size = min(settings.planning_batch, remaining)
                 remaining -= size
-                s = states[rng.integers(len(states), size=size)]
-                b = rng.integers(n_actions, size=size)
+                index = rng.integers(len(states), size=size)
+                s = states[index]
+                b = (
+                    state_actions[index]
+                    if settings.planning_actions == "taken"
+                    else rng.integers(n_actions, size=size)
+                )
                 s_next, r = model.predict(s, actions[b])
                 delta = planning_update(
                     q, coder(s), b, r, coder(s_next), core.terminal(s_next),
