@@ -249,6 +249,7 @@ def test_hand_features_without_a_hand_model_fail_before_any_episode(rng) -> None
         next(dyna_q(problem, DynaQSettings(model_features="hand"), rng))
 
 
+@pytest.mark.filterwarnings("ignore:invalid value encountered:RuntimeWarning")  # the NaNs
 @pytest.mark.parametrize(
     ("discount", "advice"),
     [(1.0, "set dyna_q.q.discount below 1"), (0.99, "lower dyna_q.q.learning_rate")],
