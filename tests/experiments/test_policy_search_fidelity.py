@@ -107,19 +107,20 @@ def test_fig57_runs_the_thesis_linear_arm_with_its_own_solved_return() -> None:
 
 
 @pytest.mark.parametrize(
-    ("figure", "run_id", "claim_id"),
+    ("figure", "run_id", "claim_id", "planning_actions"),
     [
-        ("fig5.6", "claim5h-dyna-q", "5h"),
-        ("fig5.7", "claim5j-dyna-q", "5j"),
+        ("fig5.6", "claim5h-dyna-q", "5h", "uniform"),
+        ("fig5.7", "claim5j-dyna-q", "5j", "taken"),
     ],
 )
 def test_dyna_q_is_its_own_run_with_a_discounted_plan(
-    figure: str, run_id: str, claim_id: str
+    figure: str, run_id: str, claim_id: str, planning_actions: str
 ) -> None:
     # Undiscounted planning on fig5.6's cart-pole and fig5.7's arm overflows (the model never
     # terminates), so `reproduce` does not run dyna-q there; the claim reads it from its own
-    # run, the figure's settings with a planning discount of 0.99, and the rest from the
-    # figure.
+    # run, the figure's settings with a planning discount of 0.99 (and on the arm, where
+    # planning with uniform actions diverges at 0.99 too, the actions it took), and the rest
+    # from the figure.
     from bayesrl.experiments.claims import claim_specs
     from bayesrl.experiments.policy_search import CLAIM_RUNS, CLAIMS, DYNA_Q_PLANNING_DISCOUNT
 
@@ -127,10 +128,14 @@ def test_dyna_q_is_its_own_run_with_a_discounted_plan(
     assert "dyna-q" not in fig.algorithms and "mboa" in fig.algorithms
     (run,) = (r for r in CLAIM_RUNS if r.id == run_id)
     assert run.algorithms == ("dyna-q",) and run.runs == fig.runs
-    assert {k: v for k, v in run.settings.items() if k != "dyna_q.q.discount"} == fig.settings
+    departures = {"dyna_q.q.discount", "dyna_q.planning_actions"}
+    assert {k: v for k, v in run.settings.items() if k not in departures} == fig.settings
     config = _config(**run.settings)
     assert config.dyna_q.q.discount == DYNA_Q_PLANNING_DISCOUNT == 0.99
-    assert _config(**fig.settings).dyna_q.q.discount == 1.0
+    assert config.dyna_q.planning_actions == planning_actions
+    default = _config(**fig.settings).dyna_q
+    assert (default.q.discount, default.planning_actions) == (1.0, "uniform")
+    assert f"discount={DYNA_Q_PLANNING_DISCOUNT}" in run.title
     (claim,) = (c for c in CLAIMS if c.id == claim_id)
     assert set(claim.sources) == {run_id, figure}
     assert run_id in claim_specs()[1]

@@ -527,6 +527,11 @@ _FIG56_SETTINGS = {"env": "cartpole", "episodes": 1500, "eval_every": 10, "value
 #: values overflowed within a cell of each figure (docs/decisions.md, "DYNA-Q on the
 #: cart-pole and the linear arm plans with discount 0.99"). 0.99 is the discount LSPI uses.
 DYNA_Q_PLANNING_DISCOUNT = 0.99
+#: On fig5.7's arm DYNA-Q also plans with the actions it took (``dyna_q.planning_actions``).
+#: With uniform actions its CMAC weights diverge at discount 0.99 too, and at learning rate
+#: 0.1 as well, only later (docs/decisions.md, "DYNA-Q on the arm plans with the actions it
+#: took"); the cart-pole ran its 1500 episodes with uniform actions.
+ARM_DYNA_Q_PLANNING_ACTIONS = "taken"
 
 FIGURES = (
     Figure(
@@ -603,26 +608,41 @@ _CP_DYNA_Q, _ARM_DYNA_Q = "claim5h-dyna-q", "claim5j-dyna-q"
 
 
 def _dyna_q_run(
-    run_id: str, claim: str, domain: str, figure: str, settings: dict[str, Any]
+    run_id: str,
+    claim: str,
+    domain: str,
+    figure: str,
+    settings: dict[str, Any],
+    departures: dict[str, Any],
 ) -> Figure:
-    """DYNA-Q alone on ``figure``'s settings, planning with DYNA_Q_PLANNING_DISCOUNT."""
+    """DYNA-Q alone on ``figure``'s settings plus ``departures``, its planning settings that
+    differ from the thesis's (each one where the thesis's diverged in a measured run)."""
+    told = ", ".join(f"{key.removeprefix('dyna_q.')}={value}" for key, value in departures.items())
     return Figure(
         id=run_id,
-        title=f"{domain} ({figure}'s settings): DYNA-Q planning with discount "
-        f"{DYNA_Q_PLANNING_DISCOUNT} (claim {claim})",
+        title=f"{domain} ({figure}'s settings): DYNA-Q planning with {told} (claim {claim})",
         experiment="policy-search",
         algorithms=("dyna-q",),
-        settings={**settings, "dyna_q.q.discount": DYNA_Q_PLANNING_DISCOUNT},
+        settings={**settings, **departures},
         runs=20,
         quick_settings={**_QUICK, "episodes": 60},
         quick_runs=4,
     )
 
 
+_DISCOUNTED = {"dyna_q.q.discount": DYNA_Q_PLANNING_DISCOUNT}
+
 #: Runs behind claims that no figure shows (``bayesrl claims`` reads them from results/).
 CLAIM_RUNS = (
-    _dyna_q_run(_CP_DYNA_Q, "5h", "cart-pole", _CP, _FIG56_SETTINGS),
-    _dyna_q_run(_ARM_DYNA_Q, "5j", "planar arm", _ARM, _FIG57_SETTINGS),
+    _dyna_q_run(_CP_DYNA_Q, "5h", "cart-pole", _CP, _FIG56_SETTINGS, _DISCOUNTED),
+    _dyna_q_run(
+        _ARM_DYNA_Q,
+        "5j",
+        "planar arm",
+        _ARM,
+        _FIG57_SETTINGS,
+        {**_DISCOUNTED, "dyna_q.planning_actions": ARM_DYNA_Q_PLANNING_ACTIONS},
+    ),
 )
 
 CLAIMS = (
@@ -761,7 +781,8 @@ CLAIMS = (
         "experience.",
         metric="planar arm: final return; episodes until the solved return",
         predicate="dyna-q's final return comparable to mboa's; its median episodes >= mboa's "
-        f"(dyna-q planning with discount {DYNA_Q_PLANNING_DISCOUNT}, its own run)",
+        f"(dyna-q planning with discount {DYNA_Q_PLANNING_DISCOUNT} and the actions it took, "
+        "its own run)",
         checks=(
             Check(final(_ARM_DYNA_Q, "dyna-q"), "comparable", final(_ARM, "mboa")),
             Check(solved_at(_ARM_DYNA_Q, "dyna-q"), ">=", solved_at(_ARM, "mboa")),
