@@ -35,7 +35,15 @@ Part 4 — are the posteriors unimodal? Four chains of the default sampler on th
 Random queries, banks of 16 and 64 trajectories per query) and cart-pole (20): R-hat, ESS and
 each chain's mean bank log-likelihood. Part 5 — a candidate measured and not adopted:
 nutpie on θ whitened by the previous posterior's mean and covariance, 100 tuning steps and a
-diagonal mass matrix, against the default on the same banks.
+diagonal mass matrix, against the default on the same banks. Part 6 — is the information
+in the answers? No sampler: for n Random queries on mountain car and cart-pole, the exact
+log-likelihood (8 fresh simulations per policy and query, sec. 6.2.2) of 1000 prior draws;
+the returns of the five with the highest log posterior, against the prior's random policies
+and the expert; on cart-pole also policies along the bang-bang target's gains at logit
+contrast c (``tests/policies/test_preference.py`` builds the same), and cart-pole again with
+an expert answering from the softmax at c = 8; and the median gap |d_j − d_i| the expert sees
+over 200 Random queries, against σ_r. ``python
+benchmarks/bench_preference.py information`` runs part 6 alone.
 
 The last line is the target cell: the QBD/PairwiseGP seconds-per-query ratio at 50 (bar 3).
 
@@ -428,8 +436,112 @@ def whitened_candidate() -> None:
                 )
 
 
+def _along_target(domain: Any, contrast: float) -> FloatArray:
+    """Cart-pole: the softmax policy whose push-right minus push-left logits lie along the
+    target's gains (state_feedback) on the policy's features, at norm ``contrast``."""
+    import bayesrl.envs.cartpole as cp
+
+    direction = np.array([1.0, 2.0, 30.0, 5.0]) * cp.FEATURE_SCALES[domain.core.feature_scale]
+    direction /= np.linalg.norm(direction)
+    theta = np.zeros((3, 4))
+    theta[2], theta[0] = contrast / 2 * direction, -contrast / 2 * direction
+    return theta.ravel()
+
+
+def _exact_log_lik(
+    domain: Any,
+    expert: AutomatedExpert,
+    thetas: FloatArray,
+    queries: list,
+    ys: np.ndarray,
+    rng: np.random.Generator,
+) -> FloatArray:
+    """log P(D | θ) of eq. 6.1 for each row of ``thetas``, d by 8 fresh simulations."""
+    from scipy.special import log_ndtr
+
+    from bayesrl.inference.preference_bank import simulated_dissimilarity
+
+    d_i, d_j = simulated_dissimilarity(domain.bank_spec, thetas, queries, 8, rng)
+    sign = np.where(ys == 1, 1.0, -1.0)
+    return np.asarray(log_ndtr(sign * (d_j - d_i) / expert.sigma_r).sum(axis=1))
+
+
+def information(
+    draws: int = 1000,
+    sizes: tuple[int, ...] = (20, 60, 100),
+    cases: tuple[tuple[str, float | None], ...] = (
+        ("mountain-car", None),
+        ("cartpole", None),
+        ("cartpole", 8.0),
+    ),
+) -> None:
+    """Part 6: do the policies the exact posterior favours perform, without any sampler?
+
+    ``cases`` are (domain, c): c None keeps the domain's expert; a number makes cart-pole's
+    expert answer from the softmax policy along its target's gains at contrast c (a target
+    inside the learner's policy class) instead of the bang-bang target.
+    """
+    from bayesrl.models.policy import parametric_controller
+    from bayesrl.policies.preference.domains import (
+        evaluate_policy,
+        random_policy_return,
+        target_return,
+    )
+
+    print("\n== part 6: the exact posterior's best prior draws (no sampler)")
+    print(
+        f"{'domain, expert':<22}{'n':>4}  {'log lik max, 99%':>17}  top 5 by log posterior: return"
+    )
+    sigma = QuerySettings().prior_sigma
+    for name, contrast in cases:
+        domain = make_domain(name)
+        if contrast is not None:
+            theta = _along_target(domain, contrast)
+            target = parametric_controller(domain.policy, theta, domain.core)
+            domain = replace(domain, target=target)
+        label = f"{name}, {'target' if contrast is None else f'softmax c={contrast:.0f}'}"
+        expert = AutomatedExpert(domain)
+        rng = np.random.default_rng(0)
+        thetas = sigma * rng.standard_normal((draws, domain.policy.dim))
+        log_prior = -0.5 * (thetas**2).sum(axis=1) / sigma**2
+        for n in sizes:
+            queries, ys, _ = answered(domain, n, np.random.default_rng(1))
+            ll = _exact_log_lik(domain, expert, thetas, queries, ys, rng)
+            top = np.argsort(ll + log_prior)[::-1][:5]
+            rets = [evaluate_policy(domain, thetas[i], 4, np.random.default_rng(2)) for i in top]
+            print(
+                f"{label:<22}{n:>4}  {ll.max():>8.1f} {np.quantile(ll, 0.99):>8.1f}  "
+                + " ".join(f"{r:7.1f}" for r in rets)
+                + f"  ({load()})"
+            )
+            if name != "cartpole":
+                continue
+            for c in (4.0, 8.0, 16.0):
+                theta = _along_target(domain, c)
+                lp = -0.5 * float(theta @ theta) / sigma**2
+                ll_c = _exact_log_lik(domain, expert, theta[None], queries, ys, rng)[0]
+                ret = evaluate_policy(domain, theta, 4, np.random.default_rng(2))
+                print(
+                    f"{'':<26}  along the target's gains, c = {c:>2.0f}: log lik {ll_c:7.1f}, "
+                    f"log prior {lp:6.1f}, return {ret:6.1f}"
+                )
+        queries, _, _ = answered(domain, 200, np.random.default_rng(3))
+        gaps = [abs(np.subtract(*expert.dissimilarity(q, rng))) for q in queries]
+        print(
+            f"  {label}: expert {target_return(domain, 8, rng):.1f}, the prior's random "
+            f"policies {random_policy_return(domain, 8, rng):.1f}; median |d_j - d_i| of 200 "
+            f"Random queries {np.median(gaps):.1f} (sigma_r {expert.sigma_r:g})"
+        )
+
+
 def main() -> None:
+    import sys
+
     import torch
+
+    if sys.argv[1:] == ["information"]:
+        information()
+        return
 
     torch.set_num_threads(1)  # as in every cell (docs/decisions.md); the sampler uses one core
     ratio_at_50, quality = time_per_query()
@@ -437,6 +549,7 @@ def main() -> None:
     smc_against_default_at_50()
     modes()
     whitened_candidate()
+    information()
     ok = all(r <= BAR_R_HAT and e >= BAR_ESS for _, r, e in quality)
     print(
         "default posterior at 10/50/100 queries: "
