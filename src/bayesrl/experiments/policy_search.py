@@ -481,9 +481,8 @@ EXPERIMENT = Experiment(
     config_cls=PolicySearchConfig,
     algorithms=ALGORITHMS,
     run_cell=run_cell,
-    # Added after committed figure runs began; these values
-    # are the code before them, so those runs continue under them (bbk_max_states has no
-    # effect with bbk_states=own).
+    # Added after committed figure runs began; these values are the code before them, so
+    # those runs continue under them (bbk_max_states has no effect with bbk_states=own).
     added_keys={
         "mountain_car_start": "uniform",
         "arm_dynamics": "forward",
