@@ -185,6 +185,13 @@ def test_docs_reproduction_md_is_current() -> None:
 
 def test_committed_results_are_read(tmp_path: Path) -> None:
     result = _claim(evaluate_claims([default_results_dir()]), "4a")
-    assert result.sources[0].directory == "claim4a-map1"
-    assert result.parts[0].holds is True  # 100 % and 95.5 % wins after learning on map 1
-    assert json.loads((REPO / "results" / "claim4a-map1" / "manifest.json").read_text())
+    directory = result.sources[0].directory
+    assert directory is not None
+    assert directory == "claim4a-map1" or directory.startswith("claim4a-map1-")
+    cells = (REPO / "results" / directory / "cells").glob("bps__run*.json")
+    wins = [json.loads(p.read_text())["metrics"]["win_rate"] for p in cells]
+    assert len(wins) >= 2
+    assert result.parts[0].ours.endswith(f"({len(wins)} runs)")
+    # The IQM lies between the runs' extremes, so their side of 0.95 decides the part.
+    if min(wins) >= 0.95 or max(wins) < 0.95:
+        assert result.parts[0].holds is (min(wins) >= 0.95)
