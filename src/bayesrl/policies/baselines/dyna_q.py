@@ -74,13 +74,12 @@ class DynaQSettings:
 
     The thesis says only that planning samples visited states from a dictionary (sec. 5.3.1).
     ``"uniform"`` asks the linear model about every action at those states, which is what a
-    model that generalises over actions is for (mountain car's exact model solves in two
-    episodes with it). ``"taken"`` is the literal rule of tabular Dyna-Q (Sutton & Barto
-    1998, fig. 9.4: "a random action previously taken in S"); a continuous state is visited
-    once, so planning replays the real (s, a) pairs through the model, on the behaviour's
-    own distribution. Planning with uniform actions is off-policy TD on pairs the behaviour
-    never visits, and on the linear arm it diverges (docs/decisions.md, "DYNA-Q on the arm
-    plans with the actions it took")."""
+    model that generalises over actions is for. ``"taken"`` is the literal rule of tabular
+    Dyna-Q (Sutton & Barto 1998, fig. 9.4: "a random action previously taken in S"); a
+    continuous state is visited once, so planning replays the real (s, a) pairs through the
+    model, on the behaviour's own distribution. Planning with uniform actions is off-policy
+    TD on pairs the behaviour never visits, and on the linear arm it diverges
+    (docs/decisions.md, "DYNA-Q on the arm plans with the actions it took")."""
     model_features: Literal["poor", "hand"] = "poor"
     """Features of the linear model (sec. 5.3.2): poor (generic) or hand (mountain car only).
 
