@@ -252,7 +252,10 @@ def test_hand_features_without_a_hand_model_fail_before_any_episode(rng) -> None
 @pytest.mark.filterwarnings("ignore:invalid value encountered:RuntimeWarning")  # the NaNs
 @pytest.mark.parametrize(
     ("discount", "advice"),
-    [(1.0, "set dyna_q.q.discount below 1"), (0.99, "lower dyna_q.q.learning_rate")],
+    [
+        (1.0, "set dyna_q.q.discount below 1"),
+        (0.99, r"dyna_q\.planning_actions=taken\), or lower dyna_q\.q\.learning_rate"),
+    ],
 )
 def test_action_values_that_diverge_in_planning_stop_the_run_naming_the_episode(
     monkeypatch: pytest.MonkeyPatch, discount: float, advice: str

@@ -245,7 +245,14 @@ def dyna_q(
                     "dyna_q.q.discount below 1"
                     if qs.discount >= 1.0
                     else "off-policy TD with a function approximator can diverge at any "
-                    "discount; lower dyna_q.q.learning_rate or dyna_q.planning_samples"
+                    "discount; "
+                    + (
+                        "plan with the actions taken (dyna_q.planning_actions=taken), or "
+                        if settings.planning_actions == "uniform"
+                        else ""
+                    )
+                    + "lower dyna_q.q.learning_rate or dyna_q.planning_samples, which on the "
+                    "arm only slowed the growth"
                 )
                 raise FloatingPointError(
                     f"dyna-q: the action values are no longer finite after episode "
