@@ -441,7 +441,7 @@ def _along_target(domain: Any, contrast: float) -> FloatArray:
     target's gains (state_feedback) on the policy's features, at norm ``contrast``."""
     import bayesrl.envs.cartpole as cp
 
-    direction = np.array([1.0, 2.0, 30.0, 5.0]) * cp.FEATURE_SCALES[domain.core.feature_scale]
+    direction = cp.REFERENCE_GAINS * cp.FEATURE_SCALES[domain.core.feature_scale]
     direction /= np.linalg.norm(direction)
     theta = np.zeros((3, 4))
     theta[2], theta[0] = contrast / 2 * direction, -contrast / 2 * direction

@@ -56,14 +56,18 @@ def cartpole_features(obs: FloatArray, scale: FloatArray = FEATURE_SCALE) -> Flo
     return np.asarray(obs, dtype=np.float64) / scale
 
 
+#: The reference controller's gains on (x, ẋ, ω, ω̇), in newtons per unit of each
+#: (:func:`state_feedback`).
+REFERENCE_GAINS = np.array([1.0, 2.0, 30.0, 5.0])
+
+
 def state_feedback(obs: FloatArray, force_bound: float = 5.0) -> FloatArray:
     """The reference controller: F = 1·x + 2·ẋ + 30·ω + 5·ω̇ newtons, as the action F / F_max.
 
     The positive position gains are the non-minimum-phase sign: to bring the cart back the
     controller first lets the pole lean towards the centre.
     """
-    gains = np.array([1.0, 2.0, 30.0, 5.0])
-    return np.clip(obs[:, :4] @ gains / force_bound, -1.0, 1.0)[:, None]
+    return np.clip(obs[:, :4] @ REFERENCE_GAINS / force_bound, -1.0, 1.0)[:, None]
 
 
 class CartPoleCore(ScalarCore):
