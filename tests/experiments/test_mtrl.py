@@ -101,18 +101,27 @@ def test_figures() -> None:
 def test_class_params_reaches_the_hierarchy(monkeypatch: pytest.MonkeyPatch) -> None:
     from bayesrl.inference.mdp_mixture import Hierarchy
 
-    seen: list[str] = []
+    seen: list[tuple[str, bool]] = []
     original = Hierarchy.from_draw.__func__  # type: ignore[attr-defined]
 
-    def spy(cls, idata, y, draw, prior, aux=3, new="predictive", class_params="draw"):  # type: ignore[no-untyped-def]
-        seen.append(class_params)
-        return original(cls, idata, y, draw, prior, aux, new, class_params)
+    def spy(  # type: ignore[no-untyped-def]
+        cls, idata, y, draw, prior, aux=3, new="predictive", class_params="draw", estimate_var=None
+    ):
+        seen.append((class_params, estimate_var is not None))
+        if estimate_var is not None:  # the measurements' variances, one row per task
+            assert estimate_var.shape == y.shape and np.all(estimate_var >= 0)
+        return original(cls, idata, y, draw, prior, aux, new, class_params, estimate_var)
 
     monkeypatch.setattr(Hierarchy, "from_draw", classmethod(spy))
-    for value in ("predictive", "draw"):
+    for value, measured in (("predictive", False), ("draw", False), ("draw", True)):
         seen.clear()
-        config = apply_settings(MTRLConfig(), {**TINY, "train_tasks": 1, "class_params": value})
+        config = apply_settings(
+            MTRLConfig(),
+            {**TINY, "train_tasks": 1, "class_params": value, "measurement_error": measured},
+        )
         run_cell(config, "hb-mtrl", np.random.default_rng(0))
-        assert seen == [value]
+        assert seen == [(value, measured)]
     assert MTRLConfig().class_params == "draw"  # the thesis's plug-in Ψ̂
+    assert MTRLConfig().measurement_error is False  # and its estimates taken as exact
     assert EXPERIMENT.added_keys["class_params"] == "draw"  # older results resume as they were
+    assert EXPERIMENT.added_keys["measurement_error"] is False

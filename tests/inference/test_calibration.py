@@ -169,6 +169,34 @@ def test_mixture_posterior_is_calibrated(mixture_sbc: Simulations) -> None:
         assert result.calibrated(LEVEL), (name, result.chi2_p_min, result.ks_p_min)
 
 
+def test_measurement_error_mixture_posterior_is_calibrated() -> None:
+    """SBC of the measurement-error model: the same 4 tasks and K = 3, each task's estimate
+    drawn with a known variance V_i added to its class's (from none to 1000 E[σ²], the
+    range of a weight a training task excited often, rarely, or never), fitted with
+    ``estimate_var`` through the same ``MixtureFitter`` path."""
+    noise = np.array([[0.0], [0.25], [1.0], [500.0]])
+    simulate = mixture_simulator(MIXTURE_PRIOR, MIXTURE_TASKS, MIXTURE_K, estimate_var=noise)
+    fitter = MixtureFitter(MIXTURE_PRIOR, truncation=MIXTURE_K, draws=40, tune=40)
+    sims = simulation_based_calibration(
+        simulate, mixture_fitter(fitter), n_sims=8, n_draws=MIXTURE_L, seed=2013
+    )
+    assert "estimate_var" in fitter.model.named_vars  # type: ignore[union-attr]
+    for name, r in sims.ranks().items():
+        result = uniformity(r, MIXTURE_L, bins=5)
+        assert result.calibrated(LEVEL), (name, result.chi2_p_min, result.ks_p_min)
+    # The negative control: the thesis's model, the same data taken as exact. The task
+    # whose estimate is noisy looks like its own, wide class: the tasks' class
+    # log-variances are biased (p ≈ 1e-5 here).
+    plain = mixture_fitter(MixtureFitter(MIXTURE_PRIOR, truncation=MIXTURE_K, draws=40, tune=40))
+    exact = simulation_based_calibration(
+        simulate, lambda data, seed: plain(data[0], seed), 8, MIXTURE_L, seed=2013
+    )
+    result = uniformity(exact.ranks()["task_log_var"], MIXTURE_L, 5)
+    assert not result.calibrated(LEVEL), (result.chi2_p_min, result.ks_p_min)
+    with pytest.raises(ValueError, match=r"estimate_var must be n_tasks x D = \(4, 1\)"):
+        mixture_simulator(MIXTURE_PRIOR, MIXTURE_TASKS, MIXTURE_K, estimate_var=noise[:2])
+
+
 def test_mixture_sbc_rejects_a_sampler_off_by_one_posterior_sd(mixture_sbc: Simulations) -> None:
     """The per-task means shifted by one posterior sd fail (p ≈ 1e-5 at 8 simulations).
 

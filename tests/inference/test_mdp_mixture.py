@@ -102,7 +102,8 @@ def test_a_class_of_the_hierarchy_is_its_predictive_with_the_mean_integrated_out
     plug = Hierarchy.from_draw(idata, y, 0, prior)  # the default: the thesis's plug-in
     np.testing.assert_array_equal(plug.means, [[-1.0, 0.5], [2.0, 3.0]])
     np.testing.assert_array_equal(plug.variances, class_var[0, 0])
-    with pytest.raises(ValueError, match="class_params must be 'predictive' or 'draw', got 'x'"):
+    message = "class_params must be 'predictive', 'draw' or 'posterior', got 'x'"
+    with pytest.raises(ValueError, match=message):
         Hierarchy.from_draw(idata, y, 0, prior, class_params="x")  # type: ignore[arg-type]
 
 
@@ -281,3 +282,64 @@ def test_two_chains_converge_on_well_separated_classes() -> None:
     conditional_mean = (prior.alpha_shape + 5) / (prior.alpha_rate + t.sum(-1))
     alpha = idata.posterior["alpha"].values
     assert abs(alpha.mean() - conditional_mean.mean()) < 4 * alpha.std() / np.sqrt(alpha.size)
+
+
+def test_a_dimension_measured_with_no_information_keeps_g0() -> None:
+    """Six tasks that agree exactly in dimension 1, through the measurement-error model with
+    V = 10⁶ E[σ²] there: the data say nothing about that dimension, so the class's variance
+    keeps G0's Inv-Gamma (E[log σ²] = log b − ψ(a)). The thesis's model, fed the same
+    numbers as exact, narrows it (about ψ(a + 3) − ψ(a) = 1.08 lower); dimension 0, measured
+    exactly in both, agrees between them."""
+    prior = ClassPrior.from_niw(2, mean_loc=0.0, kappa=1.0, iw_scale=1.0, iw_dof=3.0)
+    rng = np.random.default_rng(4)
+    y = np.column_stack([rng.normal(0.3, 0.5, 6), np.zeros(6)])
+    noise = np.column_stack([np.zeros(6), np.full(6, 1e6 * prior.expected_var()[1])])
+    prior_log_var = np.log(prior.var_rate[1]) - float(polygamma(0, prior.var_shape[1]))
+
+    def task_log_var(idata: az.InferenceData, noise: np.ndarray | None) -> np.ndarray:
+        """E[log σ²_{c_i}] per draw and dimension, over the tasks' assignment probabilities
+        (label-invariant)."""
+        probs = assignment_probabilities(idata, y, noise)  # draws x tasks x K
+        log_var = np.log(idata.posterior["class_var"].values.reshape(len(probs), -1, 2))
+        return np.asarray(np.einsum("sik,skd->sd", probs, log_var) / y.shape[0])
+
+    measured = MixtureFitter(prior, truncation=3, draws=500, tune=300)
+    with_noise = task_log_var(measured.fit(y, seed=3, estimate_var=noise), noise)
+    plain = task_log_var(MixtureFitter(prior, truncation=3, draws=500, tune=300).fit(y, 3), None)
+    assert abs(with_noise[:, 1].mean() - prior_log_var) < 0.3, with_noise[:, 1].mean()
+    assert plain[:, 1].mean() < prior_log_var - 0.5, plain[:, 1].mean()
+    assert abs(with_noise[:, 0].mean() - plain[:, 0].mean()) < 0.3
+    with pytest.raises(ValueError, match="estimate_var must be given on every fit or on none"):
+        measured.fit(y, seed=4)
+
+
+def test_a_class_of_the_hierarchy_integrated_over_every_draw() -> None:
+    """class_params="posterior" on two hand-made draws, the second with its labels swapped:
+    the moments over the class's tasks and both draws, by hand, whatever the labels."""
+    prior = ClassPrior.from_niw(1, mean_loc=0.0, kappa=1.0, iw_scale=1.0, iw_dof=3.0)
+    y = np.array([[-2.0], [-2.2], [3.0]])
+    mean = np.array([[-2.0, 3.0], [3.2, -1.8]])  # draws x K (D = 1)
+    var = np.array([[0.1, 0.2], [0.3, 0.05]])
+    idata = az.from_dict(
+        posterior={
+            "stick": np.array([[[0.6], [0.4]]]),
+            "class_mean": mean[None, :, :, None],
+            "class_var": var[None, :, :, None],
+            "alpha": np.ones((1, 2)),
+        },
+    )
+    probs = assignment_probabilities(idata, y)  # near one-hot: classes far apart
+    h = Hierarchy.from_draw(idata, y, 0, prior, class_params="posterior")
+    assert h.counts.tolist() == [2.0, 1.0]
+    for row, tasks in enumerate(([0, 1], [2])):
+        first = second = 0.0
+        for s in range(2):
+            for i in tasks:
+                first += probs[s, i] @ mean[s]
+                second += probs[s, i] @ (mean[s] ** 2 + var[s])
+        first, second = first / (2 * len(tasks)), second / (2 * len(tasks))
+        assert h.means[row, 0] == pytest.approx(first, rel=1e-12)
+        assert h.variances[row, 0] == pytest.approx(second - first**2, rel=1e-12)
+    # Tasks 0, 1 sit with class 0 in draw 0 and class 1 in draw 1: (−2.0, 0.1) and (−1.8, 0.05).
+    assert h.means[0, 0] == pytest.approx(-1.9, abs=1e-3)
+    assert h.variances[0, 0] == pytest.approx(0.075 + 0.01, abs=1e-3)

@@ -111,6 +111,24 @@ def test_goal_and_class_posterior_against_enumeration() -> None:
         np.testing.assert_allclose(post.goal_posterior(c), joint[c] / joint[c].sum(), rtol=1e-9)
 
 
+def test_measurement_is_what_the_rewards_alone_say() -> None:
+    """With one-hot features (QᵀQ diagonal) the measurement is exact: z_d is the mean reward
+    of the steps with feature d, V_d = σ²/n_d; an unexcited feature carries no information
+    (G0's mean, a variance 10⁶ times G0's)."""
+    dim, sigma = 3, 0.2
+    prior = _prior(dim)
+    post = TaskPosterior(Hierarchy.uninformed(prior), sigma, np.random.default_rng(0))
+    rng = np.random.default_rng(2)
+    rewards = {0: rng.normal(-0.3, sigma, 5), 1: rng.normal(-0.9, sigma, 2)}
+    for d, r in rewards.items():
+        post.observe(np.tile(np.eye(dim)[d], (len(r), 1)), r)
+    value, variance = post.measurement()
+    np.testing.assert_allclose(value[:2], [rewards[0].mean(), rewards[1].mean()], rtol=1e-9)
+    np.testing.assert_allclose(variance[:2], [sigma**2 / 5, sigma**2 / 2], rtol=1e-9)
+    g0_var = Hierarchy.uninformed(prior).variances[0, 2]
+    assert value[2] == prior.mean_loc[2] and variance[2] == pytest.approx(1e6 * g0_var)
+
+
 def test_observe_rejects_bad_shapes() -> None:
     post = TaskPosterior(_hierarchy(3), 0.1, np.random.default_rng(0))
     with pytest.raises(ValueError, match="features"):

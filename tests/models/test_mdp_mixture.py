@@ -15,6 +15,7 @@ from bayesrl.models.mdp_mixture import (
     collapsed_hazard_logp,
     concentration_posterior,
     diagonal_mixture_logp,
+    measured_mixture_logp,
     stick_breaking,
 )
 
@@ -91,6 +92,59 @@ def test_mixture_logp_against_scipy() -> None:
     np.testing.assert_allclose(diagonal_mixture_logp(y, weights, mean, var).eval(), expected)
 
 
+def test_measured_mixture_logp_against_scipy() -> None:
+    """Each task's measurement variance V_i adds to every class's variance; V = 0 is the
+    plain mixture."""
+    rng = np.random.default_rng(1)
+    y = rng.normal(size=(4, 2))
+    weights = np.array([0.6, 0.4])
+    mean = rng.normal(size=(2, 2))
+    var = rng.uniform(0.5, 2.0, size=(2, 2))
+    noise = rng.uniform(0.0, 3.0, size=(4, 2))
+    expected = np.log(
+        [
+            sum(
+                weights[k]
+                * stats.multivariate_normal(mean[k], np.diag(var[k] + noise[i])).pdf(y[i])
+                for k in range(2)
+            )
+            for i in range(4)
+        ]
+    )
+    np.testing.assert_allclose(measured_mixture_logp(y, weights, mean, var, noise).eval(), expected)
+    np.testing.assert_allclose(
+        measured_mixture_logp(y, weights, mean, var, np.zeros_like(noise)).eval(),
+        diagonal_mixture_logp(y, weights, mean, var).eval(),
+    )
+
+
+@pytest.mark.parametrize("assignments", ["marginal", "explicit"])
+def test_measurement_error_model_density(assignments: str) -> None:
+    """The declared model with ``estimate_var``: the observed term is the measured mixture
+    (marginal) or N(μ_c, σ²_c + V_i) at the assignments (explicit)."""
+    prior = ClassPrior.from_niw(2, mean_loc=0.0, kappa=1.0, iw_scale=1.0, iw_dof=3.0)
+    y = np.array([[0.1, -0.2], [1.0, 2.0], [0.3, 0.3]])
+    noise = np.array([[0.0, 0.5], [2.0, 0.1], [10.0, 10.0]])
+    model = build_mdp_mixture(y, prior, 3, assignments, estimate_var=noise)  # type: ignore[arg-type]
+    point = model.initial_point()
+    point["class_mean"] = np.array([[0.0, 0.1], [1.0, 1.5], [-0.5, 0.2]])
+    var = np.exp(point["class_var_log__"])
+    logp = model.compile_logp(vars=model.observed_RVs)(point)
+    if assignments == "explicit":
+        c = np.array([0, 2, 1])
+        point["assignment"] = c
+        logp = model.compile_logp(vars=model.observed_RVs)(point)
+        expected = sum(
+            stats.norm(point["class_mean"][c[i]], np.sqrt(var[c[i]] + noise[i])).logpdf(y[i]).sum()
+            for i in range(3)
+        )
+    else:
+        t = np.exp(point["stick_hazard_log__"])
+        weights = stick_breaking(t).eval()
+        expected = measured_mixture_logp(y, weights, point["class_mean"], var, noise).eval().sum()
+    assert logp == pytest.approx(expected)
+
+
 def test_explicit_model_logp_against_scipy() -> None:
     prior = ClassPrior.from_niw(2, mean_loc=0.0, kappa=1.0, iw_scale=1.0, iw_dof=3.0)
     y = np.array([[0.1, -0.2], [1.0, 2.0], [0.3, 0.3]])
@@ -126,6 +180,8 @@ def test_every_variable_has_dims() -> None:
         ({"estimates": np.zeros((3, 5))}, "estimates"),
         ({"truncation": 1}, "truncation"),
         ({"assignments": "collapsed"}, "assignments"),
+        ({"estimate_var": np.ones((2, 2))}, "estimate_var must have the estimates' shape"),
+        ({"estimate_var": -np.ones((3, 2))}, "finite and non-negative"),
     ],
 )
 def test_bad_inputs(kwargs: dict, match: str) -> None:

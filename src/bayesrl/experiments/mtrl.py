@@ -105,10 +105,14 @@ class MTRLConfig:
     class_rule: Literal["sample", "map"] = "sample"
     """Class of each sampled MDP: drawn from its posterior (Thompson sampling), or the
     posterior mode (map: the thesis's rule, sec. 3.5, used by the thesis figures)."""
-    class_params: Literal["draw", "predictive"] = "draw"
+    class_params: Literal["draw", "predictive", "posterior"] = "draw"
     """A class of the hierarchy for a new task: the HPD draw's mean and variance plugged in
-    (draw: the thesis's Ψ̂), or the draw's assignments and variances with the class mean
-    integrated out (predictive; ``Hierarchy.from_draw``)."""
+    (draw: the thesis's Ψ̂), the draw's assignments and variances with the class mean
+    integrated out (predictive), or the draw's partition with each class's mean and
+    variance integrated over every posterior draw (posterior; ``Hierarchy.from_draw``)."""
+    measurement_error: bool = False
+    """Fit the hierarchy to what each training task measured, with its variance (a
+    measurement-error model), instead of the thesis's estimates M̂ taken as exact."""
     tolerance: float = 0.02
     """Relative gap to the least-cost path's expected return that counts as optimal."""
 
@@ -226,6 +230,7 @@ def run_cell(
         chains=config.chains,
         sampler=config.sampler,
         class_params=config.class_params,
+        measurement_error=config.measurement_error,
     )
     rows: list[tuple[float, float]] = []
     bar = tqdm(
@@ -264,8 +269,8 @@ def run_cell(
     metrics["classes_found"] = None if found is None else float(found)
     posteriors: dict[str, Any] = {}
     if learner.idata is not None and algorithm == "hb-mtrl":
-        estimates = np.array(learner.estimates)
-        probs = assignment_probabilities(learner.idata, estimates)
+        estimates, noise = learner.fit_data()
+        probs = assignment_probabilities(learner.idata, estimates, noise)
         truth = [t.true_class for t in train[: len(estimates)]]
         metrics["class_recovery_ari"] = adjusted_rand_index(
             truth, probs[hpd_draw(learner.idata, learner.model)].argmax(-1)
@@ -310,7 +315,7 @@ EXPERIMENT = Experiment(
         "the test MDPs after x training MDPs (uninformed: evaluated once, repeated at each x)"
     ),
     headline=headline,
-    added_keys={"class_params": "draw"},
+    added_keys={"class_params": "draw", "measurement_error": False},
 )
 
 _QUICK_FIT = {"draws": 150, "tune": 150}

@@ -280,25 +280,33 @@ def scaled(sims: Simulations, names: Sequence[str], factor: float) -> Simulation
 
 
 def simulate_mixture(
-    prior: ClassPrior, n_tasks: int, truncation: int, rng: np.random.Generator
-) -> tuple[dict[str, Any], FloatArray]:
+    prior: ClassPrior,
+    n_tasks: int,
+    truncation: int,
+    rng: np.random.Generator,
+    estimate_var: FloatArray | None = None,
+) -> tuple[dict[str, Any], Any]:
     """One draw of the generative model of :func:`~bayesrl.models.mdp_mixture.build_mdp_mixture`.
 
     α ~ Gamma(a, b); v_k ~ Beta(1, α), k < K, and π by stick-breaking (the K-th stick the
-    rest); class means and variances from G0; c_i ~ Categorical(π); M̂_i ~ N(μ_ci, diag σ²_ci).
+    rest); class means and variances from G0; c_i ~ Categorical(π); M̂_i ~ N(μ_ci, diag σ²_ci),
+    or, with measurement variances V (``estimate_var``, ``n_tasks x D``, known to the
+    fitter), M̂_i ~ N(μ_ci, diag(σ²_ci + V_i)).
 
     Returns:
-        The label-invariant truth (:func:`mixture_quantities`' names) and the ``n_tasks x D``
-        estimates.
+        The label-invariant truth (:func:`mixture_quantities`' names) and the data: the
+        ``n_tasks x D`` estimates, or the pair (estimates, V) with ``estimate_var``.
     """
     alpha = rng.gamma(prior.alpha_shape, 1.0 / prior.alpha_rate)
     v = rng.beta(1.0, alpha, size=truncation - 1)
     weights = np.append(v, 1.0) * np.concatenate([[1.0], np.cumprod(1.0 - v)])
     c = rng.choice(truncation, size=n_tasks, p=weights / weights.sum())
     mean, var = prior.sample(truncation, rng)
-    estimates = rng.normal(mean[c], np.sqrt(var[c]))
+    noise = 0.0 if estimate_var is None else np.asarray(estimate_var, dtype=float)
+    estimates = rng.normal(mean[c], np.sqrt(var[c] + noise))
     truth = _label_invariant(np.array([alpha]), c[None], mean[None], var[None])
-    return {k: v[0] for k, v in truth.items()}, estimates
+    data = estimates if estimate_var is None else (estimates, np.asarray(estimate_var, float))
+    return {k: v[0] for k, v in truth.items()}, data
 
 
 def _label_invariant(
@@ -320,15 +328,26 @@ def _label_invariant(
     }
 
 
-def mixture_simulator(prior: ClassPrior, n_tasks: int, truncation: int) -> Simulator:
-    """:func:`simulate_mixture` as a :data:`Simulator`."""
+def mixture_simulator(
+    prior: ClassPrior, n_tasks: int, truncation: int, estimate_var: FloatArray | None = None
+) -> Simulator:
+    """:func:`simulate_mixture` as a :data:`Simulator` (``estimate_var``: the same known
+    measurement variances in every simulation)."""
     check_positive_int("n_tasks", n_tasks)
     check_integer("truncation", truncation, 2)
-    return lambda rng: simulate_mixture(prior, n_tasks, truncation, rng)
+    if estimate_var is not None and np.shape(estimate_var) != (n_tasks, prior.dim):
+        raise ValueError(
+            f"estimate_var must be n_tasks x D = {(n_tasks, prior.dim)}, "
+            f"got {np.shape(estimate_var)}"
+        )
+    return lambda rng: simulate_mixture(prior, n_tasks, truncation, rng, estimate_var)
 
 
 def mixture_quantities(
-    idata: Any, estimates: FloatArray, rng: np.random.Generator
+    idata: Any,
+    estimates: FloatArray,
+    rng: np.random.Generator,
+    estimate_var: FloatArray | None = None,
 ) -> dict[str, FloatArray]:
     """The label-invariant quantities of each posterior draw (``S x ...``).
 
@@ -336,7 +355,7 @@ def mixture_quantities(
     (:func:`~bayesrl.inference.mdp_mixture.sample_assignments`), then the quantities of
     :func:`simulate_mixture`'s truth under it.
     """
-    c = sample_assignments(assignment_probabilities(idata, estimates), rng)
+    c = sample_assignments(assignment_probabilities(idata, estimates, estimate_var), rng)
     post = idata.posterior
     mean = post["class_mean"].values.reshape(len(c), *post["class_mean"].shape[2:])
     var = post["class_var"].values.reshape(len(c), *post["class_var"].shape[2:])
@@ -345,11 +364,13 @@ def mixture_quantities(
 
 def mixture_fitter(fitter: MixtureFitter) -> Fitter:
     """``fitter.fit`` (the default between-task refit, model compiled once and reused) as a
-    :data:`Fitter` of the label-invariant quantities."""
+    :data:`Fitter` of the label-invariant quantities. Data given as a pair (estimates, V)
+    fit the measurement-error model."""
 
-    def fit(estimates: FloatArray, seed: int) -> dict[str, Any]:
-        idata = fitter.fit(estimates, seed=seed)
-        return mixture_quantities(idata, estimates, np.random.default_rng(seed))
+    def fit(data: Any, seed: int) -> dict[str, Any]:
+        estimates, noise = data if isinstance(data, tuple) else (data, None)
+        idata = fitter.fit(estimates, seed=seed, estimate_var=noise)
+        return mixture_quantities(idata, estimates, np.random.default_rng(seed), noise)
 
     return fit
 

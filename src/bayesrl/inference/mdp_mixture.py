@@ -45,7 +45,7 @@ from bayesrl.utils import FloatArray, IntArray, check_positive_int
 #: How a new task's new class enters its class posterior (:meth:`Hierarchy.candidates`).
 NewClass = Literal["predictive", "auxiliary"]
 #: What a class of the hierarchy is for a new task (:meth:`Hierarchy.from_draw`).
-ClassParams = Literal["predictive", "draw"]
+ClassParams = Literal["predictive", "draw", "posterior"]
 
 # ------------------------------------------------------------------------------ between tasks
 
@@ -155,6 +155,21 @@ def _start_potential(
     step.integrator = CpuLeapfrogIntegrator(step.potential, step._logp_dlogp_func)
 
 
+def shrunk_estimates(
+    estimates: FloatArray, estimate_var: FloatArray, prior: ClassPrior
+) -> FloatArray:
+    """Each estimate combined with G0's predictive N(m, s² + E[σ²]) by precision, per dimension.
+
+    The posterior mean of a task's parameters under G0 given a measurement y_i with variance
+    V_i: y_i itself where V_i = 0, G0's mean where V_i is huge. Used for the sampler's start
+    (partition and class means), not in the model.
+    """
+    y = np.asarray(estimates, dtype=float)
+    v = np.asarray(estimate_var, dtype=float)
+    s0 = np.asarray(prior.mean_scale, dtype=float) ** 2 + prior.expected_var()
+    return np.asarray((s0 * y + v * np.asarray(prior.mean_loc, dtype=float)) / (s0 + v))
+
+
 @dataclass
 class MixtureFitter:
     """The DP mixture built once, refitted on each new set of task estimates (alg. 3, line 10).
@@ -190,8 +205,21 @@ class MixtureFitter:
     last_wall_time: float = field(default=float("nan"), init=False)
     _step: Any = field(default=None, init=False, repr=False)
 
-    def fit(self, estimates: FloatArray, seed: int, progressbar: bool = False) -> az.InferenceData:
+    def fit(
+        self,
+        estimates: FloatArray,
+        seed: int,
+        progressbar: bool = False,
+        estimate_var: FloatArray | None = None,
+    ) -> az.InferenceData:
         """Sample Pr(Ψ | M̂); returns ArviZ InferenceData (``posterior``, ``sample_stats``).
+
+        ``estimate_var`` gives each estimate's measurement variance V_i (the
+        measurement-error model of :func:`~bayesrl.models.mdp_mixture.build_mdp_mixture`);
+        a fitter that got it on its first call needs it on every call, and one that did
+        not refuses it. The start partition and class means are then taken from the
+        estimates shrunk to G0's predictive by their V (:func:`shrunk_estimates`), so that a
+        dimension a task barely measured does not set its distance to the others.
 
         The marginalised model's NUTS step is built (its logp and gradient compiled) on the
         first call and reused afterwards: the task estimates are shared data, so a refit on
@@ -207,21 +235,33 @@ class MixtureFitter:
                 f"estimates must be a non-empty n_tasks x D array, got shape {estimates.shape}"
             )
         check_positive_int("chains", self.chains)
-        if self.model is None:
-            self.model = build_mdp_mixture(estimates, self.prior, self.truncation, self.assignments)
-        else:
-            pm.set_data(
-                {"estimates": estimates},
-                model=self.model,
-                coords={"task": np.arange(len(estimates))},
+        measured = estimate_var is not None
+        if self.model is not None and measured != ("estimate_var" in self.model.named_vars):
+            raise ValueError(
+                "estimate_var must be given on every fit or on none: this fitter's model was "
+                f"built {'with' if not measured else 'without'} measurement variances"
             )
+        data = {"estimates": estimates}
+        if estimate_var is not None:
+            data["estimate_var"] = np.asarray(estimate_var, dtype=float)
+        if self.model is None:
+            self.model = build_mdp_mixture(
+                estimates, self.prior, self.truncation, self.assignments, estimate_var
+            )
+        else:
+            pm.set_data(data, model=self.model, coords={"task": np.arange(len(estimates))})
         rng = np.random.default_rng(seed)
-        labels = initial_partition(estimates, self.prior, self.truncation)
+        start_y = (
+            estimates
+            if estimate_var is None
+            else shrunk_estimates(estimates, estimate_var, self.prior)
+        )
+        labels = initial_partition(start_y, self.prior, self.truncation)
         starts: list[dict[str, Any]] = [
-            initial_values(estimates, labels, self.prior, self.truncation, rng)
+            initial_values(start_y, labels, self.prior, self.truncation, rng)
             for _ in range(self.chains)
         ]
-        scales = initial_scales(estimates, labels, self.prior, self.truncation)
+        scales = initial_scales(start_y, labels, self.prior, self.truncation)
         names = ["stick_hazard", "class_mean", "class_var"]
         start = time.perf_counter()
         with self.model:
@@ -285,11 +325,15 @@ def class_weights(idata: az.InferenceData) -> FloatArray:
     return np.asarray(np.concatenate([-np.expm1(-t), np.ones((len(t), 1))], axis=1) * remaining)
 
 
-def assignment_probabilities(idata: az.InferenceData, estimates: FloatArray) -> FloatArray:
+def assignment_probabilities(
+    idata: az.InferenceData, estimates: FloatArray, estimate_var: FloatArray | None = None
+) -> FloatArray:
     """Pr(c_i = k | draw) for every draw: ``draws x n_tasks x K``.
 
     With explicit assignments, the one-hot of the sampled c; with marginalised ones, the
-    conditional π_k N(M̂_i; μ_k, σ²_k) / Σ_j π_j N(M̂_i; μ_j, σ²_j) of each draw.
+    conditional π_k N(M̂_i; μ_k, σ²_k) / Σ_j π_j N(M̂_i; μ_j, σ²_j) of each draw, with
+    σ²_k + V_i in place of σ²_k when the fit modelled measurement variances V
+    (``estimate_var``).
     """
     if "assignment" in _group(idata, "posterior"):
         c = _stack(idata, "assignment").astype(np.int64)
@@ -301,9 +345,13 @@ def assignment_probabilities(idata: az.InferenceData, estimates: FloatArray) -> 
         class_weights(idata),
     )
     y = np.asarray(estimates, dtype=float)
+    total = (
+        var[:, None]
+        if estimate_var is None
+        else (var[:, None] + np.asarray(estimate_var, dtype=float)[None, :, None, :])
+    )
     log_lik = -0.5 * np.sum(
-        (y[None, :, None, :] - mean[:, None]) ** 2 / var[:, None]
-        + np.log(2 * np.pi * var[:, None]),
+        (y[None, :, None, :] - mean[:, None]) ** 2 / total + np.log(2 * np.pi * total),
         axis=-1,
     )
     logits = np.log(weights)[:, None, :] + log_lik
@@ -331,7 +379,10 @@ def occupied_classes(probabilities: FloatArray, rng: np.random.Generator) -> Int
 
 
 def label_invariant_draws(
-    idata: az.InferenceData, estimates: FloatArray, rng: np.random.Generator
+    idata: az.InferenceData,
+    estimates: FloatArray,
+    rng: np.random.Generator,
+    estimate_var: FloatArray | None = None,
 ) -> xr.Dataset:
     """The quantities whose meaning survives relabelling the classes, per chain and draw.
 
@@ -343,7 +394,7 @@ def label_invariant_draws(
     """
     posterior = _group(idata, "posterior")
     chains, draws = posterior.sizes["chain"], posterior.sizes["draw"]
-    c = sample_assignments(assignment_probabilities(idata, estimates), rng)
+    c = sample_assignments(assignment_probabilities(idata, estimates, estimate_var), rng)
     occupied = np.array([len(np.unique(row)) for row in c], dtype=np.int64)
     i, j = np.triu_indices(c.shape[1], 1)
     return xr.Dataset(
@@ -398,10 +449,13 @@ class Convergence:
 
 
 def convergence(
-    idata: az.InferenceData, estimates: FloatArray, rng: np.random.Generator
+    idata: az.InferenceData,
+    estimates: FloatArray,
+    rng: np.random.Generator,
+    estimate_var: FloatArray | None = None,
 ) -> Convergence:
     """R-hat of the label-invariant quantities, α's bulk ESS and the divergences of a fit."""
-    draws = label_invariant_draws(idata, estimates, rng)
+    draws = label_invariant_draws(idata, estimates, rng, estimate_var)
     stats = _group(idata, "sample_stats")
     return Convergence(
         rhat=label_invariant_rhat(draws),
@@ -542,10 +596,12 @@ class Hierarchy:
         aux_classes: int = 3,
         new_class: NewClass = "predictive",
         class_params: ClassParams = "draw",
+        estimate_var: FloatArray | None = None,
     ) -> Hierarchy:
         """The occupied classes of one posterior draw; assignments argmax of that draw.
 
-        ``class_params`` says what a class of Ψ̂ is for a new task:
+        ``class_params`` says what a class of Ψ̂ is for a new task (mean and variance per
+        dimension):
 
         - ``"draw"`` (the default, the thesis's Ψ̂): the draw's μ_c and σ²_c plugged in.
         - ``"predictive"``: the draw's assignments and variances σ²_c, with the class mean
@@ -561,22 +617,62 @@ class Hierarchy:
         leaves the class's goal region. The predictive lowered the first-episode cost in
         7 of 9 seeds, not in all (docs/decisions.md, "Domain 2's transfer falls short of the
         thesis's: where the cost goes").
+
+        - ``"posterior"``: the draw's partition, each class's parameters integrated over
+          the whole posterior. For every draw s, task i's class mean and second moment in
+          expectation over its assignment, Σ_k Pr(c_i = k | s) μ_sk and
+          Σ_k Pr(c_i = k | s)(μ²_sk + σ²_sk), averaged over the class's tasks and all
+          draws: the moments of a new task's M̂ drawn beside those tasks, μ's and σ²'s
+          uncertainty included. Label switching between draws and chains does not matter,
+          since a class is named by its tasks. What it adds: the HPD draw is the mode of
+          the joint density, where, with two or three tasks per class, the variances sit
+          far below their posterior mean; its plug-in classes are too narrow for a new
+          task of the class (docs/decisions.md, "Claim 3d ...").
+
+        ``estimate_var``: the estimates' measurement variances V_i, when the fit modelled
+        them; the assignments then use σ²_c + V_i, and the predictive's sums weight each
+        estimate by 1/(σ²_cd + V_id). Either way a class's σ²_c is the spread of the tasks'
+        parameters, which is what a new task of the class is drawn with.
         """
-        if class_params not in ("predictive", "draw"):
-            raise ValueError(f"class_params must be 'predictive' or 'draw', got {class_params!r}")
-        p = assignment_probabilities(idata, estimates)[draw]
+        if class_params not in ("predictive", "draw", "posterior"):
+            raise ValueError(
+                f"class_params must be 'predictive', 'draw' or 'posterior', got {class_params!r}"
+            )
+        every = assignment_probabilities(idata, estimates, estimate_var)
+        p = every[draw]
         c = p.argmax(axis=-1)
         occupied = np.unique(c)
         mean, var = _stack(idata, "class_mean")[draw], _stack(idata, "class_var")[draw]
         mean, var = mean[occupied], var[occupied]
         if class_params == "predictive":
             y = np.asarray(estimates, dtype=float)
+            noise = np.zeros_like(y) if estimate_var is None else np.asarray(estimate_var, float)
             prior_prec = 1.0 / np.asarray(prior.mean_scale, dtype=float) ** 2
-            counts = np.array([np.sum(c == k) for k in occupied], dtype=float)[:, None]
-            sums = np.array([y[c == k].sum(axis=0) for k in occupied])
-            tau2 = 1.0 / (prior_prec + counts / var)
-            mean = tau2 * (prior_prec * np.asarray(prior.mean_loc, dtype=float) + sums / var)
+            precision = np.array(
+                [np.sum(1.0 / (var[j] + noise[c == k]), axis=0) for j, k in enumerate(occupied)]
+            )
+            sums = np.array(
+                [
+                    np.sum(y[c == k] / (var[j] + noise[c == k]), axis=0)
+                    for j, k in enumerate(occupied)
+                ]
+            )
+            tau2 = 1.0 / (prior_prec + precision)
+            mean = tau2 * (prior_prec * np.asarray(prior.mean_loc, dtype=float) + sums)
             var = var + tau2
+        elif class_params == "posterior":
+            # Per draw s, task i's class parameters in expectation over its assignment;
+            # a class of the HPD partition takes the moments over its tasks and all draws.
+            all_mean, all_var = _stack(idata, "class_mean"), _stack(idata, "class_var")
+            task_mean = np.einsum("sik,skd->sid", every, all_mean)
+            task_second = np.einsum("sik,skd->sid", every, all_mean**2 + all_var)
+            means, variances = [], []
+            for k in occupied:
+                first = task_mean[:, c == k].mean(axis=(0, 1))
+                second = task_second[:, c == k].mean(axis=(0, 1))
+                means.append(first)
+                variances.append(second - first**2)
+            mean, var = np.array(means), np.array(variances)
         return cls(
             means=mean,
             variances=var,

@@ -172,3 +172,28 @@ class TaskPosterior:
         """M̂ for the hierarchy: w's posterior mean under the most probable class (sec. 3.5)."""
         c = int(np.argmax(self.class_probabilities()))
         return self._conjugate()[1][c].copy()
+
+    def measurement(self, c: int = 0) -> tuple[FloatArray, FloatArray]:
+        """What the rewards alone say about each weight: a value z_d and its variance V_d.
+
+        The rewards' likelihood in w is Gaussian with precision QᵀQ/σ²; this is its diagonal
+        summary, read from class ``c``'s posterior N(b, B) and prior N(μ, diag(s²)) by
+        removing the prior per dimension: 1/V_d = 1/B_dd − 1/s²_d and
+        z_d = V_d (b_d/B_dd − μ_d/s²_d). Exact when QᵀQ is diagonal (z_d is then the mean
+        of the rewards of the steps that excite feature d, V_d = σ²/n_d); otherwise B_dd
+        carries the correlations between the features in the marginal sense. A dimension the
+        rewards leave (almost) unconstrained, 1/V_d below 10⁻⁶/s²_d, gets z_d = μ_d and
+        V_d = 10⁶ s²_d: no information, without dividing by a rounding error.
+        These are the data of the measurement-error hierarchy
+        (:func:`~bayesrl.models.mdp_mixture.build_mdp_mixture` with ``estimate_var``), which
+        needs what a task measured, not its posterior mean, which the prior has shrunk.
+        """
+        means, cov = self.weight_posterior(c)
+        b, big_b = means, np.diagonal(cov)
+        prior_var, prior_mean = self.variances[c], self.means[c]
+        info = 1.0 / big_b - 1.0 / prior_var
+        known = info * prior_var > 1e-6
+        safe = np.where(known, info, 1.0)
+        value = np.where(known, (b / big_b - prior_mean / prior_var) / safe, prior_mean)
+        variance = np.where(known, 1.0 / safe, 1e6 * prior_var)
+        return np.asarray(value), np.asarray(variance)

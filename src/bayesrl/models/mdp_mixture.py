@@ -261,17 +261,50 @@ def diagonal_mixture_logp(
     return pt.logsumexp(pt.log(weights) + comp, axis=-1)
 
 
+def measured_mixture_logp(
+    y: pt.TensorVariable,
+    weights: pt.TensorVariable,
+    mean: pt.TensorVariable,
+    var: pt.TensorVariable,
+    noise: pt.TensorVariable,
+) -> pt.TensorVariable:
+    """log Σ_k π_k N(y_i; μ_k, diag(σ²_k + V_i)) per row y_i of ``y`` (``n x D`` → ``n``).
+
+    :func:`diagonal_mixture_logp` with a known measurement variance V_i (``noise``, ``n x D``)
+    of each task's estimate added to every class's variance: the quadratic forms are taken
+    over the ``n x K x D`` broadcast, since σ²_k + V_i no longer factors into a product of a
+    task term and a class term. With V = 0 the density is :func:`diagonal_mixture_logp`'s.
+    """
+    weights, mean, var = (
+        _drop_broadcast_axes(pt.as_tensor_variable(x), keep)
+        for x, keep in ((weights, 1), (mean, 2), (var, 2))
+    )
+    noise = pt.as_tensor_variable(noise)
+    total = var[None, :, :] + noise[:, None, :]
+    quad = pt.sum((y[:, None, :] - mean[None]) ** 2 / total, axis=-1)
+    comp = -0.5 * (quad + pt.sum(pt.log(2.0 * np.pi * total), axis=-1))
+    return pt.logsumexp(pt.log(weights) + comp, axis=-1)
+
+
 def build_mdp_mixture(
     estimates: NDArray[np.float64],
     prior: ClassPrior,
     truncation: int = 10,
     assignments: Assignments = "marginal",
+    estimate_var: NDArray[np.float64] | None = None,
 ) -> pm.Model:
     """The truncated-DP mixture of fig. 3.2 over the task estimates M̂ (``n_tasks x D``).
 
     ``estimates`` enters as ``pm.Data("estimates")``: :func:`pymc.set_data` with new
     ``task`` coords refits on more tasks without rebuilding the graph (the compiled C code is
     then reused from PyTensor's cache).
+
+    ``estimate_var`` (``n_tasks x D``, optional) declares each estimate's measurement
+    variance V_i: M̂_i | c_i = k ~ N(μ_k, diag(σ²_k + V_i)), so σ²_k is the spread of the
+    tasks' true parameters about their class mean, not of their noisy estimates (a
+    measurement-error model; the thesis plugs the estimates in as exact data). It enters as
+    ``pm.Data("estimate_var")``, refitted with the estimates; ``None`` declares the
+    thesis's model, in which the estimates are exact.
 
     >>> prior = ClassPrior.from_niw(2, mean_loc=0.0, kappa=1.0, iw_scale=1.0, iw_dof=3.0)
     >>> model = build_mdp_mixture(np.zeros((3, 2)), prior, truncation=4)
@@ -288,6 +321,18 @@ def build_mdp_mixture(
         )
     if not np.all(np.isfinite(estimates)):
         raise ValueError("estimates must be finite")
+    if estimate_var is not None:
+        estimate_var = np.asarray(estimate_var, dtype=float)
+        if estimate_var.shape != estimates.shape:
+            raise ValueError(
+                f"estimate_var must have the estimates' shape {estimates.shape}, "
+                f"got {estimate_var.shape}"
+            )
+        if not np.all(np.isfinite(estimate_var) & (estimate_var >= 0)):
+            raise ValueError(
+                "estimate_var must be finite and non-negative (a variance per estimate), "
+                f"got range [{estimate_var.min()}, {estimate_var.max()}]"
+            )
     check_integer("truncation", truncation, 2)
     if assignments not in ("marginal", "explicit"):
         raise ValueError(f"assignments must be 'marginal' or 'explicit', got {assignments!r}")
@@ -312,7 +357,12 @@ def build_mdp_mixture(
         var = pm.InverseGamma(
             "class_var", alpha=prior.var_shape, beta=prior.var_rate, dims=("class", "dim")
         )
-        if assignments == "marginal":
+        noise = (
+            None
+            if estimate_var is None
+            else pm.Data("estimate_var", estimate_var, dims=("task", "dim"))
+        )
+        if assignments == "marginal" and noise is None:
             pm.CustomDist(
                 "observed_estimates",
                 weights,
@@ -323,12 +373,25 @@ def build_mdp_mixture(
                 observed=data,
                 dims=("task", "dim"),
             )
+        elif assignments == "marginal":
+            pm.CustomDist(
+                "observed_estimates",
+                weights,
+                mean,
+                var,
+                noise,
+                logp=measured_mixture_logp,
+                signature="(k),(k,d),(k,d),(d)->(d)",
+                observed=data,
+                dims=("task", "dim"),
+            )
         else:
             c = pm.Categorical("assignment", p=weights, dims="task")
+            total_var = var[c] if noise is None else var[c] + noise
             pm.Normal(
                 "observed_estimates",
                 mu=mean[c],
-                sigma=pt.sqrt(var[c]),
+                sigma=pt.sqrt(total_var),
                 observed=data,
                 dims=("task", "dim"),
             )

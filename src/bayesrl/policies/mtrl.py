@@ -161,6 +161,11 @@ class TaskOutcome:
         estimate: M̂ (w's posterior mean from the task's data under G0's predictive; in
             domain 2 followed by the goal's (row, col)).
         class_probabilities: Pr(c | O) at the end of the task over the candidate classes.
+        measurement, measurement_var: what the task's own data say about M̂, with G0's
+            prior removed (:meth:`TaskPosterior.measurement`), and its variance V; in
+            domain 2 followed by the goal's (row, col): the goal cell with V = 0 once found,
+            else the mean and variance of the unvisited cells' coordinates (the goal is one
+            of them, with equal likelihood). The data of the measurement-error hierarchy.
     """
 
     returns: FloatArray
@@ -169,6 +174,8 @@ class TaskOutcome:
     optimal: float
     estimate: FloatArray
     class_probabilities: FloatArray
+    measurement: FloatArray | None = None
+    measurement_var: FloatArray | None = None
 
     def steps_to_optimal(self, tolerance: float = 0.02) -> int | None:
         """Steps taken before the first episode within ``tolerance`` (relative) of the optimum."""
@@ -244,6 +251,7 @@ def run_task(
         expected.append(total_expected)
         steps.append(t)
     estimate = single_task.estimate()
+    measurement, measurement_var = single_task.measurement()
     if domain == 2:
         goal_cell = (
             maze.goal
@@ -253,6 +261,13 @@ def run_task(
             )
         )
         estimate = np.concatenate([estimate, maze.coordinates(goal_cell).astype(float)])
+        if goal_found:
+            goal_value, goal_var = maze.coordinates(maze.goal).astype(float), np.zeros(2)
+        else:
+            unvisited = maze.coordinates(np.flatnonzero(~single_task.visited)).astype(float)
+            goal_value, goal_var = unvisited.mean(axis=0), unvisited.var(axis=0)
+        measurement = np.concatenate([measurement, goal_value])
+        measurement_var = np.concatenate([measurement_var, goal_var])
     return TaskOutcome(
         returns=np.array(returns),
         expected_returns=np.array(expected),
@@ -260,6 +275,8 @@ def run_task(
         optimal=optimal_return(task),
         estimate=estimate,
         class_probabilities=posterior.class_probabilities(),
+        measurement=measurement,
+        measurement_var=measurement_var,
     )
 
 
@@ -278,6 +295,12 @@ class MTRLLearner:
         class_params: a class of Ψ̂ as the HPD draw's parameters plugged in (default, the
             thesis's), or as its predictive with the mean integrated out
             (:meth:`Hierarchy.from_draw`).
+        measurement_error: fit the hierarchy to what each task measured, with its variance
+            (``TaskOutcome.measurement``, a measurement-error model,
+            :func:`~bayesrl.models.mdp_mixture.build_mdp_mixture`), instead of the thesis's
+            posterior means M̂ taken as exact. What it adds: a weight a training task barely
+            excited enters with a large variance, where its M̂ sits at G0's mean as if
+            measured there, narrowing the class about a value no task observed.
     """
 
     agent: str
@@ -291,7 +314,10 @@ class MTRLLearner:
     sampler: Assignments = "marginal"
     refit_every: int = 1
     class_params: ClassParams = "draw"
+    measurement_error: bool = False
     estimates: list[FloatArray] = field(default_factory=list)
+    measurements: list[FloatArray] = field(default_factory=list)
+    measurement_vars: list[FloatArray] = field(default_factory=list)
     idata: az.InferenceData | None = None
     hierarchy: Hierarchy = field(init=False)
     _fitter: MixtureFitter | None = field(default=None, init=False, repr=False)
@@ -314,16 +340,31 @@ class MTRLLearner:
         if self.agent == "uninformed":
             return outcome
         self.estimates.append(outcome.estimate)
+        if outcome.measurement is not None and outcome.measurement_var is not None:
+            self.measurements.append(outcome.measurement)
+            self.measurement_vars.append(outcome.measurement_var)
         if len(self.estimates) % self.refit_every == 0:
             self.refit(int(rng.integers(2**31)))
         return outcome
 
+    def fit_data(self) -> tuple[FloatArray, FloatArray | None]:
+        """The hierarchy's data: the estimates M̂ and ``None``, or, with
+        ``measurement_error``, the measurements and their variances V."""
+        if not self.measurement_error:
+            return np.array(self.estimates), None
+        if len(self.measurements) != len(self.estimates):
+            raise ValueError(
+                "measurement_error needs each task's measurement (TaskOutcome.measurement); "
+                f"{len(self.estimates) - len(self.measurements)} of the stored tasks have none"
+            )
+        return np.array(self.measurements), np.array(self.measurement_vars)
+
     def refit(self, seed: int) -> None:
         """Ψ̂ from the stored estimates: the HPD draw (hb-mtrl) or the pooled class."""
-        y = np.array(self.estimates)
         if self.agent == "pooled":
-            self.hierarchy = Hierarchy.pooled(y, self.prior)
+            self.hierarchy = Hierarchy.pooled(np.array(self.estimates), self.prior)
             return
+        y, noise = self.fit_data()
         if self._fitter is None:
             self._fitter = MixtureFitter(
                 self.prior,
@@ -333,7 +374,7 @@ class MTRLLearner:
                 tune=self.tune,
                 chains=self.chains,
             )
-        self.idata = self._fitter.fit(y, seed)
+        self.idata = self._fitter.fit(y, seed, estimate_var=noise)
         self.hierarchy = Hierarchy.from_draw(
             self.idata,
             y,
@@ -342,6 +383,7 @@ class MTRLLearner:
             self.settings.aux_classes,
             self.settings.new_class,
             self.class_params,
+            estimate_var=noise,
         )
 
     def evaluate(
@@ -366,5 +408,5 @@ class MTRLLearner:
             return 1 if self.estimates else None
         if self.idata is None:
             return None
-        probs = assignment_probabilities(self.idata, np.array(self.estimates))
+        probs = assignment_probabilities(self.idata, *self.fit_data())
         return posterior_mode(occupied_classes(probs, rng))
