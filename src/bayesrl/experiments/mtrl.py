@@ -105,11 +105,12 @@ class MTRLConfig:
     class_rule: Literal["sample", "map"] = "sample"
     """Class of each sampled MDP: drawn from its posterior (Thompson sampling), or the
     posterior mode (map: the thesis's rule, sec. 3.5, used by the thesis figures)."""
-    class_params: Literal["draw", "predictive", "posterior"] = "draw"
-    """A class of the hierarchy for a new task: the HPD draw's mean and variance plugged in
-    (draw: the thesis's Ψ̂), the draw's assignments and variances with the class mean
-    integrated out (predictive), or the draw's partition with each class's mean and
-    variance integrated over every posterior draw (posterior; ``Hierarchy.from_draw``)."""
+    class_params: Literal["draw", "predictive", "posterior"] = "posterior"
+    """A class of the hierarchy for a new task: the HPD draw's partition with each class's
+    mean and variance integrated over every posterior draw (posterior, the default), the
+    HPD draw's mean and variance plugged in (draw: the thesis's Ψ̂, used by the thesis
+    figures), or the draw's assignments and variances with the class mean integrated out
+    (predictive; ``Hierarchy.from_draw``)."""
     measurement_error: bool = False
     """Fit the hierarchy to what each training task measured, with its variance (a
     measurement-error model), instead of the thesis's estimates M̂ taken as exact."""
@@ -336,6 +337,7 @@ FIGURES = (
             "episodes": 10,
             "curve": "episodes",
             "class_rule": "map",
+            "class_params": "draw",
         },
         runs=10,
         quick_settings={**_QUICK_FIT, "train_tasks": 8, "test_tasks": 10, "episodes": 5},
@@ -357,6 +359,7 @@ FIGURES = (
             "curve": "training-tasks",
             "eval_every": 2,
             "class_rule": "map",
+            "class_params": "draw",
         },
         runs=10,
         quick_settings={**_QUICK_FIT, "train_tasks": 8, "test_tasks": 10, "eval_every": 2},
@@ -378,6 +381,7 @@ FIGURES = (
             "curve": "training-tasks",
             "eval_every": 2,
             "class_rule": "map",
+            "class_params": "draw",
         },
         runs=10,
         quick_settings={**_QUICK_FIT, "train_tasks": 8, "test_tasks": 10, "eval_every": 2},

@@ -292,9 +292,12 @@ class MTRLLearner:
         truncation, draws, tune, chains, sampler: the hb-mtrl fit
             (:class:`~bayesrl.inference.mdp_mixture.MixtureFitter`, whose defaults these are).
         refit_every: refit after every this many tasks (1: after each task, as alg. 3).
-        class_params: a class of Ψ̂ as the HPD draw's parameters plugged in (default, the
-            thesis's), or as its predictive with the mean integrated out
-            (:meth:`Hierarchy.from_draw`).
+        class_params: a class of Ψ̂ as the HPD draw's partition with each class's mean and
+            variance integrated over every posterior draw ("posterior", the default), as the
+            HPD draw's parameters plugged in ("draw", the thesis's), or as its predictive
+            with the mean integrated out ("predictive"; :meth:`Hierarchy.from_draw`).
+            "posterior" lowered the first test episode's cost after 10 training tasks in
+            9 of 10 runs of fig. 3.5's settings (docs/decisions.md, "Claim 3d ...").
         measurement_error: fit the hierarchy to what each task measured, with its variance
             (``TaskOutcome.measurement``, a measurement-error model,
             :func:`~bayesrl.models.mdp_mixture.build_mdp_mixture`), instead of the thesis's
@@ -313,7 +316,7 @@ class MTRLLearner:
     chains: int = 2
     sampler: Assignments = "marginal"
     refit_every: int = 1
-    class_params: ClassParams = "draw"
+    class_params: ClassParams = "posterior"
     measurement_error: bool = False
     estimates: list[FloatArray] = field(default_factory=list)
     measurements: list[FloatArray] = field(default_factory=list)
