@@ -122,9 +122,7 @@ def test_class_params_reaches_the_hierarchy(monkeypatch: pytest.MonkeyPatch) -> 
         run_cell(config, "hb-mtrl", np.random.default_rng(0))
         assert seen == [(value, measured)]
     assert MTRLConfig().class_params == "posterior"  # ours; the thesis figures pin "draw"
-    assert all(
-        f.settings["class_params"] == "draw" for f in FIGURES
-    )  # the thesis's plug-in Ψ̂
+    assert all(f.settings["class_params"] == "draw" for f in FIGURES)  # the thesis's plug-in Ψ̂
     assert MTRLConfig().measurement_error is False  # and its estimates taken as exact
     assert EXPERIMENT.added_keys["class_params"] == "draw"  # older results resume as they were
     assert EXPERIMENT.added_keys["measurement_error"] is False
