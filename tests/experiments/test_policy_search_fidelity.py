@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from bayesrl.envs.rollout import rollout, run_controller
+from bayesrl.errors import ConfigError
 from bayesrl.experiments.base import apply_settings
 from bayesrl.experiments.policy_search import (
     ARM_LINEAR_THRESHOLD,
@@ -88,6 +89,31 @@ def test_fig54_starts_mountain_car_at_the_valley_floor() -> None:
     default = make_problem(_config(env="mountain-car")).core.reset(64, np.random.default_rng(0))
     assert default[:, 0].min() >= -0.6 and default[:, 0].max() <= -0.4
     assert np.unique(default[:, 0]).size == 64
+
+
+def test_fig54_policy_box_holds_a_policy_that_solves_mountain_car() -> None:
+    # The thesis bounds every policy parameter to [-1, 1] (sec. 5.3.1); the feature scale is
+    # ours. At fig5.4's speed scale the box's edge holds energy pumping (push with the
+    # motion) near-deterministic: it reaches the goal within the solved line's 200 steps.
+    # With the speed cap 0.07 as the scale the same parameters leave it too random to.
+    theta = np.zeros((2, 8))
+    theta[1, 1], theta[0, 1] = 1.0, -1.0  # logit(right) - logit(left) = 2 v / scale
+    returns = {}
+    for name, settings in (
+        ("fig5.4", get_figure("fig5.4").settings),
+        ("cap", {**get_figure("fig5.4").settings, "mountain_car_speed_scale": 0.07}),
+    ):
+        problem = make_problem(_config(**settings))
+        runs = problem.run_policies(
+            np.repeat(theta.reshape(1, -1), 32, 0), np.random.default_rng(5)
+        )
+        returns[name] = float(runs.mean_returns().mean())
+    solved = _config(**get_figure("fig5.4").settings).solved_return
+    assert returns["fig5.4"] > solved + 30 and returns["cap"] < solved - 100, returns
+    core = make_problem(_config(**get_figure("fig5.4").settings)).core.core
+    np.testing.assert_allclose(core.features(np.array([[-0.5, 0.005]]))[0, 1], 0.5)
+    with pytest.raises(ConfigError, match="mountain_car_speed_scale must lie in"):
+        _config(env="mountain-car", mountain_car_speed_scale=0.5).validate()
 
 
 def test_fig57_runs_the_thesis_linear_arm_with_its_own_solved_return() -> None:

@@ -33,22 +33,27 @@ POSITION_CENTRE = (MIN_POSITION + MAX_POSITION) / 2
 POSITION_HALF_RANGE = (MAX_POSITION - MIN_POSITION) / 2
 
 
-def mountain_car_features(obs: FloatArray) -> FloatArray:
+def mountain_car_features(obs: FloatArray, speed_scale: float = MAX_SPEED) -> FloatArray:
     """φ(s) = (x, v, x², x³, xv, x²v, x³v, v²) of thesis sec. 5.3.2 / 6.4.1, on scaled x, v.
 
-    Position and velocity are first mapped to [−1, 1] by their ranges, x ← (x + 0.3) / 0.9
-    and v ← v / 0.07 (our choice; the thesis does not say). On the raw state, v ≤ 0.07 makes
+    Position is first mapped to [−1, 1] by its range, x ← (x + 0.3) / 0.9, and velocity
+    divided by ``speed_scale``: by default the speed cap 0.07, so v ← v / 0.07 lies in
+    [−1, 1] too (our choice; the thesis does not say). On the raw state, v ≤ 0.07 makes
     every policy in the thesis's search box [−1, 1]^16 nearly uniformly random, and random
-    policies almost never reach the goal (docs/decisions.md).
+    policies almost never reach the goal. With the cap as the scale, the box still holds no
+    policy that reaches the goal within 200 steps from the valley floor; a swing's speed,
+    0.01, makes the box's energy-pumping policy do so (fig. 5.4's setting;
+    docs/decisions.md, "Policy features are scaled to the search box").
 
     Args:
         obs: ``... x 2`` observations (position x, velocity v).
+        speed_scale: the speed that maps to 1.
 
     Returns:
         ``... x 8`` features; with 2 actions the softmax policy has 16 parameters.
     """
     x = (obs[..., 0] - POSITION_CENTRE) / POSITION_HALF_RANGE
-    v = obs[..., 1] / MAX_SPEED
+    v = obs[..., 1] / speed_scale
     return np.stack([x, v, x**2, x**3, x * v, x**2 * v, x**3 * v, v**2], axis=-1)
 
 
@@ -93,10 +98,20 @@ class MountainCarCore(ScalarCore):
     )
 
     def __init__(
-        self, max_steps: int = 400, goal_position: float = 0.5, start: str = "uniform"
+        self,
+        max_steps: int = 400,
+        goal_position: float = 0.5,
+        start: str = "uniform",
+        speed_scale: float = MAX_SPEED,
     ) -> None:
         self.max_steps = check_positive_int("max_steps", max_steps)
         self.start = check_choice("start", start, START_MODES)
+        if not (isinstance(speed_scale, int | float) and 0.0 < speed_scale <= MAX_SPEED):
+            raise ValueError(
+                f"speed_scale must lie in (0, {MAX_SPEED}] (the speed that maps to 1 in the "
+                f"policy features), got {speed_scale!r}"
+            )
+        self.speed_scale = float(speed_scale)
         if not MIN_POSITION < goal_position <= MAX_POSITION:
             raise ValueError(
                 f"goal_position must lie in ({MIN_POSITION}, {MAX_POSITION}], got {goal_position!r}"
@@ -135,7 +150,7 @@ class MountainCarCore(ScalarCore):
         return state
 
     def features(self, obs: FloatArray) -> FloatArray:
-        return mountain_car_features(obs)
+        return mountain_car_features(obs, self.speed_scale)
 
     # -- one system in Python floats: the same operations in the same order as ``step`` ----
 
@@ -247,6 +262,8 @@ class MountainCarEnv(CoreEnv):
     - ``goal_position`` (float, default 0.5): the goal line.
     - ``start`` (``"uniform"``, the default, or ``"fixed"``): x₀ ~ U[−0.6, −0.4] as in
       Gymnasium, or x₀ = −π/6, the valley floor (the thesis's fixed start, sec. 5.3.2); v₀ = 0.
+    - ``speed_scale`` (float in (0, 0.07], default 0.07): the speed that maps to 1 in the
+      policy features (fig. 5.4 uses 0.01).
     - ``render_mode`` (``None``, ``"rgb_array"`` or ``"human"``).
 
     The policy features φ(s) are :func:`mountain_car_features`.
@@ -259,9 +276,15 @@ class MountainCarEnv(CoreEnv):
         max_steps: int = 400,
         goal_position: float = 0.5,
         start: str = "uniform",
+        speed_scale: float = MAX_SPEED,
         render_mode: str | None = None,
     ) -> None:
         super().__init__(
-            MountainCarCore(max_steps=max_steps, goal_position=goal_position, start=start),
+            MountainCarCore(
+                max_steps=max_steps,
+                goal_position=goal_position,
+                start=start,
+                speed_scale=speed_scale,
+            ),
             render_mode,
         )

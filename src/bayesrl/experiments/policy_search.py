@@ -109,6 +109,10 @@ class PolicySearchConfig:
     mountain_car_start: Literal["uniform", "fixed"] = "uniform"
     """Mountain car: x0 ~ U[-0.6, -0.4] (Gymnasium's) or x0 = -pi/6, the valley floor
     (sec. 5.3.2: "a fixed position at the base of a hill"), used by fig5.4."""
+    mountain_car_speed_scale: float = 0.07
+    """Mountain car: the speed that maps to 1 in the policy features. 0.07, the speed cap,
+    leaves no policy in the box [-1, 1]^16 that reaches the goal within 200 steps from the
+    valley floor; fig5.4 uses 0.01, a swing's speed (``FIG54_SPEED_SCALE``)."""
     arm_dynamics: Literal["forward", "linear"] = "forward"
     """Planar arm: forward kinematics and reward -|d| (ours), or the thesis's linear arm
     (sec. 5.3.5: "the transition and reward function of the arm task are linear"): the tip
@@ -138,6 +142,7 @@ class PolicySearchConfig:
         check_integer("horizon", self.horizon, 0, ConfigError)
         in_range("gamma", self.gamma, 0.0, 1.0)
         in_range("bicycle_torque", self.bicycle_torque, 1e-6, 1e3)
+        in_range("mountain_car_speed_scale", self.mountain_car_speed_scale, 1e-6, 0.07)
         if self.eval_every > self.episodes:
             raise ConfigError(
                 f"eval_every must not exceed episodes ({self.episodes}), got {self.eval_every}"
@@ -352,7 +357,11 @@ def make_problem(config: PolicySearchConfig) -> PolicySearchProblem:
     if config.env == "bicycle":
         kwargs = {**kwargs, "torque_scale": config.bicycle_torque}
     if config.env == "mountain-car":
-        kwargs = {**kwargs, "start": config.mountain_car_start}
+        kwargs = {
+            **kwargs,
+            "start": config.mountain_car_start,
+            "speed_scale": config.mountain_car_speed_scale,
+        }
     if config.env == "arm" and config.arm_dynamics == "linear":
         kwargs = {**kwargs, "kinematics": "linear", "reward_mode": "squared-distance"}
     core: BatchedCore = make_core(env_id, **kwargs)
@@ -485,6 +494,7 @@ EXPERIMENT = Experiment(
     # those runs continue under them (bbk_max_states has no effect with bbk_states=own).
     added_keys={
         "mountain_car_start": "uniform",
+        "mountain_car_speed_scale": 0.07,
         "arm_dynamics": "forward",
         "bo.bbk_states": "own",
         "bo.bbk_max_states": 1024,
@@ -531,6 +541,11 @@ DYNA_Q_PLANNING_DISCOUNT = 0.99
 #: 0.1 as well, only later (docs/decisions.md, "DYNA-Q on the arm plans with the actions it
 #: took"); the cart-pole ran its 1500 episodes with uniform actions.
 ARM_DYNA_Q_PLANNING_ACTIONS = "taken"
+#: fig5.4's velocity scale in mountain car's policy features: a swing's speed, so that the
+#: box [-1, 1]^16 holds the energy-pumping policy near-deterministic (-146 over 32 episodes
+#: at its edge; -353 with the speed cap 0.07, where no policy in the box solves; docs/
+#: decisions.md, "Policy features are scaled to the search box").
+FIG54_SPEED_SCALE = 0.01
 
 FIGURES = (
     Figure(
@@ -544,6 +559,7 @@ FIGURES = (
             "eval_every": 10,
             "value": "online",
             "mountain_car_start": "fixed",
+            "mountain_car_speed_scale": FIG54_SPEED_SCALE,
         },
         runs=40,
         quick_settings={**_QUICK, "episodes": 40},
