@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 
+from bayesrl.errors import ConfigError
 from bayesrl.experiments.base import CellResult, config_to_dict
 from bayesrl.experiments.claims import (
     Check,
@@ -18,6 +19,7 @@ from bayesrl.experiments.claims import (
     find_results,
     pick,
     render_markdown,
+    tracked_copy,
 )
 from bayesrl.experiments.cli import main
 from bayesrl.experiments.registry import get_experiment, get_figure
@@ -174,13 +176,47 @@ def test_cli_exit_codes(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> N
     assert "claims:" in out.splitlines()[-1]
 
 
-def test_docs_reproduction_md_is_current() -> None:
-    """Regenerate with `bayesrl claims --markdown docs/reproduction.md`."""
+def test_docs_reproduction_md_is_current(tmp_path: Path) -> None:
+    """Regenerate with `bayesrl claims --tracked --markdown docs/reproduction.md`: the
+    results as git tracks them, so that a figure run writing cells does not fail this."""
     assert default_results_dir() == REPO / "results"
+    if (REPO / ".git").exists():
+        results = tracked_copy(default_results_dir(), tmp_path)
+    else:  # an unpacked source tree: every file there is the committed one
+        results = default_results_dir()
     expected = render_markdown(
-        evaluate_claims([default_results_dir()]), "bayesrl claims --markdown docs/reproduction.md"
+        evaluate_claims([results]), "bayesrl claims --tracked --markdown docs/reproduction.md"
     )
     assert (REPO / "docs" / "reproduction.md").read_text() == expected
+
+
+def test_tracked_copy_leaves_out_what_git_does_not_track(tmp_path: Path) -> None:
+    import subprocess
+
+    repo = tmp_path / "repo"
+    cells = repo / "results" / "fig" / "cells"
+    cells.mkdir(parents=True)
+    (cells / "a__run000.json").write_text("{}")
+    (repo / "results" / "fig" / "manifest.json").write_text('{"experiment": "x"}')
+    git = ["git", "-C", str(repo), "-c", "user.name=t", "-c", "user.email=t@t"]
+    subprocess.run([*git, "init", "-q"], check=True)
+    subprocess.run([*git, "add", "results"], check=True)
+    subprocess.run([*git, "commit", "-q", "-m", "x"], check=True)
+    (cells / "a__run001.json").write_text("{}")  # a run writing: untracked
+    (cells / "a__run000.json").write_text('{"changed": 1}')  # not staged
+    (cells / "a__run002.json").write_text("{}")
+    subprocess.run([*git, "add", str(cells / "a__run002.json")], check=True)  # staged
+    copy = tracked_copy(repo / "results", tmp_path / "copy")
+    assert copy == tmp_path / "copy" / "results"
+    assert sorted(p.name for p in (copy / "fig" / "cells").iterdir()) == [
+        "a__run000.json",
+        "a__run002.json",
+    ]
+    assert (copy / "fig" / "cells" / "a__run000.json").read_text() == "{}"
+    outside = tmp_path / "plain"
+    outside.mkdir()
+    with pytest.raises(ConfigError, match=r"--tracked needs .* inside a git work tree"):
+        tracked_copy(outside, tmp_path / "copy2")
 
 
 def test_committed_results_are_read(tmp_path: Path) -> None:

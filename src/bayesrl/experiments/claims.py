@@ -29,6 +29,7 @@ import importlib
 import json
 import math
 import pkgutil
+import subprocess
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -648,6 +649,49 @@ def default_results_dir() -> Path:
     return Path(__file__).resolve().parents[3] / "results"
 
 
+def tracked_copy(directory: Path | str, dest: Path | str) -> Path:
+    """Copy the files of ``directory`` that git tracks, as its index holds them, into ``dest``.
+
+    Returns ``dest``'s copy of ``directory`` (the same path below the repository's root).
+    What it is for: ``bayesrl claims --tracked`` reads the results as committed (or staged),
+    so that a figure run still writing its cells beside them changes nothing. A cell git
+    does not know, or a change not yet staged, is left out.
+
+    Raises:
+        ConfigError: ``directory`` is not inside a git work tree, or git is not installed.
+    """
+    directory = Path(directory).resolve()
+
+    def git(*args: str, stdin: bytes | None = None) -> bytes:
+        try:
+            done = subprocess.run(
+                ["git", "-C", str(directory), *args], input=stdin, capture_output=True, check=True
+            )
+        except FileNotFoundError:
+            raise ConfigError("--tracked needs git, which is not installed") from None
+        except subprocess.CalledProcessError as err:
+            message = err.stderr.decode(errors="replace").strip()
+            raise ConfigError(
+                f"--tracked needs {directory} inside a git work tree: {message}"
+            ) from None
+        return done.stdout
+
+    root = Path(git("rev-parse", "--show-toplevel").decode().strip())
+    files = git("ls-files", "-z", "--", ".")
+    prefix = str(Path(dest).resolve()) + "/"
+    subprocess.run(
+        ["git", "-C", str(root), "checkout-index", "--stdin", "-z", f"--prefix={prefix}"],
+        input=b"".join(
+            str((directory / f).relative_to(root)).encode() + b"\0"
+            for f in files.decode().split("\0")
+            if f
+        ),
+        capture_output=True,
+        check=True,
+    )
+    return Path(dest) / directory.relative_to(root)
+
+
 __all__ = [
     "Check",
     "Claim",
@@ -666,4 +710,5 @@ __all__ = [
     "render_markdown",
     "render_text",
     "solved_at",
+    "tracked_copy",
 ]

@@ -245,20 +245,28 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 def cmd_claims(args: argparse.Namespace) -> int:
     """Evaluate every thesis claim on the results in DIR ... (default: the repository's
-    results/); print the table, or write it as Markdown with --markdown PATH."""
+    results/); print the table, or write it as Markdown with --markdown PATH. With
+    --tracked, only the files git tracks count, as staged: how docs/reproduction.md is made
+    while figure runs write new cells beside the committed ones."""
+    import tempfile
+
     from bayesrl.experiments.claims import (
         default_results_dir,
         evaluate_claims,
         render_markdown,
         render_text,
+        tracked_copy,
     )
 
     dirs = [Path(d) for d in args.dirs] or [default_results_dir()]
-    results = evaluate_claims(dirs)
+    with tempfile.TemporaryDirectory(prefix="bayesrl-claims-") as tmp:
+        if args.tracked:
+            dirs = [tracked_copy(d, Path(tmp) / str(i)) for i, d in enumerate(dirs)]
+        results = evaluate_claims(dirs)
     if args.markdown:
-        command = "bayesrl claims --markdown " + args.markdown
-        if args.dirs:
-            command = f"bayesrl claims {' '.join(args.dirs)} --markdown {args.markdown}"
+        flags = " --tracked" if args.tracked else ""
+        listed = f" {' '.join(args.dirs)}" if args.dirs else ""
+        command = f"bayesrl claims{listed}{flags} --markdown {args.markdown}"
         Path(args.markdown).write_text(render_markdown(results, command))
         print(f"wrote {args.markdown}")
     else:
@@ -351,6 +359,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p_claims.add_argument("dirs", nargs="*", metavar="DIR", help="default: the repo's results/")
     p_claims.add_argument("--markdown", metavar="PATH", help="write the table as Markdown")
+    p_claims.add_argument(
+        "--tracked",
+        action="store_true",
+        help="read only the results files git tracks, as staged (not cells a run is writing)",
+    )
 
     p_demo = sub.add_parser("demo", help="a small run of every experiment family, with reports")
     backend_options(p_demo)
