@@ -627,7 +627,8 @@ class Hierarchy:
           since a class is named by its tasks. What it adds: the HPD draw is the mode of
           the joint density, where, with two or three tasks per class, the variances sit
           far below their posterior mean; its plug-in classes are too narrow for a new
-          task of the class (docs/decisions.md, "Claims 3d and 3e at the thesis's scale").
+          task of the class (docs/decisions.md, "Claims 3d and 3e at the thesis's
+          scale").
 
         ``estimate_var``: the estimates' measurement variances V_i, when the fit modelled
         them; the assignments then use σ²_c + V_i, and the predictive's sums weight each

@@ -297,7 +297,8 @@ class MTRLLearner:
             HPD draw's parameters plugged in ("draw", the thesis's), or as its predictive
             with the mean integrated out ("predictive"; :meth:`Hierarchy.from_draw`).
             "posterior" lowered the first test episode's cost after 10 training tasks in
-            9 of 10 runs of fig. 3.5's settings (docs/decisions.md, "Claims 3d and 3e at the thesis's scale").
+            9 of 10 runs of fig. 3.5's settings (docs/decisions.md, "Claims 3d and 3e at
+            the thesis's scale").
         measurement_error: fit the hierarchy to what each task measured, with its variance
             (``TaskOutcome.measurement``, a measurement-error model,
             :func:`~bayesrl.models.mdp_mixture.build_mdp_mixture`), instead of the thesis's
