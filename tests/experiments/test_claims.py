@@ -115,7 +115,7 @@ def test_the_source_at_scale_is_preferred(tmp_path: Path) -> None:
     # Settings off the figure's count as below scale, whatever the runs.
     _write_fig56(tmp_path / "e", {"mboa": [1.0] * runs}, episodes=300)
     gaps = _claim(evaluate_claims([tmp_path / "e"]), "5g").sources[0].gaps
-    assert gaps == ("episodes=300 (thesis 1500)",)
+    assert gaps == ("episodes=300 (figure 1500)",)
 
 
 def test_results_under_a_superseded_default_are_named_and_ranked_below(tmp_path: Path) -> None:

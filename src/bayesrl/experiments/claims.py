@@ -406,8 +406,10 @@ def _gaps(spec: Figure, results: ResultsDir) -> tuple[list[str], list[str]]:
     """(the runs and settings ``results`` falls short of ``spec`` by, the defaults it was
     computed under that have changed since), from one read of its stored config."""
     config = _stored_config(spec, results)
+    # "figure", not "thesis": some of a figure's settings are ours (a feature scale, a
+    # planning discount), chosen where the thesis is silent.
     below = [
-        f"{key}={config.get(key)!r} (thesis {value!r})"
+        f"{key}={config.get(key)!r} (figure {value!r})"
         for key, value in spec.settings.items()
         if config.get(key) != value
     ]
