@@ -118,6 +118,21 @@ def test_the_source_at_scale_is_preferred(tmp_path: Path) -> None:
     assert gaps == ("episodes=300 (figure 1500)",)
 
 
+def test_the_figures_settings_beat_more_runs_of_other_settings(tmp_path: Path) -> None:
+    """Both below the figure's runs: 4 runs at other settings (a figure whose setting
+    changed, its old directory renamed) lose to 2 runs at the figure's."""
+    _write_fig56(tmp_path / "old", {"mboa": [1.0] * 4}, episodes=300)
+    (tmp_path / "old" / "fig5.6").rename(tmp_path / "fig5.6-short")
+    _write_fig56(tmp_path, {"mboa": [1.0] * 2})
+    found = find_results([tmp_path])
+    assert pick(get_figure("fig5.6"), found).name == "fig5.6"  # type: ignore[union-attr]
+    (tmp_path / "fig5.6").rename(tmp_path / "fig5.6-two")  # ties on settings: more cells win
+    _write_fig56(tmp_path / "new", {"mboa": [1.0] * 3})
+    (tmp_path / "new" / "fig5.6").rename(tmp_path / "fig5.6-three")
+    found = find_results([tmp_path])
+    assert pick(get_figure("fig5.6"), found).name == "fig5.6-three"  # type: ignore[union-attr]
+
+
 def test_results_under_a_superseded_default_are_named_and_ranked_below(tmp_path: Path) -> None:
     """A directory computed before boa-bbk's default became the pooled kernel: at the
     figure's settings and runs, yet not the figure as it runs today; the gap names the key,

@@ -405,19 +405,24 @@ def scale_gaps(spec: Figure, results: ResultsDir) -> list[str]:
 def _gaps(spec: Figure, results: ResultsDir) -> tuple[list[str], list[str]]:
     """(the runs and settings ``results`` falls short of ``spec`` by, the defaults it was
     computed under that have changed since), from one read of its stored config."""
+    runs, settings, superseded = _gap_parts(spec, results)
+    return runs + settings, superseded
+
+
+def _gap_parts(spec: Figure, results: ResultsDir) -> tuple[list[str], list[str], list[str]]:
+    """:func:`_gaps` with the run-count gap and the settings gaps apart."""
     config = _stored_config(spec, results)
     # "figure", not "thesis": some of a figure's settings are ours (a feature scale, a
     # planning discount), chosen where the thesis is silent.
-    below = [
+    settings = [
         f"{key}={config.get(key)!r} (figure {value!r})"
         for key, value in spec.settings.items()
         if config.get(key) != value
     ]
     present = [len(results.cells[a]) for a in spec.algorithms if a in results.cells]
     runs = min(present) if present else 0
-    if runs < spec.runs:
-        below.insert(0, f"{runs} runs (thesis {spec.runs})")
-    return below, _superseded(spec, config)
+    short = [f"{runs} runs (thesis {spec.runs})"] if runs < spec.runs else []
+    return short, settings, _superseded(spec, config)
 
 
 def _stored_config(spec: Figure, results: ResultsDir) -> dict[str, Any]:
@@ -452,8 +457,9 @@ def _superseded(spec: Figure, stored: Mapping[str, Any]) -> list[str]:
 def pick(spec: Figure, found: Sequence[ResultsDir]) -> ResultsDir | None:
     """The results directory standing for ``spec``: named ``spec.id`` or ``spec.id-*``, of
     its experiment; one with no finished cell only if no other has any (a run just
-    started writes its manifest first), then at scale first, then computed under today's
-    defaults, then most runs, then by name."""
+    started writes its manifest first), then at scale first, then one with the figure's
+    settings and today's defaults (fewer runs of the figure's experiment beat more runs of
+    another), then most cells, then by name."""
     matching = [
         r
         for r in found
@@ -464,9 +470,10 @@ def pick(spec: Figure, found: Sequence[ResultsDir]) -> ResultsDir | None:
         return None
 
     def key(r: ResultsDir) -> tuple[bool, bool, bool, int, str]:
-        runs = sum(len(c) for c in r.cells.values())
-        below, superseded = _gaps(spec, r)
-        return (runs == 0, bool(below or superseded), bool(superseded), -runs, r.name)
+        cells = sum(len(c) for c in r.cells.values())
+        short, settings, superseded = _gap_parts(spec, r)
+        other = bool(settings or superseded)
+        return (cells == 0, bool(short) or other, other, -cells, r.name)
 
     return min(matching, key=key)
 
