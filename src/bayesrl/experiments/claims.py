@@ -686,18 +686,10 @@ def tracked_copy(directory: Path | str, dest: Path | str) -> Path:
         return done.stdout
 
     root = Path(git("rev-parse", "--show-toplevel").decode().strip())
+    # Both read paths relative to ``directory``; checkout-index writes each below the
+    # prefix at its path from the repository's root.
     files = git("ls-files", "-z", "--", ".")
-    prefix = str(Path(dest).resolve()) + "/"
-    subprocess.run(
-        ["git", "-C", str(root), "checkout-index", "--stdin", "-z", f"--prefix={prefix}"],
-        input=b"".join(
-            str((directory / f).relative_to(root)).encode() + b"\0"
-            for f in files.decode().split("\0")
-            if f
-        ),
-        capture_output=True,
-        check=True,
-    )
+    git("checkout-index", "--stdin", "-z", f"--prefix={Path(dest).resolve()}/", stdin=files)
     return Path(dest) / directory.relative_to(root)
 
 

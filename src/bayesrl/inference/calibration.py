@@ -302,11 +302,10 @@ def simulate_mixture(
     weights = np.append(v, 1.0) * np.concatenate([[1.0], np.cumprod(1.0 - v)])
     c = rng.choice(truncation, size=n_tasks, p=weights / weights.sum())
     mean, var = prior.sample(truncation, rng)
-    noise = 0.0 if estimate_var is None else np.asarray(estimate_var, dtype=float)
-    estimates = rng.normal(mean[c], np.sqrt(var[c] + noise))
+    noise = None if estimate_var is None else np.asarray(estimate_var, dtype=float)
+    estimates = rng.normal(mean[c], np.sqrt(var[c] + (0.0 if noise is None else noise)))
     truth = _label_invariant(np.array([alpha]), c[None], mean[None], var[None])
-    data = estimates if estimate_var is None else (estimates, np.asarray(estimate_var, float))
-    return {k: v[0] for k, v in truth.items()}, data
+    return {k: v[0] for k, v in truth.items()}, (estimates if noise is None else (estimates, noise))
 
 
 def _label_invariant(

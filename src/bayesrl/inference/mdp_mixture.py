@@ -649,14 +649,11 @@ class Hierarchy:
             y = np.asarray(estimates, dtype=float)
             noise = np.zeros_like(y) if estimate_var is None else np.asarray(estimate_var, float)
             prior_prec = 1.0 / np.asarray(prior.mean_scale, dtype=float) ** 2
-            precision = np.array(
-                [np.sum(1.0 / (var[j] + noise[c == k]), axis=0) for j, k in enumerate(occupied)]
-            )
+            # Each member estimate weighs 1 / (σ²_cd + V_id) in μ_cd's conditional posterior.
+            weight = [1.0 / (var[j] + noise[c == k]) for j, k in enumerate(occupied)]
+            precision = np.array([w.sum(axis=0) for w in weight])
             sums = np.array(
-                [
-                    np.sum(y[c == k] / (var[j] + noise[c == k]), axis=0)
-                    for j, k in enumerate(occupied)
-                ]
+                [(y[c == k] * w).sum(axis=0) for w, k in zip(weight, occupied, strict=True)]
             )
             tau2 = 1.0 / (prior_prec + precision)
             mean = tau2 * (prior_prec * np.asarray(prior.mean_loc, dtype=float) + sums)

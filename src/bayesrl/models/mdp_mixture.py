@@ -362,26 +362,17 @@ def build_mdp_mixture(
             if estimate_var is None
             else pm.Data("estimate_var", estimate_var, dims=("task", "dim"))
         )
-        if assignments == "marginal" and noise is None:
+        if assignments == "marginal":
+            # The thesis's model, or with V_i the measured mixture: one more per-task input.
+            extra = () if noise is None else (noise,)
             pm.CustomDist(
                 "observed_estimates",
                 weights,
                 mean,
                 var,
-                logp=diagonal_mixture_logp,
-                signature="(k),(k,d),(k,d)->(d)",
-                observed=data,
-                dims=("task", "dim"),
-            )
-        elif assignments == "marginal":
-            pm.CustomDist(
-                "observed_estimates",
-                weights,
-                mean,
-                var,
-                noise,
-                logp=measured_mixture_logp,
-                signature="(k),(k,d),(k,d),(d)->(d)",
+                *extra,
+                logp=diagonal_mixture_logp if noise is None else measured_mixture_logp,
+                signature="(k),(k,d),(k,d)" + ",(d)" * len(extra) + "->(d)",
                 observed=data,
                 dims=("task", "dim"),
             )
