@@ -17,13 +17,14 @@ from bayesrl.experiments.claims import (
     default_results_dir,
     evaluate_claims,
     find_results,
+    first_solved,
     pick,
     render_markdown,
     tracked_copy,
 )
 from bayesrl.experiments.cli import main
 from bayesrl.experiments.registry import get_experiment, get_figure
-from bayesrl.experiments.store import ResultsStore
+from bayesrl.experiments.store import ResultsStore, StoredCell
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -246,3 +247,20 @@ def test_committed_results_are_read(tmp_path: Path) -> None:
     # The IQM lies between the runs' extremes, so their side of 0.95 decides the part.
     if min(wins) >= 0.95 or max(wins) < 0.95:
         assert result.parts[0].holds is (min(wins) >= 0.95)
+
+
+def test_first_solved_is_censored_and_undefined_where_not_recorded() -> None:
+    """Claim 5b's measure: None (never solved) counts as never, a cell without the metric
+    (made before it existed) is left out rather than read as never."""
+    measure = first_solved("fig5.4", "mboa-hand")
+
+    def cell(metrics: dict[str, object]) -> StoredCell:
+        return StoredCell("mboa-hand", 0, [(10.0, -150.0)], metrics, 1.0, [])
+
+    assert measure.per_run(cell({"first_solved_episode": 4})) == 4.0
+    assert measure.per_run(cell({"first_solved_episode": None})) >= 1e15  # type: ignore[operator]
+    assert measure.per_run(cell({"episodes_to_threshold": 10.0})) is None
+    assert measure.statistic == "median"
+    claims, _ = claim_specs()
+    five_b = next(c for c in claims if c.id == "5b")
+    assert five_b.checks[0].left.label == measure.label  # type: ignore[union-attr]

@@ -14,6 +14,7 @@ from bayesrl.experiments.policy_search import (
     EXPERIMENT,
     THRESHOLDS,
     ExperienceRecorder,
+    first_solved_episode,
     make_problem,
     run_cell,
 )
@@ -62,6 +63,18 @@ def test_online_curve_is_the_mean_return_of_the_episodes_run() -> None:
     expected = [returns[i : i + 4].mean() for i in (0, 4, 8)]
     np.testing.assert_allclose([v for _, v in online.rows], expected, rtol=1e-12)
     assert online.rows != incumbent.rows
+    # The first solving episode is read from those same returns; the incumbent curve runs
+    # no recorder, so it has none.
+    first = online.metrics["first_solved_episode"]
+    assert first == first_solved_episode(returns, config.solved_return)
+    assert "first_solved_episode" not in incumbent.metrics
+
+
+def test_first_solved_episode_counts_from_one_and_includes_the_threshold() -> None:
+    assert first_solved_episode(np.array([-400.0, -250.0, -200.0, -120.0]), -200.0) == 3
+    assert first_solved_episode(np.array([-130.0]), -200.0) == 1
+    assert first_solved_episode(np.array([-400.0, -201.0]), -200.0) is None
+    assert first_solved_episode(np.array([]), -200.0) is None
 
 
 def test_thesis_figures_plot_online_curves_and_the_thesis_bicycle() -> None:

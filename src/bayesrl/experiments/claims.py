@@ -120,6 +120,20 @@ def solved_at(source: str, algorithm: str) -> Measure:
     return Measure(source, algorithm, "episodes to solved (median)", value, "median")
 
 
+def first_solved(source: str, algorithm: str) -> Measure:
+    """The first experience episode whose return reaches the solved return (median; never
+    counts as more than any budget); undefined for a run that did not record it (a cell
+    made before the metric existed, or under ``value=incumbent``)."""
+
+    def value(cell: StoredCell) -> float | None:
+        if "first_solved_episode" not in cell.metrics:
+            return None
+        v = cell.metrics["first_solved_episode"]
+        return NEVER if v is None else float(v)
+
+    return Measure(source, algorithm, "first solving episode (median)", value, "median")
+
+
 def improvement(source: str, algorithm: str) -> Measure:
     """Each run's last curve value minus its first."""
     return Measure(
@@ -704,6 +718,7 @@ __all__ = [
     "default_results_dir",
     "evaluate_claims",
     "final",
+    "first_solved",
     "improvement",
     "metric",
     "normalised",

@@ -28,7 +28,15 @@ from bayesrl.envs.core import BatchedCore, CoreWrapper, StepResult
 from bayesrl.envs.rollout import evaluate
 from bayesrl.errors import ConfigError
 from bayesrl.experiments.base import CellResult, Experiment, Figure, in_range, positive_int
-from bayesrl.experiments.claims import Check, Claim, at, final, improvement, solved_at
+from bayesrl.experiments.claims import (
+    Check,
+    Claim,
+    at,
+    final,
+    first_solved,
+    improvement,
+    solved_at,
+)
 from bayesrl.models.policy import policy_for
 from bayesrl.policies.baselines.direct_search import (
     CMAESSettings,
@@ -452,13 +460,29 @@ def run_cell(
         record(x, latest)
 
     reached = [x for x, v in rows if v >= config.solved_return]
-    return CellResult(
-        rows=rows,
-        metrics={
-            "episodes_to_threshold": reached[0] if reached else None,
-            "final_value": rows[-1][1],
-        },
-    )
+    metrics: dict[str, Any] = {
+        "episodes_to_threshold": reached[0] if reached else None,
+        "final_value": rows[-1][1],
+    }
+    if recorder is not None:
+        metrics["first_solved_episode"] = first_solved_episode(
+            recorder.returns, config.solved_return
+        )
+    return CellResult(rows=rows, metrics=metrics)
+
+
+def first_solved_episode(returns: FloatArray, solved_return: float) -> int | None:
+    """The first experience episode (1-based) whose return reaches ``solved_return``, None
+    if none of ``returns`` does.
+
+    What it adds to ``episodes_to_threshold``: that one reads the curve, whose first point
+    under ``value=online`` is the mean of episodes 1 to ``eval_every`` and so includes the
+    initial design's random policies; a method that "immediately finds an optimal policy"
+    (sec. 5.3.2) is seen here at the episode it does. Episodes past a learner's early stop
+    were not run and are not counted.
+    """
+    hits = np.flatnonzero(np.asarray(returns, dtype=float) >= solved_return)
+    return int(hits[0]) + 1 if hits.size else None
 
 
 def headline(
@@ -679,10 +703,13 @@ CLAIMS = (
         "policy. [...] With poor models, the performance of the MBOA algorithm degrades. [...] "
         "the performance of MBOA is no longer better than the performance of standard BOA with "
         "the model-free BBK.",
-        metric="mountain car: episodes until the goal is reached within 200 steps; final return",
-        predicate="mboa-hand solved within 10 episodes (median); mboa not better than boa-bbk",
+        # "Immediately" is read per episode: the curve's first point (x = eval_every) is the
+        # mean of episodes 1-10, the initial design's random policy among them.
+        metric="mountain car: the first experience episode that reaches the goal within 200 "
+        "steps; final return",
+        predicate="mboa-hand's first solving episode <= 10 (median); mboa not better than boa-bbk",
         checks=(
-            Check(solved_at(_MC, "mboa-hand"), "<=", 10.0),
+            Check(first_solved(_MC, "mboa-hand"), "<=", 10.0),
             Check(final(_MC, "boa-bbk"), "not below", final(_MC, "mboa")),
         ),
     ),
