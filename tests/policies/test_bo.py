@@ -323,3 +323,28 @@ def test_q_below_1_is_rejected_with_its_value() -> None:
 def test_bad_bo_settings_name_the_field(field: str, value: float) -> None:
     with pytest.raises(ValueError, match=field):
         BOSettings(**{field: value})
+
+
+def test_linear_ard_is_the_thesis_kernel_without_an_output_scale(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The bicycle's kernel is Σ_i v_i θ_i θ′_i (sec. 5.3.6): the fitted GP's prior covariance
+    is that sum with its fitted v, no scale s over it (s·v would be unidentifiable)."""
+    fits = _recorded_fits(monkeypatch)
+    core = OneShotCore()
+    policy = LinearGaussianPolicy(n_features=1, action_dim=2, noise_std=1e-3, low=-1.0, high=1.0)
+    problem = PolicySearchProblem(core, policy, episodes=5)
+    list(
+        boa(
+            problem,
+            BOSettings(initial_policies=4, se_kernel="linear-ard"),
+            np.random.default_rng(1),
+        )
+    )
+    model = fits[-1]
+    x = model.train_inputs[0]
+    v = model.covar_module.variances.detach()
+    with torch.no_grad():
+        k = model.covar_module(x).to_dense()
+    torch.testing.assert_close(k, (x * v) @ x.T)
+    assert not any("outputscale" in n for n, _ in model.named_parameters())

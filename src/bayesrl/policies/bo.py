@@ -117,7 +117,11 @@ class BOSettings:
     bbk_max_states: int = 1024
     """bbk_states=pooled: the most visited states the KLs are summed over (a seeded sample)."""
     se_kernel: Literal["se", "se-ard", "linear-ard"] = "se"
-    """Kernel of BOA/MBOA: se (fixed ρ), se-ard (fitted lengthscales), linear-ard (bicycle)."""
+    """Kernel of BOA/MBOA: se (fixed ρ), se-ard (fitted lengthscales), linear-ard (bicycle).
+
+    linear-ard is the thesis's Σ_i v_i θ_i θ′_i with no output scale over it: a scale s
+    would make only the products s·v_i identifiable, and maximum likelihood along that
+    ridge took thousands of L-BFGS steps per fit (docs/decisions.md)."""
     acquisition: Literal["ei", "logei"] = "logei"
     """Expected improvement (eq. 5.1), analytic (ei) or its logarithm (logei).
 
@@ -173,7 +177,7 @@ def _parameter_kernel(name: str, dim: int, rho: float) -> Kernel:
     if name == "se-ard":
         return squared_exponential_kernel(dim, None)
     if name == "linear-ard":
-        return ScaleKernel(ARDLinearKernel(dim))
+        return ARDLinearKernel(dim)
     raise ValueError(f"unknown kernel {name!r}")
 
 
