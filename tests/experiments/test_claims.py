@@ -11,13 +11,16 @@ from bayesrl.errors import ConfigError
 from bayesrl.experiments.base import CellResult, config_to_dict
 from bayesrl.experiments.claims import (
     Check,
+    Improvement,
     Measure,
     NotBelowAtEveryX,
     claim_specs,
     default_results_dir,
     evaluate_claims,
+    evaluate_improvements,
     find_results,
     first_solved,
+    improvement_specs,
     pick,
     render_markdown,
     tracked_copy,
@@ -189,7 +192,10 @@ def test_cli_exit_codes(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> N
     assert main(["claims", str(tmp_path)]) == 0
     out = capsys.readouterr().out
     assert "5g    | not reproduced" in out or "5g    | partial" in out
-    assert "claims:" in out.splitlines()[-1]
+    counts = next(line for line in out.splitlines() if " claims: " in line)
+    assert counts.startswith(f"{len(claim_specs()[0])} claims: ")
+    # The improvements come after the counts, which are the thesis's method's alone.
+    assert out.index(counts) < out.index("Beyond the thesis's method")
 
 
 def test_docs_reproduction_md_is_current(tmp_path: Path) -> None:
@@ -201,7 +207,9 @@ def test_docs_reproduction_md_is_current(tmp_path: Path) -> None:
     else:  # an unpacked source tree: every file there is the committed one
         results = default_results_dir()
     expected = render_markdown(
-        evaluate_claims([results]), "bayesrl claims --tracked --markdown docs/reproduction.md"
+        evaluate_claims([results]),
+        "bayesrl claims --tracked --markdown docs/reproduction.md",
+        evaluate_improvements([results]),
     )
     assert (REPO / "docs" / "reproduction.md").read_text() == expected
 
@@ -264,3 +272,65 @@ def test_first_solved_is_censored_and_undefined_where_not_recorded() -> None:
     claims, _ = claim_specs()
     five_b = next(c for c in claims if c.id == "5b")
     assert five_b.checks[0].left.label == measure.label  # type: ignore[union-attr]
+
+
+def test_improvements_rest_only_on_results_at_the_changed_settings(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """An improvement's claim reads the directory at the figure's settings with the change
+    over them (fig5.6-<suffix>), never the figure's own; the claims table keeps reading the
+    figure's own."""
+    import bayesrl.experiments.claims as claims_module
+
+    change = Improvement(settings={"bo.rho": 2.0}, claims=("5g",), why="a wider kernel")
+    monkeypatch.setattr(claims_module, "improvement_specs", lambda: [change])
+    runs = get_figure("fig5.6").runs
+    thesis = {"mboa": [500.0] * runs, "boa-bbk": [None] * runs, "q-cmac": [50.0] * runs}
+    _write_fig56(tmp_path, thesis)
+    (imp,) = evaluate_improvements([tmp_path])
+    (result,) = imp.results
+    assert result.verdict == "not run"
+    assert result.sources[0].directory is None
+    assert "--set bo.rho=2.0 --out results/fig5.6-2.0" in result.sources[0].command
+
+    better = {
+        "mboa": [20.0] * runs,
+        "boa-bbk": [30.0] * runs,
+        "q-cmac": [None] * runs,
+        "olpomdp": [1300.0] * runs,
+    }
+    _write_fig56(tmp_path / "changed", better, **{"bo.rho": 2.0})
+    (tmp_path / "changed" / "fig5.6").rename(tmp_path / "fig5.6-2.0")
+    (imp,) = evaluate_improvements([tmp_path])
+    assert imp.results[0].verdict == "reproduced"
+    assert imp.results[0].sources[0].directory == "fig5.6-2.0"
+    assert _claim(evaluate_claims([tmp_path]), "5g").verdict == "not reproduced"
+    text = claims_module.render_text(evaluate_claims([tmp_path]), [imp])
+    assert "bo.rho=2.0: a wider kernel" in text
+    markdown = render_markdown(evaluate_claims([tmp_path]), "cmd", [imp])
+    assert "| `bo.rho=2.0` | 5g |" in markdown and "**`bo.rho=2.0`** — a wider kernel." in markdown
+    assert markdown.count("## Beyond the thesis's method") == 1
+
+
+def test_declared_improvements_change_their_figures_and_name_known_claims(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from bayesrl.experiments.base import apply_settings
+
+    claims, specs = claim_specs()
+    by_id = {c.id: c for c in claims}
+    improvements = improvement_specs()
+    assert improvements
+    for imp in improvements:
+        for claim_id in imp.claims:
+            for source in by_id[claim_id].sources:
+                spec = specs[source]
+                assert any(spec.settings.get(k) != v for k, v in imp.settings.items())
+                experiment = get_experiment(spec.experiment)
+                apply_settings(experiment.default_config(), {**spec.settings, **imp.settings})
+    import bayesrl.experiments.mtrl as mtrl
+
+    bad = Improvement(settings={"class_params": "posterior"}, claims=("3z",), why="x")
+    monkeypatch.setattr(mtrl, "IMPROVEMENTS", (bad,))
+    with pytest.raises(ConfigError, match="unknown claims \\['3z'\\]"):
+        improvement_specs()

@@ -18,6 +18,12 @@ figure's config of today, then the one with most runs. A source below the figure
 (its settings or run count differ from the thesis's), or computed under a default that has
 changed since (``bo.bbk_states='own' (now 'pooled')``), is named with the gaps.
 
+Changes of ours past the thesis's method are declared as ``IMPROVEMENTS`` (a tuple of
+:class:`Improvement`: config keys and the claims that judge them). ``bayesrl claims`` shows
+them apart, after the table: each claim evaluated again on the results at its figures'
+settings with the change's keys over them (``fig3.5-posterior`` for
+``class_params=posterior``), so the table's verdicts and counts remain the thesis's method's.
+
 Verdicts: *reproduced* (every part holds, every source at the stated scale), *partial*
 (every part holds below the stated scale, or only some parts hold), *not reproduced* (no
 part holds), *not run* (no results for any part).
@@ -25,6 +31,7 @@ part holds), *not run* (no results for any part).
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import json
 import math
@@ -345,6 +352,37 @@ class Claim:
         return tuple(dict.fromkeys(s for c in self.checks for s in c.sources))
 
 
+@dataclass(frozen=True)
+class Improvement:
+    """A change of ours past the thesis's method, judged by the thesis's own claims.
+
+    Each claim in ``claims`` is evaluated again, on results computed at each of its source
+    figures' settings with ``settings`` over them: for ``fig3.5`` and
+    ``class_params=posterior``, a directory ``fig3.5-<anything>`` whose config has both
+    (``fig3.5-posterior``). Results at other settings do not stand for the change. The
+    claims table's verdicts and counts stay on the thesis's method; these are shown apart.
+
+    Attributes:
+        settings: the config keys the change sets, over each source figure's settings.
+        claims: ids of the claims it is judged by.
+        why: what the change is, in a sentence.
+    """
+
+    settings: Mapping[str, Any]
+    claims: tuple[str, ...]
+    why: str
+
+    @property
+    def name(self) -> str:
+        """The change as its keys: ``class_params=posterior``."""
+        return " ".join(f"{k}={v}" for k, v in self.settings.items())
+
+    @property
+    def suffix(self) -> str:
+        """The results directories' suffix its command writes: ``posterior``."""
+        return "-".join(str(v) for v in self.settings.values())
+
+
 # ------------------------------------------------------------------------------ results
 
 
@@ -521,16 +559,22 @@ class ClaimResult:
     sources: tuple[SourceStatus, ...]
 
 
+@dataclass(frozen=True)
+class ImprovementResult:
+    """An improvement's claims, each evaluated on the results at the changed settings."""
+
+    improvement: Improvement
+    results: tuple[ClaimResult, ...]
+
+
 def claim_specs() -> tuple[list[Claim], dict[str, Figure]]:
     """Every declared claim (ordered by chapter and letter) and every source they may rest
     on: the thesis figures and the experiment modules' ``CLAIM_RUNS``."""
-    import bayesrl.experiments as package
     from bayesrl.experiments import registry
 
     claims: list[Claim] = []
     specs: dict[str, Figure] = dict(registry.figures())
-    for info in sorted(pkgutil.iter_modules(package.__path__), key=lambda m: m.name):
-        module = importlib.import_module(f"{package.__name__}.{info.name}")
+    for module in _experiment_modules():
         claims.extend(getattr(module, "CLAIMS", ()))
         specs.update({f.id: f for f in getattr(module, "CLAIM_RUNS", ())})
 
@@ -541,13 +585,45 @@ def claim_specs() -> tuple[list[Claim], dict[str, Figure]]:
     return sorted(claims, key=order), specs
 
 
-def _command(spec: Figure, registry_ids: Iterable[str]) -> str:
-    if spec.id in set(registry_ids):
+def _experiment_modules() -> list[Any]:
+    import bayesrl.experiments as package
+
+    return [
+        importlib.import_module(f"{package.__name__}.{info.name}")
+        for info in sorted(pkgutil.iter_modules(package.__path__), key=lambda m: m.name)
+    ]
+
+
+def improvement_specs() -> list[Improvement]:
+    """Every declared improvement: the experiment modules' ``IMPROVEMENTS``.
+
+    Raises:
+        ConfigError: one judged by a claim that is not declared (a declaration error).
+    """
+    ids = {c.id for c in claim_specs()[0]}
+    out: list[Improvement] = []
+    for module in _experiment_modules():
+        for improvement in getattr(module, "IMPROVEMENTS", ()):
+            unknown = [c for c in improvement.claims if c not in ids]
+            if unknown:
+                raise ConfigError(
+                    f"improvement {improvement.name} names unknown claims {unknown}; "
+                    f"expected some of {sorted(ids)}"
+                )
+            out.append(improvement)
+    return out
+
+
+def _command(spec: Figure, registry_ids: Iterable[str], suffix: str | None = None) -> str:
+    """The command that makes ``spec``'s results (``suffix``: a changed figure's, written to
+    ``results/<id>-<suffix>``)."""
+    if spec.id in set(registry_ids) and suffix is None:
         return f"bayesrl reproduce {spec.id} --out results/{spec.id}"
     settings = " ".join(f"--set {k}={v}" for k, v in spec.settings.items())
+    out = spec.id if suffix is None else f"{spec.id}-{suffix}"
     return (
         f"bayesrl run {spec.experiment} --algorithms {','.join(spec.algorithms)} "
-        f"--runs {spec.runs} {settings} --out results/{spec.id}"
+        f"--runs {spec.runs} {settings} --out results/{out}"
     )
 
 
@@ -558,30 +634,61 @@ def evaluate_claims(dirs: Iterable[Path | str]) -> list[ClaimResult]:
         ConfigError: a bad directory (see :func:`find_results`), or a claim resting on an
             unknown source (a declaration error).
     """
-    from bayesrl.experiments import registry
-
     found = find_results(dirs)
     claims, specs = claim_specs()
-    out = []
-    for claim in claims:
-        data: dict[str, dict[str, list[StoredCell]]] = {}
-        statuses = []
-        for source in claim.sources:
-            if source not in specs:
-                raise ConfigError(f"claim {claim.id} rests on unknown source {source!r}")
-            spec = specs[source]
-            chosen = pick(spec, found)
-            command = _command(spec, registry.figures())
-            if chosen is None:
-                statuses.append(SourceStatus(source, None, (), command))
-                continue
-            data[source] = chosen.cells
-            statuses.append(
-                SourceStatus(source, chosen.name, tuple(scale_gaps(spec, chosen)), command)
-            )
-        parts = tuple(check.evaluate(data) for check in claim.checks)
-        out.append(ClaimResult(claim, _verdict(parts, statuses), parts, tuple(statuses)))
-    return out
+    return [_evaluate(claim, specs, found) for claim in claims]
+
+
+def evaluate_improvements(dirs: Iterable[Path | str]) -> list[ImprovementResult]:
+    """Every declared :class:`Improvement`, its claims evaluated on the results in ``dirs``
+    at the changed settings.
+
+    Raises:
+        ConfigError: as :func:`evaluate_claims`, or see :func:`improvement_specs`.
+    """
+    found = find_results(dirs)
+    claims, specs = claim_specs()
+    by_id = {c.id: c for c in claims}
+    return [
+        ImprovementResult(
+            improvement,
+            tuple(_evaluate(by_id[i], specs, found, improvement) for i in improvement.claims),
+        )
+        for improvement in improvement_specs()
+    ]
+
+
+def _evaluate(
+    claim: Claim,
+    specs: Mapping[str, Figure],
+    found: Sequence[ResultsDir],
+    improvement: Improvement | None = None,
+) -> ClaimResult:
+    """``claim`` on ``found``; with ``improvement``, on the results at each source's
+    settings with the improvement's over them, and only those."""
+    from bayesrl.experiments import registry
+
+    data: dict[str, dict[str, list[StoredCell]]] = {}
+    statuses = []
+    for source in claim.sources:
+        if source not in specs:
+            raise ConfigError(f"claim {claim.id} rests on unknown source {source!r}")
+        spec = specs[source]
+        suffix = None
+        if improvement is not None:
+            spec = dataclasses.replace(spec, settings={**spec.settings, **improvement.settings})
+            suffix = improvement.suffix
+        chosen = pick(spec, found)
+        if improvement is not None and chosen is not None and _gap_parts(spec, chosen)[1]:
+            chosen = None  # at other settings: it does not test the change
+        command = _command(spec, registry.figures(), suffix)
+        if chosen is None:
+            statuses.append(SourceStatus(source, None, (), command))
+            continue
+        data[source] = chosen.cells
+        statuses.append(SourceStatus(source, chosen.name, tuple(scale_gaps(spec, chosen)), command))
+    parts = tuple(check.evaluate(data) for check in claim.checks)
+    return ClaimResult(claim, _verdict(parts, statuses), parts, tuple(statuses))
 
 
 def _verdict(parts: Sequence[Part], statuses: Sequence[SourceStatus]) -> Verdict:
@@ -609,9 +716,11 @@ def _mark(holds: bool | None) -> str:
     return {True: "holds", False: "fails", None: "not run"}[holds]
 
 
-def render_text(results: Sequence[ClaimResult]) -> str:
+def render_text(
+    results: Sequence[ClaimResult], improvements: Sequence[ImprovementResult] = ()
+) -> str:
     """The table ``bayesrl claims`` prints: claim | thesis | ours | verdict, then the parts
-    and the results each claim rests on."""
+    and the results each claim rests on; then each improvement's claims, apart."""
     lines = [f"{'claim':<6}| {'verdict':<15}| thesis"]
     for r in results:
         c = r.claim
@@ -623,7 +732,20 @@ def render_text(results: Sequence[ClaimResult]) -> str:
             lines.append(f"{'':<6}|   rests on {s.text()}")
     counts = {v: sum(r.verdict == v for r in results) for v in _VERDICTS}
     lines.append(f"\n{len(results)} claims: " + ", ".join(f"{n} {v}" for v, n in counts.items()))
+    if improvements:
+        lines.append(f"\n{_BEYOND} (the counts above are the thesis's method):")
+    for imp in improvements:
+        lines.append(f"\n{imp.improvement.name}: {imp.improvement.why}")
+        for r in imp.results:
+            lines.append(f"{r.claim.id:<6}| {r.verdict:<15}|")
+            for p in _shown(r):
+                lines.append(f"{'':<6}|   ours [{_mark(p.holds)}] {p.check}: {p.ours}")
+            for s in r.sources:
+                lines.append(f"{'':<6}|   rests on {s.text()}")
     return "\n".join(lines)
+
+
+_BEYOND = "Beyond the thesis's method: changes of ours, judged by the thesis's claims"
 
 
 _VERDICTS: tuple[Verdict, ...] = ("reproduced", "partial", "not reproduced", "not run")
@@ -633,8 +755,19 @@ def _cell(text: str) -> str:
     return text.replace("|", "\\|").replace("\n", " ")
 
 
-def render_markdown(results: Sequence[ClaimResult], command: str) -> str:
-    """``docs/reproduction.md``: one row per claim, then each claim's parts and sources."""
+def _ours(result: ClaimResult) -> str:
+    if result.verdict == "not run":
+        return "not run"
+    return "<br>".join(f"{_mark(p.holds)}: {p.check}: {p.ours}" for p in _shown(result))
+
+
+def render_markdown(
+    results: Sequence[ClaimResult],
+    command: str,
+    improvements: Sequence[ImprovementResult] = (),
+) -> str:
+    """``docs/reproduction.md``: one row per claim, then each claim's parts and sources;
+    then each improvement's claims, with the results they rest on."""
     counts = ", ".join(f"{sum(r.verdict == v for r in results)} {v}" for v in _VERDICTS)
     out = [
         "# Reproduction of the thesis's claims",
@@ -652,18 +785,34 @@ def render_markdown(results: Sequence[ClaimResult], command: str) -> str:
     ]
     for r in results:
         c = r.claim
-        ours = (
-            "<br>".join(f"{_mark(p.holds)}: {p.check}: {p.ours}" for p in _shown(r))
-            if r.verdict != "not run"
-            else "not run"
-        )
         thesis = f"{c.section} ({', '.join(c.sources)}): “{c.thesis}”"
-        out.append(f"| {c.id} | {_cell(thesis)} | {_cell(ours)} | {r.verdict} |")
+        out.append(f"| {c.id} | {_cell(thesis)} | {_cell(_ours(r))} | {r.verdict} |")
     out += ["", "## Metrics, predicates and the results behind them", ""]
     for r in results:
         c = r.claim
         out.append(f"- **{c.id}** — metric: {c.metric}. Predicate: {c.predicate}.")
         out += [f"  - {_cell(s.text())}" for s in r.sources]
+    if improvements:
+        out += [
+            "",
+            "## Beyond the thesis's method",
+            "",
+            "Changes of ours, each judged by the thesis's own claims on results computed at",
+            "the claim's figure settings with the change over them (the counts above are the",
+            "thesis's method). See `bayesrl.experiments.claims.Improvement`.",
+            "",
+            "| change | claim | ours | verdict |",
+            "|---|---|---|---|",
+        ]
+        for imp in improvements:
+            change = f"`{imp.improvement.name}`"
+            for r in imp.results:
+                out.append(f"| {_cell(change)} | {r.claim.id} | {_cell(_ours(r))} | {r.verdict} |")
+        out.append("")
+        for imp in improvements:
+            out.append(f"- **`{imp.improvement.name}`** — {_cell(imp.improvement.why)}.")
+            for r in imp.results:
+                out += [f"  - {r.claim.id}: {_cell(s.text())}" for s in r.sources]
     return "\n".join(out) + "\n"
 
 

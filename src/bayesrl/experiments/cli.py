@@ -253,6 +253,7 @@ def cmd_claims(args: argparse.Namespace) -> int:
     from bayesrl.experiments.claims import (
         default_results_dir,
         evaluate_claims,
+        evaluate_improvements,
         render_markdown,
         render_text,
         tracked_copy,
@@ -263,14 +264,15 @@ def cmd_claims(args: argparse.Namespace) -> int:
         if args.tracked:
             dirs = [tracked_copy(d, Path(tmp) / str(i)) for i, d in enumerate(dirs)]
         results = evaluate_claims(dirs)
+        improvements = evaluate_improvements(dirs)
     if args.markdown:
         flags = " --tracked" if args.tracked else ""
         listed = f" {' '.join(args.dirs)}" if args.dirs else ""
         command = f"bayesrl claims{listed}{flags} --markdown {args.markdown}"
-        Path(args.markdown).write_text(render_markdown(results, command))
+        Path(args.markdown).write_text(render_markdown(results, command, improvements))
         print(f"wrote {args.markdown}")
     else:
-        print(render_text(results))
+        print(render_text(results, improvements))
     return 0
 
 

@@ -38,6 +38,7 @@ from bayesrl.experiments.base import (
 from bayesrl.experiments.claims import (
     Check,
     Claim,
+    Improvement,
     NotBelowAtEveryX,
     at,
     cost_at,
@@ -473,5 +474,17 @@ CLAIMS = (
         metric="first-episode total reward against training MDPs seen (figs. 3.5, 3.6)",
         predicate="hb-mtrl not below uninformed at any x, 20x20 and 30x30",
         checks=(NotBelowAtEveryX(_F35, _HB, _UN), NotBelowAtEveryX(_F36, _HB, _UN)),
+    ),
+)
+
+#: Changes of ours past the thesis's method, judged by its claims (``bayesrl claims``).
+IMPROVEMENTS = (
+    Improvement(
+        settings={"class_params": "posterior"},
+        claims=("3d", "3e", "3f"),
+        why="the library's default: a new task's class is the HPD draw's partition with each "
+        "class's mean and variance integrated over every posterior draw, not the HPD draw's "
+        "values plugged in (the thesis's Ψ̂, whose variances fitted to 2-3 tasks are too "
+        "narrow; docs/decisions.md)",
     ),
 )
