@@ -116,3 +116,30 @@ def test_psi_hat_is_rescored_on_the_natural_space() -> None:
         np.testing.assert_allclose(natural[i], expected, rtol=1e-10)
     assert hpd_draw(idata) == 0  # the stored lp
     assert hpd_draw(idata, model) == int(np.argmax(natural)) != 0
+
+
+def test_natural_density_is_compiled_once_and_follows_the_models_data() -> None:
+    """A fitter keeps its model and moves its shared data to more tasks at each refit; the
+    density compiled on the first call must score the draws on the new data, as a fresh
+    compile of the model's log p does."""
+    import bayesrl.inference.mdp_mixture as mixture
+
+    rng = np.random.default_rng(5)
+    model = build_mdp_mixture(rng.normal(size=(6, 2)), _prior(2), truncation=4)
+    idata = _fake_posterior(model, 5, np.zeros((1, 5)))
+    before = natural_log_density(idata, model)
+    compiled = mixture._NATURAL_LOGP[model]
+    more = rng.normal(size=(9, 2))
+    pm.set_data({"estimates": more}, model=model, coords={"task": np.arange(9)})
+    after = natural_log_density(idata, model)
+    assert mixture._NATURAL_LOGP[model] is compiled
+    assert not np.allclose(before, after)  # the three new tasks count
+    fresh = model.compile_logp(jacobian=False)
+    post = idata.posterior
+    for i in range(5):
+        point = {
+            "stick_hazard_log__": np.log(post["stick_hazard"].values[0, i]),
+            "class_mean": post["class_mean"].values[0, i],
+            "class_var_log__": np.log(post["class_var"].values[0, i]),
+        }
+        np.testing.assert_allclose(after[i], float(fresh(point)), rtol=1e-10)

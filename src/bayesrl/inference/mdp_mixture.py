@@ -20,6 +20,7 @@ The exact within-task posteriors given the fitted hierarchy are in
 from __future__ import annotations
 
 import time
+import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -29,8 +30,10 @@ import numpy as np
 import pymc as pm
 import xarray as xr
 from pymc.blocking import DictToArrayBijection
+from pymc import pytensorf
 from pymc.step_methods.hmc.integration import CpuLeapfrogIntegrator
 from pymc.step_methods.hmc.quadpotential import QuadPotentialDiagAdapt
+from pytensor.graph.replace import graph_replace
 from scipy.cluster.hierarchy import fcluster, linkage
 from scipy.special import polygamma
 
@@ -473,24 +476,46 @@ def posterior_mode(values: IntArray) -> int:
 def natural_log_density(idata: az.InferenceData, model: pm.Model) -> FloatArray:
     """log p(Ψ, M̂) of every stored draw on the model's natural space: ``chain·draw``.
 
-    ``model.compile_logp(jacobian=False)`` at each draw's values (the transformed values are
-    computed from the stored natural ones): the density of Ψ itself, without the Jacobians
+    ``model.logp(jacobian=False)`` at each draw's values (the transformed values are computed
+    from the stored natural ones inside the compiled graph, compiled once per model): the
+    density of Ψ itself, without the Jacobians
     of the log transforms of the sticks' hazards and the class variances, and with all of
     a draw's variables — including, for the explicit sampler, the assignments the Gibbs step
     left — from the same state.
     """
     posterior = _group(idata, "posterior")
-    logp = model.compile_logp(jacobian=False)
-    values: dict[str, FloatArray] = {}
-    for rv in model.free_RVs:
-        draws = _stack(idata, rv.name)
-        value = model.rvs_to_values[rv]
-        transform = model.rvs_to_transforms.get(rv)
-        if transform is not None:
-            draws = np.asarray(transform.forward(draws, *rv.owner.inputs).eval())
-        values[value.name] = draws.astype(value.dtype)
+    logp = _natural_logp(model)
+    draws = [_stack(idata, rv.name).astype(rv.dtype) for rv in model.free_RVs]
     n = posterior.sizes["chain"] * posterior.sizes["draw"]
-    return np.array([float(logp({k: v[i] for k, v in values.items()})) for i in range(n)])
+    return np.array([float(logp(*(d[i] for d in draws))) for i in range(n)])
+
+
+#: The compiled log p(Ψ, M̂) of each model, on the natural space (:func:`_natural_logp`).
+_NATURAL_LOGP: weakref.WeakKeyDictionary[pm.Model, Any] = weakref.WeakKeyDictionary()
+
+
+def _natural_logp(model: pm.Model) -> Any:
+    """``f(*natural values of model.free_RVs) -> log p`` without Jacobians, compiled once
+    per model.
+
+    The transforms to the sampler's space are part of the graph, so neither they nor the
+    density are compiled again at each refit: a :class:`MixtureFitter` keeps its model and
+    changes only its shared data (``pm.set_data``), which the compiled function reads.
+    """
+    fn = _NATURAL_LOGP.get(model)
+    if fn is None:
+        inputs, replace = [], {}
+        for rv in model.free_RVs:
+            natural = rv.type(f"{rv.name}_natural")
+            transform = model.rvs_to_transforms.get(rv)
+            inputs.append(natural)
+            replace[model.rvs_to_values[rv]] = (
+                natural if transform is None else transform.forward(natural, *rv.owner.inputs)
+            )
+        logp = graph_replace(model.logp(jacobian=False), replace, strict=False)
+        fn = pytensorf.compile(inputs, logp)
+        _NATURAL_LOGP[model] = fn
+    return fn
 
 
 def hpd_draw(idata: az.InferenceData, model: pm.Model | None = None) -> int:
