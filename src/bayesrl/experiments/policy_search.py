@@ -633,6 +633,9 @@ FIGURES = (
             "gamma": 0.99,
             "bo.se_kernel": "linear-ard",
             "bo.initial_policies": 20,
+            # The thesis's MBOA searches for all 300 episodes; the default cap of 150
+            # would hold the incumbent for the second half.
+            "bo.max_policies": 300,
             "value": "online",
             "bicycle_torque": 1.0,
         },
