@@ -306,7 +306,7 @@ class PlanarArmCore(BatchedCore):
         velocity = self.observation_space.high[3:6]
         low = np.concatenate([self.rest_pose - np.pi, -velocity, -N_LINKS - self.target])
         high = np.concatenate([self.rest_pose + np.pi, velocity, N_LINKS - self.target])
-        return low, high
+        return low.astype(np.float64), high.astype(np.float64)
 
     def reference_controller(self) -> Controller:
         """:func:`jacobian_transpose`, with the constant Jacobian of the linear arm."""

@@ -29,8 +29,8 @@ import arviz as az
 import numpy as np
 import pymc as pm
 import xarray as xr
-from pymc.blocking import DictToArrayBijection
 from pymc import pytensorf
+from pymc.blocking import DictToArrayBijection
 from pymc.step_methods.hmc.integration import CpuLeapfrogIntegrator
 from pymc.step_methods.hmc.quadpotential import QuadPotentialDiagAdapt
 from pytensor.graph.replace import graph_replace
