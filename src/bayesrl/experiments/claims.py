@@ -634,9 +634,7 @@ def evaluate_claims(dirs: Iterable[Path | str]) -> list[ClaimResult]:
         ConfigError: a bad directory (see :func:`find_results`), or a claim resting on an
             unknown source (a declaration error).
     """
-    found = find_results(dirs)
-    claims, specs = claim_specs()
-    return [_evaluate(claim, specs, found) for claim in claims]
+    return evaluate_all(dirs)[0]
 
 
 def evaluate_improvements(dirs: Iterable[Path | str]) -> list[ImprovementResult]:
@@ -646,10 +644,17 @@ def evaluate_improvements(dirs: Iterable[Path | str]) -> list[ImprovementResult]
     Raises:
         ConfigError: as :func:`evaluate_claims`, or see :func:`improvement_specs`.
     """
+    return evaluate_all(dirs)[1]
+
+
+def evaluate_all(
+    dirs: Iterable[Path | str],
+) -> tuple[list[ClaimResult], list[ImprovementResult]]:
+    """:func:`evaluate_claims` and :func:`evaluate_improvements` from one read of ``dirs``."""
     found = find_results(dirs)
     claims, specs = claim_specs()
     by_id = {c.id: c for c in claims}
-    return [
+    return [_evaluate(claim, specs, found) for claim in claims], [
         ImprovementResult(
             improvement,
             tuple(_evaluate(by_id[i], specs, found, improvement) for i in improvement.claims),
@@ -726,10 +731,7 @@ def render_text(
         c = r.claim
         lines.append(f"{c.id:<6}| {r.verdict:<15}| {c.section}, {', '.join(c.sources)}: {c.thesis}")
         lines.append(f"{'':<6}|   metric: {c.metric}; predicate: {c.predicate}")
-        for p in _shown(r):
-            lines.append(f"{'':<6}|   ours [{_mark(p.holds)}] {p.check}: {p.ours}")
-        for s in r.sources:
-            lines.append(f"{'':<6}|   rests on {s.text()}")
+        lines += _detail_lines(r)
     counts = {v: sum(r.verdict == v for r in results) for v in _VERDICTS}
     lines.append(f"\n{len(results)} claims: " + ", ".join(f"{n} {v}" for v, n in counts.items()))
     if improvements:
@@ -738,11 +740,14 @@ def render_text(
         lines.append(f"\n{imp.improvement.name}: {imp.improvement.why}")
         for r in imp.results:
             lines.append(f"{r.claim.id:<6}| {r.verdict:<15}|")
-            for p in _shown(r):
-                lines.append(f"{'':<6}|   ours [{_mark(p.holds)}] {p.check}: {p.ours}")
-            for s in r.sources:
-                lines.append(f"{'':<6}|   rests on {s.text()}")
+            lines += _detail_lines(r)
     return "\n".join(lines)
+
+
+def _detail_lines(result: ClaimResult) -> list[str]:
+    """A claim's parts with results, then the results it rests on, as table lines."""
+    parts = [f"{'':<6}|   ours [{_mark(p.holds)}] {p.check}: {p.ours}" for p in _shown(result)]
+    return parts + [f"{'':<6}|   rests on {s.text()}" for s in result.sources]
 
 
 _BEYOND = "Beyond the thesis's method: changes of ours, judged by the thesis's claims"
@@ -860,15 +865,20 @@ __all__ = [
     "Check",
     "Claim",
     "ClaimResult",
+    "Improvement",
+    "ImprovementResult",
     "Measure",
     "NotBelowAtEveryX",
     "at",
     "cost_at",
     "default_results_dir",
+    "evaluate_all",
     "evaluate_claims",
+    "evaluate_improvements",
     "final",
     "first_solved",
     "improvement",
+    "improvement_specs",
     "metric",
     "normalised",
     "per_run",

@@ -252,8 +252,7 @@ def cmd_claims(args: argparse.Namespace) -> int:
 
     from bayesrl.experiments.claims import (
         default_results_dir,
-        evaluate_claims,
-        evaluate_improvements,
+        evaluate_all,
         render_markdown,
         render_text,
         tracked_copy,
@@ -263,8 +262,7 @@ def cmd_claims(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory(prefix="bayesrl-claims-") as tmp:
         if args.tracked:
             dirs = [tracked_copy(d, Path(tmp) / str(i)) for i, d in enumerate(dirs)]
-        results = evaluate_claims(dirs)
-        improvements = evaluate_improvements(dirs)
+        results, improvements = evaluate_all(dirs)
     if args.markdown:
         flags = " --tracked" if args.tracked else ""
         listed = f" {' '.join(args.dirs)}" if args.dirs else ""
