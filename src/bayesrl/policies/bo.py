@@ -121,7 +121,7 @@ class BOSettings:
 
     linear-ard is the thesis's Σ_i v_i θ_i θ′_i with no output scale over it: a scale s
     would make only the products s·v_i identifiable, and maximum likelihood along that
-    ridge took thousands of L-BFGS steps per fit (docs/decisions.md)."""
+    ridge took up to 2,500 L-BFGS steps per fit (docs/decisions.md)."""
     acquisition: Literal["ei", "logei"] = "logei"
     """Expected improvement (eq. 5.1), analytic (ei) or its logarithm (logei).
 
