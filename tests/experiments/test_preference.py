@@ -83,3 +83,73 @@ def test_small_run_writes_curves_and_baseline_returns(tmp_path: Path) -> None:
     for env in ("mountain-car", "cartpole"):
         assert headline["expert_return"][env] > headline["random_policy_return"][env] + 50
     assert headline["pairwise-gp"]["seconds_per_query_mean"] > 0
+
+
+def test_a_killed_cell_resumes_from_its_last_curve_point_to_the_same_numbers(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A run killed mid-cell leaves partial/<cell>.pkl; the next run goes on from it and
+    stores exactly the cell an uninterrupted run stores (the dialogue's data, posterior and
+    randomness are all in the save), then deletes the save."""
+    from bayesrl.errors import CellsFailed
+    from bayesrl.experiments import preference
+
+    config = apply_settings(
+        EXPERIMENT.default_config(),
+        {
+            "n_queries": 4,
+            "eval_every": 1,
+            "eval_episodes": 2,
+            "baseline_policies": 4,
+            "posterior_draws": 20,
+            "tune": 20,
+            "bank_size": 4,
+            "expert_sims": 2,
+        },
+    )
+
+    def run(out: Path) -> None:
+        run_experiment(EXPERIMENT, config, ["qbd"], 1, 0, out, quiet=True, log=lambda _: None)
+
+    def stored(out: Path) -> dict:
+        return json.loads((out / "cells" / "qbd__run000.json").read_text())
+
+    run(tmp_path / "whole")
+    whole = stored(tmp_path / "whole")
+
+    evaluate, calls = preference.evaluate_policy, []
+
+    def dies_at_x2(*args: object, **kwargs: object) -> float:
+        calls.append(1)
+        if len(calls) == 3:  # x = 0 and 1 evaluated and saved; killed evaluating x = 2
+            raise KeyboardInterrupt("killed")
+        return evaluate(*args, **kwargs)  # type: ignore[arg-type]
+
+    out = tmp_path / "resumed"
+    monkeypatch.setattr(preference, "evaluate_policy", dies_at_x2)
+    with pytest.raises((CellsFailed, KeyboardInterrupt)):
+        run(out)
+    partial = out / "partial" / "qbd__run000.pkl"
+    assert partial.exists() and not (out / "cells" / "qbd__run000.json").exists()
+    monkeypatch.setattr(preference, "evaluate_policy", evaluate)
+    run(out)
+    resumed = stored(out)
+    assert not partial.exists()
+    assert resumed["rows"] == whole["rows"] and len(whole["rows"]) == 5
+    for key in ("final_value", "expert_return", "random_policy_return", "r_hat_max"):
+        assert resumed["metrics"][key] == whole["metrics"][key], key
+    assert resumed["metrics"]["resumes"] == 1 and whole["metrics"]["resumes"] == 0
+
+
+def test_a_partial_cell_of_another_cell_is_ignored_with_a_warning(tmp_path: Path) -> None:
+    from bayesrl.errors import ResultsWarning
+    from bayesrl.experiments.base import CellState
+
+    path = tmp_path / "x.pkl"
+    CellState(path, {"algorithm": "qbd", "run": 0}).save({"n": 3})
+    assert CellState(path, {"algorithm": "qbd", "run": 0}).load() == {"n": 3}
+    with pytest.warns(ResultsWarning, match="belongs to"):
+        assert CellState(path, {"algorithm": "qbd", "run": 1}).load() is None
+    path.write_bytes(b"not a pickle")
+    with pytest.warns(ResultsWarning, match="cannot be read"):
+        assert CellState(path, {"algorithm": "qbd", "run": 0}).load() is None

@@ -17,18 +17,22 @@ import ast
 import dataclasses
 import inspect
 import math
+import pickle
 import textwrap
+import time
 import types
 import typing
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import cache
+from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
 
-from bayesrl.errors import ConfigError
-from bayesrl.utils import NONFINITE, check_positive_int
+from bayesrl.errors import ConfigError, ResultsWarning
+from bayesrl.utils import NONFINITE, atomic_write, check_positive_int
 
 
 @dataclass(frozen=True)
@@ -45,6 +49,76 @@ class CellResult:
     rows: list[tuple[float, float]]
     metrics: dict[str, Any] = field(default_factory=dict)
     posteriors: dict[str, Any] = field(default_factory=dict)
+
+
+class CellState:
+    """A long cell's saved progress, so that a killed run goes on from its last curve point.
+
+    A resumable experiment's cell function (``Experiment(resumable=True)``) is called with
+    ``state=``: it calls :meth:`load` once at its start (None: begin afresh) and :meth:`save`
+    at each curve point with everything it needs to go on — its randomness included, so a
+    resumed cell reaches the numbers an uninterrupted one does. The runner gives each cell
+    ``OUT/partial/<cell>.pkl`` and deletes the file once the finished cell is stored, so a
+    cell of several hours can be built over several sessions (the file is committed with the
+    figure's results). The file is a pickle of the package's own objects, keyed by the cell
+    (results fingerprint, algorithm, run): a file with another key is ignored with a
+    :class:`~bayesrl.errors.ResultsWarning`. Load only partial files of results you made.
+
+    Attributes:
+        seconds_before: wall time the cell spent before the last save (0 when fresh).
+        resumes: how many times the cell has been resumed from a save.
+    """
+
+    FORMAT = 1
+
+    def __init__(self, path: Path | str | None, key: Mapping[str, Any]) -> None:
+        self.path = None if path is None else Path(path)
+        self.key = dict(key)
+        self.seconds_before = 0.0
+        self.resumes = 0
+        self._started = time.perf_counter()
+
+    def load(self) -> Any | None:
+        """The payload of the last :meth:`save` of this cell, or None if there is none."""
+        self._started = time.perf_counter()
+        if self.path is None or not self.path.exists():
+            return None
+        try:
+            record = pickle.loads(self.path.read_bytes())
+            ok = isinstance(record, dict) and record.get("format") == self.FORMAT
+            why = "" if ok else f"not a format-{self.FORMAT} partial cell"
+            if ok and record.get("key") != self.key:
+                why = f"it belongs to {record.get('key')}, not {self.key}"
+        except Exception as err:  # a truncated or foreign file: start afresh, say so
+            record, why = None, f"it cannot be read ({type(err).__name__}: {err})"
+        if why:
+            warnings.warn(
+                f"partial cell {self.path} ignored, the cell starts afresh: {why}",
+                ResultsWarning,
+                stacklevel=2,
+            )
+            return None
+        self.seconds_before = float(record["seconds"])
+        self.resumes = int(record["resumes"]) + 1
+        return record["payload"]
+
+    @property
+    def seconds(self) -> float:
+        """Wall time of the cell so far, the sessions before this one's included."""
+        return self.seconds_before + time.perf_counter() - self._started
+
+    def save(self, payload: Any) -> None:
+        """Store ``payload`` atomically (readers see the previous save or this one)."""
+        if self.path is None:
+            return
+        record = {
+            "format": self.FORMAT,
+            "key": self.key,
+            "seconds": self.seconds,
+            "resumes": self.resumes,
+            "payload": payload,
+        }
+        atomic_write(self.path, pickle.dumps(record, protocol=pickle.HIGHEST_PROTOCOL))
 
 
 CellFn = Callable[..., CellResult]
@@ -64,7 +138,8 @@ class Experiment:
         title: one line for ``bayesrl list``.
         config_cls: the frozen config dataclass; ``config_cls()`` is the default config.
         algorithms: algorithm name → one-line description with its citation.
-        run_cell: ``run_cell(config, algorithm, rng, progress=False) -> CellResult``.
+        run_cell: ``run_cell(config, algorithm, rng, progress=False) -> CellResult``; with
+            ``resumable``, also ``state=`` (a :class:`CellState`, None outside the runner).
         x_label, value_label: axis labels of the learning curves.
         value_definition: what ``value`` means precisely (printed in the summary).
         headline: optional ``headline(config, cells_by_algorithm) -> dict`` of summary
@@ -80,6 +155,8 @@ class Experiment:
             config without the key continues under a config that sets it to that value
             (any other value is another config). Only keys whose value truly reproduces the
             old code belong here.
+        resumable: the cells save their progress at curve points and resume from it
+            (:class:`CellState`); for cells that run for hours.
     """
 
     name: str
@@ -94,6 +171,7 @@ class Experiment:
     inapplicable: InapplicableFn | None = None
     memory_estimate: MemoryFn | None = None
     added_keys: Mapping[str, Any] = field(default_factory=dict)
+    resumable: bool = False
 
     def default_config(self) -> Any:
         return self.config_cls()

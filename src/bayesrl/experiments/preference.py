@@ -14,13 +14,20 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Literal, cast
 
 import numpy as np
 
 from bayesrl.errors import ConfigError
-from bayesrl.experiments.base import CellResult, Experiment, Figure, in_range, positive_int
+from bayesrl.experiments.base import (
+    CellResult,
+    CellState,
+    Experiment,
+    Figure,
+    in_range,
+    positive_int,
+)
 from bayesrl.experiments.claims import Check, Claim, at, final, metric, normalised
 from bayesrl.inference.preference import SamplerSettings
 from bayesrl.models.preference import PRIOR_SIGMA
@@ -31,7 +38,12 @@ from bayesrl.policies.preference.domains import (
     random_policy_return,
     target_return,
 )
-from bayesrl.policies.preference.learning import pairwise_gp_learning, preference_learning
+from bayesrl.policies.preference.learning import (
+    PreferenceCheckpoint,
+    PreferenceDialogue,
+    pairwise_gp_learning,
+    preference_learning,
+)
 from bayesrl.policies.preference.queries import QuerySettings
 from bayesrl.utils import check_integer
 
@@ -152,33 +164,79 @@ def split_algorithm(algorithm: str, env: str) -> tuple[str, str]:
     return strategy, override or env
 
 
+@dataclass
+class _Tally:
+    """A cell's learning curve and per-update timings and diagnostics, as they accumulate."""
+
+    rows: list[tuple[float, float]] = field(default_factory=list)
+    select: list[float] = field(default_factory=list)
+    update: list[float] = field(default_factory=list)
+    r_hat: list[float] = field(default_factory=list)
+    ess: list[float] = field(default_factory=list)
+    divergences: int = 0
+
+    def add(self, checkpoint: PreferenceCheckpoint) -> None:
+        if checkpoint.n_queries > 0:
+            self.select.append(checkpoint.select_seconds)
+            self.update.append(checkpoint.update_seconds)
+        if checkpoint.diagnostics is not None:
+            self.r_hat.append(checkpoint.diagnostics.r_hat_max)
+            self.ess.append(checkpoint.diagnostics.ess_bulk_min)
+            self.divergences += checkpoint.diagnostics.divergences
+
+
 def run_cell(
-    config: PreferenceConfig, algorithm: str, rng: np.random.Generator, progress: bool = False
+    config: PreferenceConfig,
+    algorithm: str,
+    rng: np.random.Generator,
+    progress: bool = False,
+    state: CellState | None = None,
 ) -> CellResult:
-    """One run of a query strategy: its learning curve, timings and diagnostics."""
+    """One run of a query strategy: its learning curve, timings and diagnostics.
+
+    Random, QBD and EBC save their dialogue, curve and randomness into ``state`` at each
+    curve point and go on from a save found there, reaching the numbers of an uninterrupted
+    cell (an acrobot cell of 100 queries takes hours); ``pairwise-gp`` (a fraction of a
+    second per query) runs whole.
+    """
     strategy, env = split_algorithm(algorithm, config.env)
     domain = make_domain(env, K=config.K, horizon=config.horizon)
     learn_rng, eval_rng, base_rng = rng.spawn(3)
     settings = config.query_settings()
+    tally = _Tally()
+    dialogue: PreferenceDialogue | None = None
     if strategy == "pairwise-gp":
         learner = pairwise_gp_learning(domain, settings, config.n_queries, learn_rng, progress)
     else:
+        dialogue = PreferenceDialogue(domain, cast(Strategy, strategy), settings, learn_rng)
+        saved = None if state is None else state.load()
+        if saved is not None:
+            dialogue.restore(saved["dialogue"])
+            eval_rng.bit_generator.state = saved["eval_rng"]
+            tally = saved["tally"]
         learner = preference_learning(
-            domain, cast(Strategy, strategy), settings, config.n_queries, learn_rng, progress
+            domain,
+            cast(Strategy, strategy),
+            settings,
+            config.n_queries,
+            learn_rng,
+            progress,
+            dialogue=dialogue,
         )
-    rows: list[tuple[float, float]] = []
-    select, update, r_hat, ess, divergences = [], [], [], [], 0
     for checkpoint in learner:
-        if checkpoint.n_queries > 0:
-            select.append(checkpoint.select_seconds)
-            update.append(checkpoint.update_seconds)
-        if checkpoint.diagnostics is not None:
-            r_hat.append(checkpoint.diagnostics.r_hat_max)
-            ess.append(checkpoint.diagnostics.ess_bulk_min)
-            divergences += checkpoint.diagnostics.divergences
+        tally.add(checkpoint)
         if checkpoint.n_queries % config.eval_every == 0:
             value = evaluate_policy(domain, checkpoint.theta_map, config.eval_episodes, eval_rng)
-            rows.append((float(checkpoint.n_queries), value))
+            tally.rows.append((float(checkpoint.n_queries), value))
+            if state is not None and dialogue is not None:
+                state.save(
+                    {
+                        "dialogue": dialogue.state(),
+                        "eval_rng": eval_rng.bit_generator.state,
+                        "tally": tally,
+                    }
+                )
+    rows, select, update = tally.rows, tally.select, tally.update
     return CellResult(
         rows=rows,
         metrics={
@@ -190,9 +248,10 @@ def run_cell(
             "select_seconds_mean": float(np.mean(select)),
             "update_seconds_mean": float(np.mean(update)),
             "seconds_per_query": float(np.mean(select) + np.mean(update)),
-            "r_hat_max": max(r_hat) if r_hat else None,
-            "ess_bulk_min": min(ess) if ess else None,
-            "divergences": float(divergences),
+            "r_hat_max": max(tally.r_hat) if tally.r_hat else None,
+            "ess_bulk_min": min(tally.ess) if tally.ess else None,
+            "divergences": float(tally.divergences),
+            "resumes": float(state.resumes if state is not None else 0),
         },
     )
 
@@ -252,6 +311,7 @@ EXPERIMENT = Experiment(
         "highest posterior-mean utility for pairwise-gp; x = 0 is the prior"
     ),
     headline=headline,
+    resumable=True,
 )
 
 _STRATEGIES = ("random", "qbd", "ebc", "pairwise-gp")

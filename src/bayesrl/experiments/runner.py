@@ -9,9 +9,11 @@ which cells finish, or which cells were already done.
 Backends: ``local`` runs cells in this process (``workers=1``) or in a pool of spawned
 processes; ``ray`` submits them as Ray tasks to a local Ray (started here, bound to
 127.0.0.1, no dashboard) or to the cluster at ``address``. Cells are written by this process
-as they complete, so a killed run loses only the cells in flight, and a cell that raises
-loses only itself: the others go on, and the run ends with :class:`~bayesrl.errors.CellsFailed`
-naming the failed cells (tracebacks in ``OUT/failures.log``).
+as they complete, so a killed run loses only the cells in flight (a resumable experiment's
+cells only their progress since their last save in ``OUT/partial/``), and a cell that
+raises loses only itself: the others go on, and the run ends with
+:class:`~bayesrl.errors.CellsFailed` naming the failed cells (tracebacks in
+``OUT/failures.log``).
 
 Everything is checked before anything is written: the algorithms (known, and applicable to
 the config), runs, workers, backend, seed, the ``--out`` directory (ours or empty, writable,
@@ -37,8 +39,14 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from bayesrl.errors import CellsFailed, ConfigError, MemoryBudgetError
-from bayesrl.experiments.base import CellResult, Experiment, config_from_dict, config_to_dict
-from bayesrl.experiments.store import ResultsStore, StoredCell
+from bayesrl.experiments.base import (
+    CellResult,
+    CellState,
+    Experiment,
+    config_from_dict,
+    config_to_dict,
+)
+from bayesrl.experiments.store import ResultsStore, StoredCell, cell_name
 from bayesrl.utils import (
     atomic_write,
     check_integer,
@@ -72,9 +80,15 @@ def execute_cell(
     seed: int,
     progress: bool,
     budget: int | None = None,
+    partial: str | None = None,
+    fingerprint: str | None = None,
 ) -> tuple[CellResult, float]:
     """Run one cell from plain data (picklable: used by every backend) under the memory
-    budget ``budget`` (default :func:`~bayesrl.utils.memory_budget`)."""
+    budget ``budget`` (default :func:`~bayesrl.utils.memory_budget`).
+
+    A resumable experiment's cell saves its progress under the directory ``partial`` (keyed
+    by the results ``fingerprint``; see :class:`~bayesrl.experiments.base.CellState`) and
+    goes on from a save found there; its wall time then includes the earlier sessions'."""
     import torch
 
     from bayesrl.experiments.registry import get_experiment
@@ -88,9 +102,16 @@ def execute_cell(
         experiment = get_experiment(experiment_name)
         config = config_from_dict(experiment.config_cls, config_data)
         start = time.perf_counter()
+        rng = cell_rng(seed, run)
         with use_memory_budget(budget):
-            result = experiment.run_cell(config, algorithm, cell_rng(seed, run), progress=progress)
-        return result, time.perf_counter() - start
+            if not experiment.resumable:
+                result = experiment.run_cell(config, algorithm, rng, progress=progress)
+                return result, time.perf_counter() - start
+            path = None if partial is None else Path(partial) / f"{cell_name(algorithm, run)}.pkl"
+            key = {"fingerprint": fingerprint, "algorithm": algorithm, "run": run, "seed": seed}
+            state = CellState(path, key)
+            result = experiment.run_cell(config, algorithm, rng, progress=progress, state=state)
+            return result, state.seconds
     finally:
         torch.set_num_threads(threads)
 
@@ -196,6 +217,9 @@ def run_experiment(
             "seed": seed,
             "progress": inner_progress,
             "budget": budget,
+            # A cluster's workers may not see this filesystem: there, cells run whole.
+            "partial": str(store.partial_dir) if address is None else None,
+            "fingerprint": print_,
         }
         failures: list[tuple[Cell, BaseException, str]] = []
         executor = _backend(backend, workers, address, log)
@@ -207,6 +231,7 @@ def run_experiment(
             else:
                 assert isinstance(second, float)
                 store.write_cell(cell.algorithm, cell.run, first, second, print_)
+                store.partial_path(cell.algorithm, cell.run).unlink(missing_ok=True)
             bar.update(1)
         bar.close()
         summary = rebuild_outputs(experiment, config, store)

@@ -59,9 +59,10 @@ from bayesrl.utils import atomic_path, atomic_write, decode_json, dumps_json, re
 MANIFEST = "manifest.json"
 LOCK = ".lock"
 DAMAGED = "damaged"
+PARTIAL = "partial"
 #: Files and directories a results directory may hold besides hidden temporary files.
 OUR_NAMES = frozenset(
-    {MANIFEST, LOCK, "cells", "posteriors", "curves.csv", "summary.json", "curves.png",
+    {MANIFEST, LOCK, "cells", "posteriors", PARTIAL, "curves.csv", "summary.json", "curves.png",
      "report.html", "failures.log"}
 )  # fmt: skip
 PACKAGES = (
@@ -171,6 +172,12 @@ class ResultsStore:
         self.cells_dir = self.root / "cells"
         self.posteriors_dir = self.root / "posteriors"
         self.damaged_dir = self.cells_dir / DAMAGED
+        self.partial_dir = self.root / PARTIAL
+
+    def partial_path(self, algorithm: str, run: int) -> Path:
+        """Where a resumable cell keeps its progress until it is stored
+        (:class:`~bayesrl.experiments.base.CellState`)."""
+        return self.partial_dir / f"{cell_name(algorithm, run)}.pkl"
 
     # -- the directory itself ---------------------------------------------------------
     def check_usable(self) -> None:

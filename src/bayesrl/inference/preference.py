@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -183,6 +184,33 @@ class PreferencePosterior:
     @property
     def dim(self) -> int:
         return self.spec.policy.dim
+
+    def state(self) -> dict[str, Any]:
+        """Everything later updates and selections read, as plain picklable data: the
+        sample, its energies, the last bank and InferenceData, the history and the chains'
+        starts (the compiled models are caches, rebuilt on use). The randomness is the
+        caller's ``rng``, saved by whoever owns it."""
+        return {
+            "samples": self.samples,
+            "energy": self.energy,
+            "idata": self.idata,
+            "bank": self.bank,
+            "history": list(self.history),
+            "starts": self._starts,
+        }
+
+    def restore(self, state: Mapping[str, Any]) -> None:
+        """Set the posterior to a :meth:`state` of a posterior of the same spec and model."""
+        samples = np.asarray(state["samples"], np.float64)
+        if samples.ndim != 2 or samples.shape[1] != self.dim:
+            raise ValueError(
+                f"the saved sample has shape {samples.shape}, expected (S, {self.dim}) "
+                "for this policy class"
+            )
+        self.samples, self.energy = samples, np.asarray(state["energy"], np.float64)
+        self.idata, self.bank = state["idata"], state["bank"]
+        self.history = list(state["history"])
+        self._starts = np.asarray(state["starts"], np.float64)
 
     def prior_draws(self, n: int) -> FloatArray:
         """``n x d`` draws of θ ~ N(μ, σ² I)."""

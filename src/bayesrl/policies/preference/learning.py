@@ -14,9 +14,9 @@ from __future__ import annotations
 
 import time
 import warnings
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -146,6 +146,33 @@ class PreferenceDialogue:
         )
         return self.checkpoint
 
+    def state(self) -> dict[str, Any]:
+        """The dialogue between two queries as plain picklable data (its rng's state, D, the
+        last checkpoint and :meth:`PreferencePosterior.state`): :meth:`restore` on a dialogue
+        of the same domain, strategy and settings goes on as this one would."""
+        if self.pending is not None:
+            raise RuntimeError("a query is pending: save the dialogue after its answer")
+        return {
+            "rng": self.rng.bit_generator.state,
+            "queries": list(self.queries),
+            "responses": list(self.responses),
+            "checkpoint": self.checkpoint,
+            "posterior": self.posterior.state(),
+        }
+
+    def restore(self, state: Mapping[str, Any]) -> None:
+        """Continue from a :meth:`state` (its rng's state is set into this dialogue's rng,
+        which the posterior shares)."""
+        if len(state["queries"]) != len(state["responses"]):
+            raise ValueError(
+                f"saved dialogue has {len(state['queries'])} queries but "
+                f"{len(state['responses'])} responses"
+            )
+        self.posterior.restore(state["posterior"])
+        self.queries, self.responses = list(state["queries"]), list(state["responses"])
+        self.checkpoint, self.pending = state["checkpoint"], None
+        self.rng.bit_generator.state = state["rng"]
+
 
 def preference_learning(
     domain: PreferenceDomain,
@@ -154,16 +181,37 @@ def preference_learning(
     n_queries: int,
     rng: np.random.Generator,
     progress: bool = False,
+    dialogue: PreferenceDialogue | None = None,
 ) -> Iterator[PreferenceCheckpoint]:
     """Active policy learning from TPQs: select, ask the automated expert, update; repeat.
 
-    Yields a checkpoint before the first query (the prior) and after each answer.
+    Yields a checkpoint before the first query (the prior) and after each answer, until
+    ``n_queries`` are answered. ``dialogue`` (default: a new one on ``rng``) continues a
+    dialogue, e.g. one restored from :meth:`PreferenceDialogue.state`: its answered queries
+    count towards ``n_queries``, and its prior checkpoint is yielded only if it has none.
     """
-    dialogue = PreferenceDialogue(domain, strategy, settings, rng)
+    if dialogue is None:
+        dialogue = PreferenceDialogue(domain, strategy, settings, rng)
+    elif dialogue.rng is not rng or dialogue.strategy != strategy:
+        raise ValueError("dialogue must be a dialogue of this strategy on this rng")
     n_queries = check_positive_int("n_queries", n_queries)
+    done = len(dialogue.queries)
+    if done > n_queries:
+        raise ValueError(
+            f"the dialogue has {done} answered queries, more than n_queries={n_queries}"
+        )
     expert = AutomatedExpert(domain, settings.sigma_r, settings.expert_sims)
-    yield dialogue.checkpoint
-    for _ in tqdm(range(n_queries), desc=strategy, leave=False, disable=not progress):
+    if done == 0:
+        yield dialogue.checkpoint
+    steps = tqdm(
+        range(done, n_queries),
+        desc=strategy,
+        leave=False,
+        disable=not progress,
+        initial=done,
+        total=n_queries,
+    )
+    for _ in steps:
         query = dialogue.propose()  # 1. choose the TPQ
         y = expert.answer(query, rng)  # 2. ask the expert
         yield dialogue.answer(y)  # 3. refit P(θ* | D)
