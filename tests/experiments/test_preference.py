@@ -108,8 +108,10 @@ def test_a_killed_cell_resumes_from_its_last_curve_point_to_the_same_numbers(
         },
     )
 
+    logged: list[str] = []
+
     def run(out: Path) -> None:
-        run_experiment(EXPERIMENT, config, ["qbd"], 1, 0, out, quiet=True, log=lambda _: None)
+        run_experiment(EXPERIMENT, config, ["qbd"], 1, 0, out, quiet=True, log=logged.append)
 
     def stored(out: Path) -> dict:
         return json.loads((out / "cells" / "qbd__run000.json").read_text())
@@ -132,7 +134,9 @@ def test_a_killed_cell_resumes_from_its_last_curve_point_to_the_same_numbers(
     partial = out / "partial" / "qbd__run000.pkl"
     assert partial.exists() and not (out / "cells" / "qbd__run000.json").exists()
     monkeypatch.setattr(preference, "evaluate_policy", evaluate)
+    logged.clear()
     run(out)
+    assert logged == [f"resuming from their saves in {out / 'partial'}: qbd run 0"]
     resumed = stored(out)
     assert not partial.exists()
     assert resumed["rows"] == whole["rows"] and len(whole["rows"]) == 5

@@ -210,6 +210,10 @@ def run_experiment(
                 f"skipping {skipped} finished cell{'s' if skipped != 1 else ''} "
                 f"found in {store.root}"
             )
+        saved = [c for c in pending if store.partial_path(c.algorithm, c.run).exists()]
+        if experiment.resumable and saved:
+            names = ", ".join(f"{c.algorithm} run {c.run}" for c in saved)
+            log(f"resuming from their saves in {store.partial_dir}: {names}")
         bar = tqdm(total=len(pending), desc=experiment.name, unit="cell", disable=quiet)
         inner_progress = not quiet and workers == 1 and backend == "local"
         args = {
