@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from bayesrl.errors import ConfigError
@@ -85,12 +86,19 @@ def test_small_run_writes_curves_and_baseline_returns(tmp_path: Path) -> None:
     assert headline["pairwise-gp"]["seconds_per_query_mean"] > 0
 
 
+@pytest.mark.parametrize(
+    ("eval_every", "dies_at"),
+    [(1, 3), (2, 2)],
+    ids=["killed-at-x2-saved-at-x1", "killed-at-x2-saved-at-the-prior"],
+)
 def test_a_killed_cell_resumes_from_its_last_curve_point_to_the_same_numbers(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, eval_every: int, dies_at: int
 ) -> None:
     """A run killed mid-cell leaves partial/<cell>.pkl; the next run goes on from it and
     stores exactly the cell an uninterrupted run stores (the dialogue's data, posterior and
-    randomness are all in the save), then deletes the save."""
+    randomness are all in the save), then deletes the save. Killed while evaluating its
+    ``dies_at``-th curve point, so the last save is the point before (the prior, with
+    eval_every=2)."""
     from bayesrl.errors import CellsFailed
     from bayesrl.experiments import preference
 
@@ -98,7 +106,7 @@ def test_a_killed_cell_resumes_from_its_last_curve_point_to_the_same_numbers(
         EXPERIMENT.default_config(),
         {
             "n_queries": 4,
-            "eval_every": 1,
+            "eval_every": str(eval_every),
             "eval_episodes": 2,
             "baseline_policies": 4,
             "posterior_draws": 20,
@@ -107,7 +115,6 @@ def test_a_killed_cell_resumes_from_its_last_curve_point_to_the_same_numbers(
             "expert_sims": 2,
         },
     )
-
     logged: list[str] = []
 
     def run(out: Path) -> None:
@@ -121,14 +128,14 @@ def test_a_killed_cell_resumes_from_its_last_curve_point_to_the_same_numbers(
 
     evaluate, calls = preference.evaluate_policy, []
 
-    def dies_at_x2(*args: object, **kwargs: object) -> float:
+    def killed(*args: object, **kwargs: object) -> float:
         calls.append(1)
-        if len(calls) == 3:  # x = 0 and 1 evaluated and saved; killed evaluating x = 2
+        if len(calls) == dies_at:
             raise KeyboardInterrupt("killed")
         return evaluate(*args, **kwargs)  # type: ignore[arg-type]
 
     out = tmp_path / "resumed"
-    monkeypatch.setattr(preference, "evaluate_policy", dies_at_x2)
+    monkeypatch.setattr(preference, "evaluate_policy", killed)
     with pytest.raises((CellsFailed, KeyboardInterrupt)):
         run(out)
     partial = out / "partial" / "qbd__run000.pkl"
@@ -139,21 +146,37 @@ def test_a_killed_cell_resumes_from_its_last_curve_point_to_the_same_numbers(
     assert logged == [f"resuming from their saves in {out / 'partial'}: qbd run 0"]
     resumed = stored(out)
     assert not partial.exists()
-    assert resumed["rows"] == whole["rows"] and len(whole["rows"]) == 5
+    assert resumed["rows"] == whole["rows"]
+    assert [x for x, _ in whole["rows"]] == list(range(0, 5, eval_every))
     for key in ("final_value", "expert_return", "random_policy_return", "r_hat_max"):
         assert resumed["metrics"][key] == whole["metrics"][key], key
     assert resumed["metrics"]["resumes"] == 1 and whole["metrics"]["resumes"] == 0
+    assert resumed["metrics"]["code_started"] == resumed["code"]
 
 
-def test_a_partial_cell_of_another_cell_is_ignored_with_a_warning(tmp_path: Path) -> None:
+def test_a_partial_cell_of_another_cell_or_unreadable_is_set_aside(tmp_path: Path) -> None:
+    import os
+    import pickle
+
     from bayesrl.errors import ResultsWarning
     from bayesrl.experiments.base import CellState
 
     path = tmp_path / "x.pkl"
-    CellState(path, {"algorithm": "qbd", "run": 0}).save({"n": 3})
-    assert CellState(path, {"algorithm": "qbd", "run": 0}).load() == {"n": 3}
+    state = CellState(path, {"algorithm": "qbd", "run": 0}, "v1")
+    state.save({"n": 3, "theta": np.arange(3.0)})
+    later = CellState(path, {"algorithm": "qbd", "run": 0}, "v2")
+    loaded = later.load()
+    assert loaded["n"] == 3 and loaded["theta"].tolist() == [0.0, 1.0, 2.0]
+    assert later.resumes == 1 and later.first_code == "v1"
     with pytest.warns(ResultsWarning, match="belongs to"):
         assert CellState(path, {"algorithm": "qbd", "run": 1}).load() is None
-    path.write_bytes(b"not a pickle")
-    with pytest.warns(ResultsWarning, match="cannot be read"):
+    assert not path.exists() and (tmp_path / "x.pkl.rejected").exists()
+
+    class RunsCode:  # what a hostile pickle does: call a global on load
+        def __reduce__(self) -> tuple:
+            return (os.system, ("echo unpickled > " + str(tmp_path / "ran"),))
+
+    path.write_bytes(pickle.dumps({"format": 1, "payload": RunsCode()}))
+    with pytest.warns(ResultsWarning, match="posix.system is not allowed|os.system"):
         assert CellState(path, {"algorithm": "qbd", "run": 0}).load() is None
+    assert not (tmp_path / "ran").exists()

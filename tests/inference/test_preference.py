@@ -266,3 +266,29 @@ def test_bad_settings_are_named() -> None:
     with pytest.raises(ValueError, match="at least one"):
         build_bank(line_domain().bank_spec, [], np.array([]), np.zeros((2, 4)), None)  # type: ignore[arg-type]
     assert isinstance(line_domain().bank_spec, BankSpec)
+
+
+@pytest.mark.parametrize("sampler", ["nutpie", "slice"])
+def test_a_restored_posterior_updates_as_the_saved_one_would(sampler: str) -> None:
+    """state()/restore() carry everything the next update reads: the bank's proposals come
+    from the sample, the chains start at its draws and PyMC's Slice keeps its tuned widths
+    from one update to the next (nutpie's tuning starts afresh at every update)."""
+    import copy
+
+    domain = line_domain()
+    settings = SamplerSettings(sampler=sampler, draws=30, tune=30, chains=2, bank_size=6)
+    rng = np.random.default_rng(3)
+    saved = PreferencePosterior(domain.bank_spec, settings=settings, rng=rng)
+    queries, ys = ask(domain, saved, 3, rng)
+    saved.update(queries[:2], ys[:2])
+    state, rng_state = copy.deepcopy(saved.state()), copy.deepcopy(rng.bit_generator.state)
+    saved.update(queries, ys)
+
+    other_rng = np.random.default_rng(99)
+    restored = PreferencePosterior(domain.bank_spec, settings=settings, rng=other_rng)
+    restored.restore(state)
+    other_rng.bit_generator.state = rng_state
+    restored.update(queries, ys)
+    np.testing.assert_array_equal(restored.samples, saved.samples)
+    np.testing.assert_array_equal(restored.energy, saved.energy)
+    assert restored.map_theta.tolist() == saved.map_theta.tolist()

@@ -17,6 +17,7 @@ import ast
 import dataclasses
 import inspect
 import math
+import os
 import pickle
 import textwrap
 import time
@@ -51,6 +52,34 @@ class CellResult:
     posteriors: dict[str, Any] = field(default_factory=dict)
 
 
+class _SafeUnpickler(pickle.Unpickler):
+    """Unpickles numpy arrays and scalars, builtins' containers and numbers, and this
+    package's own classes; refuses every other global (such as ``os.system``), so a partial
+    file from elsewhere — a clone of someone's results — cannot run code when it is loaded
+    (the restricted unpickler of the :mod:`pickle` documentation)."""
+
+    NUMPY = frozenset(
+        {
+            ("numpy", "ndarray"),
+            ("numpy", "dtype"),
+            ("numpy.core.multiarray", "_reconstruct"),
+            ("numpy.core.multiarray", "scalar"),
+            ("numpy._core.multiarray", "_reconstruct"),
+            ("numpy._core.multiarray", "scalar"),
+            ("numpy.core.numeric", "_frombuffer"),
+            ("numpy._core.numeric", "_frombuffer"),
+        }
+    )
+
+    def find_class(self, module: str, name: str) -> Any:
+        ours = module == "bayesrl" or module.startswith("bayesrl.")
+        if ours and isinstance(cls := super().find_class(module, name), type):
+            return cls
+        if (module, name) in self.NUMPY or module.startswith("numpy.dtypes"):
+            return super().find_class(module, name)
+        raise pickle.UnpicklingError(f"{module}.{name} is not allowed in a partial cell")
+
+
 class CellState:
     """A long cell's saved progress, so that a killed run goes on from its last curve point.
 
@@ -59,52 +88,77 @@ class CellState:
     at each curve point with everything it needs to go on — its randomness included, so a
     resumed cell reaches the numbers an uninterrupted one does. The runner gives each cell
     ``OUT/partial/<cell>.pkl`` and deletes the file once the finished cell is stored, so a
-    cell of several hours can be built over several sessions (the file is committed with the
-    figure's results). The file is a pickle of the package's own objects, keyed by the cell
-    (results fingerprint, algorithm, run): a file with another key is ignored with a
-    :class:`~bayesrl.errors.ResultsWarning`. Load only partial files of results you made.
+    cell of several hours can be built over several sessions and machines: the file is
+    committed with the figure's results while the cell runs. It is a pickle of numpy arrays,
+    builtins and this package's classes, keyed by the cell (results fingerprint, algorithm,
+    run, seed) and read by a restricted unpickler that refuses any other global, so loading
+    one runs no foreign code. A file with another key, or one that cannot be read or
+    restored (:meth:`reject`), is set aside as ``<cell>.pkl.rejected`` with a
+    :class:`~bayesrl.errors.ResultsWarning` and the cell starts afresh.
+
+    Args:
+        path: the file (None: nothing is saved, :meth:`load` finds nothing).
+        key: what identifies the cell; a saved file with another key is not this cell's.
+        code: the code version of this session (the first session's is kept in the file).
 
     Attributes:
-        seconds_before: wall time the cell spent before the last save (0 when fresh).
+        seconds_before: wall time of the earlier sessions up to their last save (work after
+            a session's last save is lost and not counted).
         resumes: how many times the cell has been resumed from a save.
+        first_code: the code version the cell began under.
     """
 
     FORMAT = 1
 
-    def __init__(self, path: Path | str | None, key: Mapping[str, Any]) -> None:
+    def __init__(self, path: Path | str | None, key: Mapping[str, Any], code: str = "") -> None:
         self.path = None if path is None else Path(path)
         self.key = dict(key)
         self.seconds_before = 0.0
         self.resumes = 0
+        self.first_code = code
+        self._code = code
         self._started = time.perf_counter()
 
     def load(self) -> Any | None:
         """The payload of the last :meth:`save` of this cell, or None if there is none."""
-        self._started = time.perf_counter()
         if self.path is None or not self.path.exists():
             return None
         try:
-            record = pickle.loads(self.path.read_bytes())
+            with open(self.path, "rb") as handle:
+                record = _SafeUnpickler(handle).load()
             ok = isinstance(record, dict) and record.get("format") == self.FORMAT
-            why = "" if ok else f"not a format-{self.FORMAT} partial cell"
+            why = "" if ok else f"it is not a format-{self.FORMAT} partial cell"
             if ok and record.get("key") != self.key:
                 why = f"it belongs to {record.get('key')}, not {self.key}"
-        except Exception as err:  # a truncated or foreign file: start afresh, say so
+        except Exception as err:  # truncated, foreign or refused: set aside, start afresh
             record, why = None, f"it cannot be read ({type(err).__name__}: {err})"
         if why:
-            warnings.warn(
-                f"partial cell {self.path} ignored, the cell starts afresh: {why}",
-                ResultsWarning,
-                stacklevel=2,
-            )
+            self.reject(why)
             return None
         self.seconds_before = float(record["seconds"])
         self.resumes = int(record["resumes"]) + 1
+        self.first_code = str(record.get("code", ""))
+        self._started = time.perf_counter()
         return record["payload"]
+
+    def reject(self, why: str) -> None:
+        """Set the saved file aside (``.rejected``, never deleted) and start afresh."""
+        assert self.path is not None
+        target = self.path.with_name(self.path.name + ".rejected")
+        if self.path.exists():
+            os.replace(self.path, target)
+        warnings.warn(
+            f"partial cell {self.path} not used, the cell starts afresh: {why}; "
+            f"moved to {target.name}",
+            ResultsWarning,
+            stacklevel=2,
+        )
+        self.seconds_before, self.resumes, self.first_code = 0.0, 0, self._code
+        self._started = time.perf_counter()
 
     @property
     def seconds(self) -> float:
-        """Wall time of the cell so far, the sessions before this one's included."""
+        """Wall time of the cell so far, the earlier sessions' included."""
         return self.seconds_before + time.perf_counter() - self._started
 
     def save(self, payload: Any) -> None:
@@ -116,6 +170,7 @@ class CellState:
             "key": self.key,
             "seconds": self.seconds,
             "resumes": self.resumes,
+            "code": self.first_code,
             "payload": payload,
         }
         atomic_write(self.path, pickle.dumps(record, protocol=pickle.HIGHEST_PROTOCOL))

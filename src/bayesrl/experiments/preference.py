@@ -12,6 +12,7 @@ cell; a thesis figure with two panels is one run (``bayesrl reproduce fig6.1``).
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -208,12 +209,22 @@ def run_cell(
     if strategy == "pairwise-gp":
         learner = pairwise_gp_learning(domain, settings, config.n_queries, learn_rng, progress)
     else:
+        fresh = learn_rng.bit_generator.state
         dialogue = PreferenceDialogue(domain, cast(Strategy, strategy), settings, learn_rng)
         saved = None if state is None else state.load()
         if saved is not None:
-            dialogue.restore(saved["dialogue"])
-            eval_rng.bit_generator.state = saved["eval_rng"]
-            tally = saved["tally"]
+            try:
+                tally = saved["tally"]
+                if not isinstance(tally, _Tally) or not tally.rows:
+                    raise ValueError(f"its curve is {tally!r}, expected a _Tally with points")
+                dialogue.restore(saved["dialogue"])
+                eval_rng.bit_generator.state = saved["eval_rng"]
+            except Exception as err:  # a save of another version of this code
+                assert state is not None
+                state.reject(f"it cannot be restored ({type(err).__name__}: {err})")
+                learn_rng.bit_generator.state = fresh
+                dialogue = PreferenceDialogue(domain, cast(Strategy, strategy), settings, learn_rng)
+                saved, tally = None, _Tally()
         learner = preference_learning(
             domain,
             cast(Strategy, strategy),
@@ -223,6 +234,8 @@ def run_cell(
             progress,
             dialogue=dialogue,
         )
+        if saved is None:  # a restored dialogue's checkpoint is on the curve already
+            learner = itertools.chain([dialogue.checkpoint], learner)
     for checkpoint in learner:
         tally.add(checkpoint)
         if checkpoint.n_queries % config.eval_every == 0:

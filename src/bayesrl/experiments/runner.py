@@ -46,7 +46,7 @@ from bayesrl.experiments.base import (
     config_from_dict,
     config_to_dict,
 )
-from bayesrl.experiments.store import ResultsStore, StoredCell, cell_name
+from bayesrl.experiments.store import ResultsStore, StoredCell, code_version, partial_path
 from bayesrl.utils import (
     atomic_write,
     check_integer,
@@ -107,10 +107,12 @@ def execute_cell(
             if not experiment.resumable:
                 result = experiment.run_cell(config, algorithm, rng, progress=progress)
                 return result, time.perf_counter() - start
-            path = None if partial is None else Path(partial) / f"{cell_name(algorithm, run)}.pkl"
+            path = None if partial is None else partial_path(partial, algorithm, run)
             key = {"fingerprint": fingerprint, "algorithm": algorithm, "run": run, "seed": seed}
-            state = CellState(path, key)
+            state = CellState(path, key, code_version())
             result = experiment.run_cell(config, algorithm, rng, progress=progress, state=state)
+            if state.resumes:  # the cell's JSON says the code that ended it; this began it
+                result.metrics["code_started"] = state.first_code
             return result, state.seconds
     finally:
         torch.set_num_threads(threads)
@@ -200,6 +202,8 @@ def run_experiment(
         store.write_manifest(manifest)
         print_ = store.fingerprint()
         done = {(c.algorithm, c.run) for c in store.cells(repair=True)}
+        for algorithm, run in done:  # a run killed between storing a cell and this
+            store.partial_path(algorithm, run).unlink(missing_ok=True)
         # Run-major: an interrupted run leaves every algorithm with about as many runs, so
         # a figure grown over several sessions compares like with like at each stop.
         todo = [Cell(a, r) for r in range(runs) for a in algorithms]
@@ -211,7 +215,7 @@ def run_experiment(
                 f"found in {store.root}"
             )
         saved = [c for c in pending if store.partial_path(c.algorithm, c.run).exists()]
-        if experiment.resumable and saved:
+        if experiment.resumable and saved and address is None:
             names = ", ".join(f"{c.algorithm} run {c.run}" for c in saved)
             log(f"resuming from their saves in {store.partial_dir}: {names}")
         bar = tqdm(total=len(pending), desc=experiment.name, unit="cell", disable=quiet)

@@ -80,6 +80,11 @@ def cell_name(algorithm: str, run: int) -> str:
     return f"{algorithm}__run{run:03d}"
 
 
+def partial_path(partial_dir: Path | str, algorithm: str, run: int) -> Path:
+    """The save of a resumable cell in ``OUT/partial/``."""
+    return Path(partial_dir) / f"{cell_name(algorithm, run)}.pkl"
+
+
 def fingerprint(manifest: Mapping[str, Any]) -> str:
     """A stable hash of the canonical JSON (sorted keys, no spaces, non-finite floats as
     strings) of a manifest's experiment, seed and config: 16 hex digits of SHA-256."""
@@ -177,7 +182,7 @@ class ResultsStore:
     def partial_path(self, algorithm: str, run: int) -> Path:
         """Where a resumable cell keeps its progress until it is stored
         (:class:`~bayesrl.experiments.base.CellState`)."""
-        return self.partial_dir / f"{cell_name(algorithm, run)}.pkl"
+        return partial_path(self.partial_dir, algorithm, run)
 
     # -- the directory itself ---------------------------------------------------------
     def check_usable(self) -> None:

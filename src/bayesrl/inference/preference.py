@@ -179,6 +179,7 @@ class PreferencePosterior:
         self._model: pm.Model | None = None
         self._step: Any = None
         self._nutpie: Any = None
+        self._slice_tuning: tuple[FloatArray, float] | None = None
         self._starts: FloatArray = self.samples[: self.settings.chains]
 
     @property
@@ -186,17 +187,23 @@ class PreferencePosterior:
         return self.spec.policy.dim
 
     def state(self) -> dict[str, Any]:
-        """Everything later updates and selections read, as plain picklable data: the
-        sample, its energies, the last bank and InferenceData, the history and the chains'
-        starts (the compiled models are caches, rebuilt on use). The randomness is the
-        caller's ``rng``, saved by whoever owns it."""
+        """Everything later updates and selections read, as numpy arrays, numbers and this
+        package's dataclasses: the sample, its energies, the last bank, the history, the
+        chains' starts and, for ``sampler="slice"``, the slice widths PyMC's ``Slice`` has
+        tuned so far (it keeps them from one ``pm.sample`` to the next). Not saved: the last
+        InferenceData, which no later update or selection reads (None after a
+        :meth:`restore` until the next update), and the compiled models, caches rebuilt on
+        use. The randomness is the caller's ``rng``, saved by whoever owns it."""
+        slice_tuning = None
+        if isinstance(self._step, pm.Slice):
+            slice_tuning = (np.array(self._step.w, np.float64), float(self._step.n_tunes))
         return {
             "samples": self.samples,
             "energy": self.energy,
-            "idata": self.idata,
             "bank": self.bank,
             "history": list(self.history),
             "starts": self._starts,
+            "slice_tuning": slice_tuning,
         }
 
     def restore(self, state: Mapping[str, Any]) -> None:
@@ -207,10 +214,15 @@ class PreferencePosterior:
                 f"the saved sample has shape {samples.shape}, expected (S, {self.dim}) "
                 "for this policy class"
             )
-        self.samples, self.energy = samples, np.asarray(state["energy"], np.float64)
-        self.idata, self.bank = state["idata"], state["bank"]
+        energy = np.asarray(state["energy"], np.float64)
+        if energy.shape != (len(samples),):
+            raise ValueError(f"the saved energies have shape {energy.shape}, not ({len(samples)},)")
+        self.samples, self.energy = samples, energy
+        self.idata, self.bank = None, state["bank"]
         self.history = list(state["history"])
         self._starts = np.asarray(state["starts"], np.float64)
+        self._model = self._step = None
+        self._slice_tuning = state["slice_tuning"]
 
     def prior_draws(self, n: int) -> FloatArray:
         """``n x d`` draws of θ ~ N(μ, σ² I)."""
@@ -421,6 +433,9 @@ class PreferencePosterior:
                     )
                 else:
                     self._step = pm.Slice()
+                    if self._slice_tuning is not None:  # a restored posterior's widths
+                        self._step.w, self._step.n_tunes = self._slice_tuning
+                        self._slice_tuning = None
             return self._model
         with self._model:
             pm.set_data(

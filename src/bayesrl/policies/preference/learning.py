@@ -185,11 +185,12 @@ def preference_learning(
 ) -> Iterator[PreferenceCheckpoint]:
     """Active policy learning from TPQs: select, ask the automated expert, update; repeat.
 
-    Yields a checkpoint before the first query (the prior) and after each answer, until
-    ``n_queries`` are answered. ``dialogue`` (default: a new one on ``rng``) continues a
-    dialogue, e.g. one restored from :meth:`PreferenceDialogue.state`: its answered queries
-    count towards ``n_queries``, and its prior checkpoint is yielded only if it has none.
+    Yields a checkpoint before the first query (the prior) and after each of the
+    ``n_queries`` queries. ``dialogue`` continues a dialogue (e.g. one restored from
+    :meth:`PreferenceDialogue.state`) after its current checkpoint, which is not yielded
+    again: its answered queries count towards ``n_queries``.
     """
+    fresh = dialogue is None
     if dialogue is None:
         dialogue = PreferenceDialogue(domain, strategy, settings, rng)
     elif dialogue.rng is not rng or dialogue.strategy != strategy:
@@ -201,7 +202,7 @@ def preference_learning(
             f"the dialogue has {done} answered queries, more than n_queries={n_queries}"
         )
     expert = AutomatedExpert(domain, settings.sigma_r, settings.expert_sims)
-    if done == 0:
+    if fresh:
         yield dialogue.checkpoint
     steps = tqdm(
         range(done, n_queries),
