@@ -108,6 +108,20 @@ def test_verdicts_follow_the_numbers_and_the_scale(tmp_path: Path) -> None:
     assert _claim(evaluate_claims([tmp_path / "d"]), "5a").verdict == "not run"
 
 
+def test_cells_begun_and_saved_in_partial_are_named_not_counted(tmp_path: Path) -> None:
+    out = _write_fig56(tmp_path, {"mboa": [20.0, 30.0]})
+    store = ResultsStore(out)
+    for algorithm, run in (("mboa", 2), ("mboa", 0), ("dyna-q", 0)):  # run 0: stored already
+        store.partial_path(algorithm, run).parent.mkdir(exist_ok=True)
+        store.partial_path(algorithm, run).write_bytes(b"saved")
+    (found,) = find_results([tmp_path])
+    assert found.in_progress == ("dyna-q run 0", "mboa run 2")
+    source = _claim(evaluate_claims([tmp_path]), "5g").sources[0]
+    assert source.in_progress == ("mboa run 2",)  # dyna-q is not among fig5.6's algorithms
+    assert source.text().endswith("; begun, not counted: mboa run 2")
+    assert "2 runs (thesis 20)" in source.text()
+
+
 def test_the_source_at_scale_is_preferred(tmp_path: Path) -> None:
     runs = get_figure("fig5.6").runs
     _write_fig56(tmp_path / "small", {"mboa": [1.0, 2.0]})

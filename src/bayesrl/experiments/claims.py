@@ -388,12 +388,14 @@ class Improvement:
 
 @dataclass(frozen=True)
 class ResultsDir:
-    """A results directory found on disk: its name, experiment, config and cells."""
+    """A results directory found on disk: its name, experiment, config and cells, and the
+    cells a run has begun and saved in ``partial/`` (names such as ``qbd@acrobot run 0``)."""
 
     path: Path
     experiment: str
     config: dict[str, Any]
     cells: dict[str, list[StoredCell]]
+    in_progress: tuple[str, ...] = ()
 
     @property
     def name(self) -> str:
@@ -430,9 +432,20 @@ def find_results(dirs: Iterable[Path | str]) -> list[ResultsDir]:
                     str(manifest["experiment"]),
                     dict(manifest.get("config", {})),
                     group_by_algorithm(store.cells()),
+                    _in_progress(store),
                 )
             )
     return found
+
+
+def _in_progress(store: ResultsStore) -> tuple[str, ...]:
+    """The cells saved in ``partial/`` and not stored yet, as ``algorithm run r``."""
+    names = []
+    for path in sorted(store.partial_dir.glob("*__run*.pkl")):
+        algorithm, _, run = path.stem.rpartition("__run")
+        if run.isdigit() and not (store.cells_dir / f"{path.stem}.json").exists():
+            names.append(f"{algorithm} run {int(run)}")
+    return tuple(names)
 
 
 def _flatten(config: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -541,12 +554,14 @@ class SourceStatus:
     directory: str | None
     gaps: tuple[str, ...]
     command: str
+    in_progress: tuple[str, ...] = ()
 
     def text(self) -> str:
         if self.directory is None:
             return f"{self.id}: not run (`{self.command}`)"
         scale = "at the thesis's scale" if not self.gaps else "below scale: " + "; ".join(self.gaps)
-        return f"{self.id}: {self.directory}, {scale}"
+        begun = f"; begun, not counted: {', '.join(self.in_progress)}" if self.in_progress else ""
+        return f"{self.id}: {self.directory}, {scale}{begun}"
 
 
 @dataclass(frozen=True)
@@ -691,7 +706,15 @@ def _evaluate(
             statuses.append(SourceStatus(source, None, (), command))
             continue
         data[source] = chosen.cells
-        statuses.append(SourceStatus(source, chosen.name, tuple(scale_gaps(spec, chosen)), command))
+        statuses.append(
+            SourceStatus(
+                source,
+                chosen.name,
+                tuple(scale_gaps(spec, chosen)),
+                command,
+                tuple(c for c in chosen.in_progress if c.partition(" run ")[0] in spec.algorithms),
+            )
+        )
     parts = tuple(check.evaluate(data) for check in claim.checks)
     return ClaimResult(claim, _verdict(parts, statuses), parts, tuple(statuses))
 
