@@ -233,6 +233,30 @@ def test_median_distance_is_the_median_of_the_distinct_pairs(divergence: str) ->
     assert kernel.median_distance() == pytest.approx(float(torch.tensor(pairs).median()))
 
 
+def test_beta_keeps_its_value_while_the_returns_say_nothing_about_it() -> None:
+    """fig5.4 run 5: the first policy returned −400 in the world and in the learned models,
+    so the standardised m was exactly 0 and β's fit raised (ValueError: not identifiable).
+    β stays 1 then, and is fitted once m varies."""
+    from bayesrl.inference.return_gp import fit_return_gp
+
+    def failing(theta: np.ndarray) -> np.ndarray:
+        return np.full(len(theta), -400.0)
+
+    x, y = torch.zeros(1, 2, dtype=torch.float64), torch.full((1, 1), -400.0, dtype=torch.float64)
+    model = fit_return_gp(
+        return_gp(x, y, squared_exponential_kernel(2, 1.0), ModelBasedMean(failing))
+    )
+    assert model.mean_module.beta == 1.0
+
+    def half(theta: np.ndarray) -> np.ndarray:  # the world's deviations are twice these
+        return -200.0 - 50.0 * theta[:, 0]
+
+    x = torch.linspace(-1, 1, 8, dtype=torch.float64)[:, None].repeat(1, 2)
+    y = -200.0 - 100.0 * x[:, :1]  # mean −200, so standardised y = 2 × standardised m
+    model = fit_return_gp(return_gp(x, y, squared_exponential_kernel(2, 1.0), ModelBasedMean(half)))
+    assert model.mean_module.beta == pytest.approx(2.0, rel=1e-6)
+
+
 def test_output_scale_prior_keeps_a_good_mean_from_collapsing_the_kernel() -> None:
     """MBOA with an exact simulator and pure-noise residuals (seed 1): without the output-
     scale prior, maximum likelihood puts the output scale at 2.8e-9 (measured), so σ(θ) ≈ 0

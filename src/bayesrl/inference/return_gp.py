@@ -22,6 +22,7 @@ from __future__ import annotations
 import copy
 import warnings
 
+import numpy as np
 import torch
 from botorch.exceptions.errors import ModelFittingError
 from botorch.fit import fit_gpytorch_mll
@@ -33,11 +34,20 @@ from bayesrl.models.return_gp import BehaviourKernel, ModelBasedMean, PooledBeha
 
 
 def _set_beta(model: SingleTaskGP, mean: ModelBasedMean) -> float:
+    """β by :func:`model_based_beta`, except where the data say nothing about it.
+
+    When the standardised m(θ_i) are all exactly 0 — every evaluated policy's simulated
+    return equals the mean observed return, as when the first policy fails in the world and
+    in the models alike (mountain car: −400 in both) — the likelihood is flat in β, and β
+    keeps its value: 1 (the simulator trusted) until the data can weigh it.
+    """
     x = model.train_inputs[0]
     with torch.no_grad():
         m = ((mean.simulated(x) - mean.shift) / mean.scale).numpy()
         k = model.covar_module(x).to_dense().numpy()
         noise = float(model.likelihood.noise.squeeze())
+    if not np.any(m):
+        return mean.beta
     y = model.train_targets.detach().numpy()
     mean.beta = float(model_based_beta(y, m, k, noise))
     return mean.beta
