@@ -437,15 +437,11 @@ def whitened_candidate() -> None:
 
 
 def _along_target(domain: Any, contrast: float) -> FloatArray:
-    """Cart-pole: the softmax policy whose push-right minus push-left logits lie along the
-    target's gains (state_feedback) on the policy's features, at norm ``contrast``."""
-    import bayesrl.envs.cartpole as cp
+    """Cart-pole: the softmax policy along the reference gains at logit contrast ``contrast``
+    (:func:`bayesrl.envs.cartpole.target_along_gains`, the ch. 6 expert's target at 8)."""
+    from bayesrl.envs.cartpole import target_along_gains
 
-    direction = cp.REFERENCE_GAINS * cp.FEATURE_SCALES[domain.core.feature_scale]
-    direction /= np.linalg.norm(direction)
-    theta = np.zeros((3, 4))
-    theta[2], theta[0] = contrast / 2 * direction, -contrast / 2 * direction
-    return theta.ravel()
+    return target_along_gains(domain.core.feature_scale, contrast)
 
 
 def _exact_log_lik(

@@ -209,3 +209,29 @@ def test_cartpole_preference_features_put_balancing_within_the_priors_reach() ->
         returns[scale] = evaluate_policy(d, theta.ravel(), 4, np.random.default_rng(1))
     assert returns["failure"] < -90
     assert returns["typical"] > -20
+
+
+def test_cartpole_expert_answers_from_a_balancing_policy_inside_the_learners_class() -> None:
+    """Cart-pole's target is θ* of the learner's softmax class (sec. 6.2's latent target),
+    along the reference gains at contrast 8: it pushes under a leaning pole and balances
+    (mean return above −10 over 1000 steps) where the prior's policies drop the pole
+    (below −50)."""
+    from bayesrl.envs.cartpole import REFERENCE_GAINS, TYPICAL_SCALE, target_along_gains
+    from bayesrl.policies.preference.domains import random_policy_return, target_return
+
+    theta = target_along_gains("typical", 8.0).reshape(3, 4)
+    contrast = theta[2] - theta[0]
+    assert np.linalg.norm(contrast) == pytest.approx(8.0)
+    np.testing.assert_allclose(
+        contrast / np.linalg.norm(contrast),
+        REFERENCE_GAINS * TYPICAL_SCALE / np.linalg.norm(REFERENCE_GAINS * TYPICAL_SCALE),
+    )
+    assert np.all(theta[1] == 0.0)
+    domain = make_domain("cartpole")
+    obs = np.array([[0.0, 0.0, 0.05, 0.0], [0.0, 0.0, -0.05, 0.0]])  # leaning right, left
+    actions = [domain.target(obs, np.random.default_rng(s)) for s in range(200)]
+    right = np.mean([a[0] == 2 for a in actions]), np.mean([a[1] == 2 for a in actions])
+    assert right[0] > 0.5 > right[1]  # pushes under the pole, like the reference
+    expert = target_return(domain, 8, np.random.default_rng(0))
+    prior = random_policy_return(domain, 16, np.random.default_rng(1))
+    assert expert > -10.0 and prior < -50.0, (expert, prior)

@@ -61,6 +61,32 @@ def cartpole_features(obs: FloatArray, scale: FloatArray = FEATURE_SCALE) -> Flo
 REFERENCE_GAINS = np.array([1.0, 2.0, 30.0, 5.0])
 
 
+#: Logit contrast of the ch. 6 expert's target policy (:func:`target_along_gains`).
+PREFERENCE_TARGET_CONTRAST = 8.0
+
+
+def target_along_gains(
+    feature_scale: str = "typical", contrast: float = PREFERENCE_TARGET_CONTRAST
+) -> FloatArray:
+    """θ* of the ch. 6 cart-pole expert: a softmax policy over (push left, none, push right).
+
+    Its push-right minus push-left logits are ``contrast`` times the unit vector of the
+    reference gains (:data:`REFERENCE_GAINS`) on the features of ``feature_scale``, the
+    no-push logit 0: a hand-designed target inside the learner's policy class, as the model
+    of sec. 6.2 assumes (the expert's answers come from a latent θ*). At contrast 8 it
+    balances for the whole 1000-step episode from most starts (mean return about −2 against
+    −0.8 for the bang-bang reference and −100 for the prior's policies), which the bang-bang
+    reference itself cannot be taught as: near upright a linear softmax is close to
+    uniform, so its answers pulled the exact posterior towards failing policies
+    (docs/decisions.md). Flattened as the softmax policy's 3 x 4 parameters.
+    """
+    direction = REFERENCE_GAINS * FEATURE_SCALES[feature_scale]
+    direction = direction / np.linalg.norm(direction)
+    theta = np.zeros((3, 4))
+    theta[2], theta[0] = contrast / 2 * direction, -contrast / 2 * direction
+    return theta.ravel()
+
+
 def state_feedback(obs: FloatArray, force_bound: float = 5.0) -> FloatArray:
     """The reference controller: F = 1·x + 2·ẋ + 30·ω + 5·ω̇ newtons, as the action F / F_max.
 
@@ -90,7 +116,10 @@ class CartPoleCore(ScalarCore):
         },
         K=20,
         horizon=1000,
-        description="bang-bang on the sign of linear state feedback 1·x + 2·ẋ + 30·ω + 5·ω̇",
+        description="softmax over (left, none, right) with push-right minus push-left logits "
+        "8 × the unit direction of the linear state feedback 1·x + 2·ẋ + 30·ω + 5·ω̇ on the "
+        "typical-box features (an in-class θ*)",
+        target_theta=lambda core: target_along_gains(core.feature_scale),
     )
 
     def __init__(

@@ -57,13 +57,16 @@ class PreferenceTask:
         kwargs: constructor arguments of the core for the preference experiments.
         K: length of the trajectories shown in a query.
         horizon: steps of an evaluation episode.
-        description: the expert's target behaviour, in words (its reference controller).
+        description: the expert's target behaviour, in words.
+        target_theta: the expert's target as parameters θ* of the learner's softmax policy,
+            from the core; None: the core's reference controller is the target.
     """
 
     kwargs: dict[str, Any] = field(default_factory=dict)
     K: int = 10
     horizon: int = 1000
     description: str = ""
+    target_theta: Callable[[Any], FloatArray] | None = None
 
 
 class BatchedCore(abc.ABC):

@@ -6,7 +6,8 @@ the target behaviour), :attr:`~bayesrl.envs.core.BatchedCore.kernel_actions` (th
 vector of each action in the state-action kernel) and
 :meth:`~bayesrl.envs.core.BatchedCore.query_starts` (P̂0); :func:`make_domain` builds a
 :class:`PreferenceDomain` from them. The expert's target is the domain's reference
-controller.
+controller, or a policy of the learner's class where the task gives its θ*
+(:attr:`~bayesrl.envs.core.PreferenceTask.target_theta`: cart-pole).
 """
 
 from __future__ import annotations
@@ -85,7 +86,11 @@ def make_domain(name: str, K: int = 0, horizon: int = 0) -> PreferenceDomain:
         start_sampler=core.query_starts,
         K=k,
         horizon=h,
-        target=core.reference_controller(),
+        target=(
+            core.reference_controller()
+            if task.target_theta is None
+            else parametric_controller(policy, task.target_theta(core), core)
+        ),
     )
 
 
