@@ -115,9 +115,9 @@ def test_cells_begun_and_saved_in_partial_are_named_not_counted(tmp_path: Path) 
         store.partial_path(algorithm, run).parent.mkdir(exist_ok=True)
         store.partial_path(algorithm, run).write_bytes(b"saved")
     (found,) = find_results([tmp_path])
-    assert found.in_progress == ("dyna-q run 0", "mboa run 2")
+    assert found.in_progress == (("dyna-q", 0), ("mboa", 2))
     source = _claim(evaluate_claims([tmp_path]), "5g").sources[0]
-    assert source.in_progress == ("mboa run 2",)  # dyna-q is not among fig5.6's algorithms
+    assert source.in_progress == (("mboa", 2),)  # dyna-q is not among fig5.6's algorithms
     assert source.text().endswith("; begun, not counted: mboa run 2")
     assert "2 runs (thesis 20)" in source.text()
 

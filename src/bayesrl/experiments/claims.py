@@ -389,13 +389,13 @@ class Improvement:
 @dataclass(frozen=True)
 class ResultsDir:
     """A results directory found on disk: its name, experiment, config and cells, and the
-    cells a run has begun and saved in ``partial/`` (names such as ``qbd@acrobot run 0``)."""
+    (algorithm, run) of the cells a run has begun and saved in ``partial/``."""
 
     path: Path
     experiment: str
     config: dict[str, Any]
     cells: dict[str, list[StoredCell]]
-    in_progress: tuple[str, ...] = ()
+    in_progress: tuple[tuple[str, int], ...] = ()
 
     @property
     def name(self) -> str:
@@ -432,20 +432,10 @@ def find_results(dirs: Iterable[Path | str]) -> list[ResultsDir]:
                     str(manifest["experiment"]),
                     dict(manifest.get("config", {})),
                     group_by_algorithm(store.cells()),
-                    _in_progress(store),
+                    tuple(store.begun_cells()),
                 )
             )
     return found
-
-
-def _in_progress(store: ResultsStore) -> tuple[str, ...]:
-    """The cells saved in ``partial/`` and not stored yet, as ``algorithm run r``."""
-    names = []
-    for path in sorted(store.partial_dir.glob("*__run*.pkl")):
-        algorithm, _, run = path.stem.rpartition("__run")
-        if run.isdigit() and not (store.cells_dir / f"{path.stem}.json").exists():
-            names.append(f"{algorithm} run {int(run)}")
-    return tuple(names)
 
 
 def _flatten(config: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -554,13 +544,14 @@ class SourceStatus:
     directory: str | None
     gaps: tuple[str, ...]
     command: str
-    in_progress: tuple[str, ...] = ()
+    in_progress: tuple[tuple[str, int], ...] = ()
 
     def text(self) -> str:
         if self.directory is None:
             return f"{self.id}: not run (`{self.command}`)"
         scale = "at the thesis's scale" if not self.gaps else "below scale: " + "; ".join(self.gaps)
-        begun = f"; begun, not counted: {', '.join(self.in_progress)}" if self.in_progress else ""
+        names = ", ".join(f"{algorithm} run {run}" for algorithm, run in self.in_progress)
+        begun = f"; begun, not counted: {names}" if names else ""
         return f"{self.id}: {self.directory}, {scale}{begun}"
 
 
@@ -712,7 +703,7 @@ def _evaluate(
                 chosen.name,
                 tuple(scale_gaps(spec, chosen)),
                 command,
-                tuple(c for c in chosen.in_progress if c.partition(" run ")[0] in spec.algorithms),
+                tuple(c for c in chosen.in_progress if c[0] in spec.algorithms),
             )
         )
     parts = tuple(check.evaluate(data) for check in claim.checks)

@@ -214,9 +214,10 @@ def run_experiment(
                 f"skipping {skipped} finished cell{'s' if skipped != 1 else ''} "
                 f"found in {store.root}"
             )
-        saved = [c for c in pending if store.partial_path(c.algorithm, c.run).exists()]
-        if experiment.resumable and saved and address is None:
-            names = ", ".join(f"{c.algorithm} run {c.run}" for c in saved)
+        begun = store.begun_cells() if experiment.resumable and address is None else []
+        saved = [(c.algorithm, c.run) for c in pending if (c.algorithm, c.run) in begun]
+        if saved:
+            names = ", ".join(f"{algorithm} run {run}" for algorithm, run in saved)
             log(f"resuming from their saves in {store.partial_dir}: {names}")
         bar = tqdm(total=len(pending), desc=experiment.name, unit="cell", disable=quiet)
         inner_progress = not quiet and workers == 1 and backend == "local"

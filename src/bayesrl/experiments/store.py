@@ -7,6 +7,7 @@ Layout of ``OUT/``::
     cells/<alg>__run<r>.json one per finished (algorithm, run) cell: curve, metrics, timing
     cells/damaged/           cells that could not be counted, moved aside (never deleted)
     posteriors/<alg>__run<r>__<name>.nc   ArviZ InferenceData of that cell, as NetCDF
+    partial/<alg>__run<r>.pkl             a resumable cell's progress until it is stored
     curves.csv               tidy: experiment,algorithm,run,x,value
     summary.json             config, versions, commit, timings, per-x mean, IQM and its 95% interval
     curves.png               learning curves
@@ -183,6 +184,15 @@ class ResultsStore:
         """Where a resumable cell keeps its progress until it is stored
         (:class:`~bayesrl.experiments.base.CellState`)."""
         return partial_path(self.partial_dir, algorithm, run)
+
+    def begun_cells(self) -> list[tuple[str, int]]:
+        """(algorithm, run) of the cells saved in ``partial/`` and not stored yet."""
+        begun = []
+        for path in sorted(self.partial_dir.glob("*__run*.pkl")):
+            algorithm, _, run = path.stem.rpartition("__run")
+            if run.isdigit() and not (self.cells_dir / f"{path.stem}.json").exists():
+                begun.append((algorithm, int(run)))
+        return begun
 
     # -- the directory itself ---------------------------------------------------------
     def check_usable(self) -> None:
