@@ -455,14 +455,55 @@ def test_every_cell_names_the_code_that_computed_it(tmp_path: Path) -> None:
 
     out = tmp_path / "r"
     assert main(_argv(out, runs=2)) == 0
+    import bayesrl
+
+    package = Path(bayesrl.__file__).resolve().parent
     described = subprocess.run(
-        ["git", "-C", str(Path(__file__).parent), "describe", "--always", "--dirty", "--abbrev=12"],
+        ["git", "-C", str(package), "describe", "--always", "--abbrev=12"],
         capture_output=True, text=True, check=True,
     ).stdout.strip()  # fmt: skip
-    expected = f"{__version__} ({described})"
+    changed = subprocess.run(
+        ["git", "-C", str(package), "status", "--porcelain", "--", "."],
+        capture_output=True, text=True, check=True,
+    ).stdout.strip()  # fmt: skip
+    expected = f"{__version__} ({described}{'-dirty' if changed else ''})"
     assert [c["code"] for c in _cells(out)] == [expected, expected]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["code_per_cell"] == {
         "random-search/run0": expected,
         "random-search/run1": expected,
     }
+
+
+def test_the_code_is_dirty_only_when_the_package_itself_changed(tmp_path: Path) -> None:
+    # A run writing results into the checkout must not mark its own cells "-dirty": only a
+    # modified or new file of the package does.
+    import subprocess
+
+    from bayesrl.experiments.store import describe_package
+
+    def git(*args: str) -> str:
+        return subprocess.run(
+            ["git", "-C", str(tmp_path), "-c", "user.name=t", "-c", "user.email=t@t", *args],
+            capture_output=True, text=True, check=True,
+        ).stdout.strip()  # fmt: skip
+
+    package = tmp_path / "src" / "pkg"
+    package.mkdir(parents=True)
+    (package / "a.py").write_text("x = 1\n")
+    (tmp_path / "results").mkdir()
+    (tmp_path / "results" / "summary.json").write_text("{}\n")
+    git("init", "-q")
+    git("add", ".")
+    git("commit", "-q", "-m", "first")
+    commit = git("rev-parse", "--short=12", "HEAD")
+    assert describe_package(package) == commit
+    (tmp_path / "results" / "summary.json").write_text('{"runs": 2}\n')
+    (tmp_path / "results" / "new.json").write_text("{}\n")
+    assert describe_package(package) == commit  # results changed: the code did not
+    (package / "b.py").write_text("y = 2\n")
+    assert describe_package(package) == f"{commit}-dirty"  # a new module
+    (package / "b.py").unlink()
+    (package / "a.py").write_text("x = 2\n")
+    assert describe_package(package) == f"{commit}-dirty"  # a modified one
+    assert describe_package(tmp_path.parent / "not-a-checkout-dir") is None

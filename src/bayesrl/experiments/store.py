@@ -61,11 +61,6 @@ MANIFEST = "manifest.json"
 LOCK = ".lock"
 DAMAGED = "damaged"
 PARTIAL = "partial"
-#: Files and directories a results directory may hold besides hidden temporary files.
-OUR_NAMES = frozenset(
-    {MANIFEST, LOCK, "cells", "posteriors", PARTIAL, "curves.csv", "summary.json", "curves.png",
-     "report.html", "failures.log"}
-)  # fmt: skip
 PACKAGES = (
     "bayesrl", "numpy", "scipy", "pymc", "pytensor", "arviz", "torch", "gpytorch", "botorch",
     "gymnasium", "cma", "stable-baselines3", "ray",
@@ -121,16 +116,33 @@ def _number(value: Any) -> float:
 @functools.cache
 def code_version() -> str:
     """The code a cell was computed with: bayesrl's version and, for a source checkout, its
-    commit (``git describe --always --dirty``; ``-dirty`` marks uncommitted changes).
+    commit (``git describe --always --abbrev=12``), with ``-dirty`` when the package's own
+    files (the ``bayesrl`` directory) differ from that commit (:func:`describe_package`).
 
     A results directory grows over several sessions while the code moves on; the fingerprint
     says the config is the same, this says which code made each cell. Read once per process,
     when its modules were loaded.
     """
+    from bayesrl import __file__ as package_init
     from bayesrl import __version__
 
-    described = _git("describe", "--always", "--dirty", "--abbrev=12")
+    described = describe_package(Path(package_init).resolve().parent)
     return f"{__version__} ({described})" if described else __version__
+
+
+def describe_package(package: Path) -> str | None:
+    """The commit of the checkout holding ``package`` (a directory), with ``-dirty`` if a
+    file under ``package`` is modified or untracked; None outside a checkout.
+
+    What ``git describe --dirty`` gives, restricted to the package: that flag looks at the
+    whole tree, so a run whose results directory sits in the checkout (``results/``, which
+    it modifies as it goes) would mark its own cells dirty although the code was committed.
+    """
+    described = _git("describe", "--always", "--abbrev=12", cwd=package)
+    if described is None:
+        return None
+    changed = _git("status", "--porcelain", "--untracked-files=normal", "--", ".", cwd=package)
+    return f"{described}-dirty" if changed else described
 
 
 def parse_cell(data: Any, path: Path) -> StoredCell:
@@ -516,9 +528,10 @@ def git_commit() -> str | None:
     return _git("rev-parse", "HEAD")
 
 
-def _git(*args: str) -> str | None:
-    """``git args`` in the bayesrl source tree: its output, or None outside a checkout."""
-    source = Path(__file__).resolve().parent
+def _git(*args: str, cwd: Path | None = None) -> str | None:
+    """``git args`` run in ``cwd`` (default: the bayesrl source tree): its output, or None
+    outside a checkout (or when it prints nothing)."""
+    source = cwd if cwd is not None else Path(__file__).resolve().parent
     try:
         out = subprocess.run(
             ["git", "-C", str(source), *args],
