@@ -507,3 +507,28 @@ def test_the_code_is_dirty_only_when_the_package_itself_changed(tmp_path: Path) 
     (package / "a.py").write_text("x = 2\n")
     assert describe_package(package) == f"{commit}-dirty"  # a modified one
     assert describe_package(tmp_path.parent / "not-a-checkout-dir") is None
+
+
+def test_the_code_is_read_when_the_run_begins(tmp_path: Path, monkeypatch: Any) -> None:
+    # The commit moves on while a run goes (a session commits during a figure run): its
+    # cells name the code the run started with, not the tree when the first cell ended.
+    from bayesrl.experiments import runner, store
+
+    tree = {"commit": "started"}
+    monkeypatch.setattr(store, "describe_package", lambda package: tree["commit"])
+    store.code_version.cache_clear()
+    original = runner.execute_cell
+
+    def commit_meanwhile(*args: Any, **kwargs: Any) -> Any:
+        tree["commit"] = "committed-meanwhile"
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(runner, "execute_cell", commit_meanwhile)
+    try:
+        out = tmp_path / "r"
+        assert main(_argv(out, runs=2)) == 0
+        from bayesrl import __version__
+
+        assert [c["code"] for c in _cells(out)] == [f"{__version__} (started)"] * 2
+    finally:
+        store.code_version.cache_clear()

@@ -231,6 +231,7 @@ def run_experiment(
             "fingerprint": print_,
         }
         failures: list[tuple[Cell, BaseException, str]] = []
+        code_version()  # read now: the code this run began with, not the tree at its 1st cell
         executor = _backend(backend, workers, address, log)
         for cell, outcome in executor(experiment.name, pending, args):
             first, second = outcome

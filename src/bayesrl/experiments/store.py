@@ -120,8 +120,9 @@ def code_version() -> str:
     files (the ``bayesrl`` directory) differ from that commit (:func:`describe_package`).
 
     A results directory grows over several sessions while the code moves on; the fingerprint
-    says the config is the same, this says which code made each cell. Read once per process,
-    when its modules were loaded.
+    says the config is the same, this says which code made each cell. Read once per process:
+    :func:`~bayesrl.experiments.runner.run_experiment` reads it before its first cell, so a
+    commit made while a long run goes on is not credited with that run's cells.
     """
     from bayesrl import __file__ as package_init
     from bayesrl import __version__
