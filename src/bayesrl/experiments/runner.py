@@ -82,13 +82,16 @@ def execute_cell(
     budget: int | None = None,
     partial: str | None = None,
     fingerprint: str | None = None,
+    code: str | None = None,
 ) -> tuple[CellResult, float]:
     """Run one cell from plain data (picklable: used by every backend) under the memory
     budget ``budget`` (default :func:`~bayesrl.utils.memory_budget`).
 
     A resumable experiment's cell saves its progress under the directory ``partial`` (keyed
     by the results ``fingerprint``; see :class:`~bayesrl.experiments.base.CellState`) and
-    goes on from a save found there; its wall time then includes the earlier sessions'."""
+    goes on from a save found there; its wall time then includes the earlier sessions'.
+    ``code`` is the run's :func:`~bayesrl.experiments.store.code_version` (default: this
+    process's), recorded in the save, so a worker names the code its run began with."""
     import torch
 
     from bayesrl.experiments.registry import get_experiment
@@ -109,7 +112,7 @@ def execute_cell(
                 return result, time.perf_counter() - start
             path = None if partial is None else partial_path(partial, algorithm, run)
             key = {"fingerprint": fingerprint, "algorithm": algorithm, "run": run, "seed": seed}
-            state = CellState(path, key, code_version())
+            state = CellState(path, key, code_version() if code is None else code)
             result = experiment.run_cell(config, algorithm, rng, progress=progress, state=state)
             if state.resumes:  # the cell's JSON says the code that ended it; this began it
                 result.metrics["code_started"] = state.first_code
@@ -229,9 +232,10 @@ def run_experiment(
             # A cluster's workers may not see this filesystem: there, cells run whole.
             "partial": str(store.partial_dir) if address is None else None,
             "fingerprint": print_,
+            # Read now: the code this run began with, not the tree at its first cell's end.
+            "code": code_version(),
         }
         failures: list[tuple[Cell, BaseException, str]] = []
-        code_version()  # read now: the code this run began with, not the tree at its 1st cell
         executor = _backend(backend, workers, address, log)
         for cell, outcome in executor(experiment.name, pending, args):
             first, second = outcome
