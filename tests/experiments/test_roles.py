@@ -87,6 +87,10 @@ def test_transfer_cell_learns_the_source_first_and_curves_count_target_battles()
     assert set(cell.posteriors) == {"source", "final"}
     assert "ballista5" in cell.metrics["source_roles"]
     assert cell.metrics["partition_mode_frequency"] > 0
+    # The weights behind each map's last Û: the source's expert battles, then the target's.
+    assert cell.metrics["source_importance_episodes"] == config.expert_episodes
+    assert cell.metrics["importance_episodes"] == 10
+    assert 1 <= cell.metrics["importance_ess"] <= 10 * (1 + 1e-9)
 
 
 def test_reference_lines_and_olpomdp() -> None:

@@ -13,13 +13,19 @@ from bayesrl.inference.role_prior import (
     canonical_partition,
     coassignment_matrix,
     fit_role_posterior,
+    importance_diagnostics,
     n_roles_per_draw,
     nearest_transferred_roles,
     partition_changes,
     partition_mode,
     select_policy,
 )
-from bayesrl.models.role_prior import TransferredRoles, build_role_prior, episode_log_probs
+from bayesrl.models.role_prior import (
+    RoleData,
+    TransferredRoles,
+    build_role_prior,
+    episode_log_probs,
+)
 
 
 @dataclass
@@ -145,3 +151,27 @@ def test_partition_changes_count_moves_between_partitions():
     mode, frequency = partition_mode(idata)
     assert mode in {(0, 0, 1), (0, 1, 1)} and frequency == pytest.approx(0.4)
     assert coassignment_matrix(idata)[0, 1] == pytest.approx(0.6)
+
+
+def test_importance_diagnostics_by_hand():
+    # One unit, one decision per battle, two actions with features [1, 0] and [0, 0]:
+    # θ = (log 3, 0) plays action 0 with probability 3/4 against the behaviour's 1/2.
+    data = RoleData(
+        features=np.tile(np.array([[1.0, 0.0], [0.0, 0.0]], np.float32), (3, 1, 1)),
+        mask=np.ones((3, 2), bool),
+        actions=np.array([0, 0, 1]),
+        unit=np.zeros(3, int),
+        episode=np.arange(3),
+        log_behaviour=np.log(np.full(3, 0.5)),
+        utility=np.array([0.2, 0.6, 0.9]),
+        unit_features=np.zeros((1, 1)),
+    )
+    d = importance_diagnostics(np.array([[np.log(3.0), 0.0]]), data)
+    # w = (1.5, 1.5, 0.5); w·u = (0.3, 0.9, 0.45).
+    assert d.ess == pytest.approx(3.5**2 / (1.5**2 + 1.5**2 + 0.5**2))
+    assert d.top_share == pytest.approx(0.9 / 1.65)
+    assert (d.top_utility, d.max_utility, d.episodes) == (0.6, 0.9, 3)
+    assert np.isnan(d.pareto_k)  # three battles: no tail to fit
+    on_policy = importance_diagnostics(np.zeros((1, 2)), data)
+    assert on_policy.ess == pytest.approx(3.0)
+    assert on_policy.as_metrics("x_")["x_ess"] == pytest.approx(3.0)

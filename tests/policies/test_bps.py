@@ -6,7 +6,12 @@ import numpy as np
 import pytest
 
 from bayesrl.envs.battle import BattleCore, BattleMap, evaluate, expert_theta, play
-from bayesrl.inference.role_prior import RoleExperience, SelectedPolicy, canonical_partition
+from bayesrl.inference.role_prior import (
+    RoleExperience,
+    SelectedPolicy,
+    canonical_partition,
+    importance_diagnostics,
+)
 from bayesrl.models.role_prior import episode_log_probs, log_importance_return
 from bayesrl.policies.bps import BayesianPolicySearch, BPSSettings, transferred_roles
 
@@ -22,14 +27,20 @@ SKIRMISH = BattleMap(
 FAST = BPSSettings(draws=30, tune=30, max_treedepth=3, eval_episodes=40)
 
 
-def test_importance_sampled_return_matches_on_policy_monte_carlo():
+@pytest.fixture(scope="module")
+def skirmish_random_battles():
+    """3000 battles of the uniform policy on :data:`SKIRMISH`."""
     core = BattleCore(SKIRMISH, max_epochs=20)
     rng = np.random.default_rng(0)
     behaviour = np.zeros((2, 20))
-    target = 0.1 * expert_theta(core)  # wins ~88% of battles, the behaviour ~56%
     experience = RoleExperience(core.unit_features(), core.return_bounds())
     experience.add(play(core, behaviour, 3000, rng), behaviour)
-    data = experience.data()
+    return core, rng, behaviour, experience.data()
+
+
+def test_importance_sampled_return_matches_on_policy_monte_carlo(skirmish_random_battles):
+    core, rng, behaviour, data = skirmish_random_battles
+    target = 0.1 * expert_theta(core)  # wins ~88% of battles, the behaviour ~56%
     # The recorded log-probabilities are the model's, episode by episode.
     assert episode_log_probs(behaviour, data) == pytest.approx(data.log_behaviour, abs=1e-6)
     low, high = core.return_bounds()
@@ -45,6 +56,15 @@ def test_importance_sampled_return_matches_on_policy_monte_carlo():
         assert estimate == pytest.approx(on_policy.mean(), abs=0.01 + 4 * standard_error)
 
 
+def test_importance_diagnostics_flag_targets_far_from_the_behaviour(skirmish_random_battles):
+    core, _, behaviour, data = skirmish_random_battles
+    near = importance_diagnostics(0.1 * expert_theta(core), data)
+    far = importance_diagnostics(0.3 * expert_theta(core), data)
+    assert importance_diagnostics(behaviour, data).ess == pytest.approx(3000)
+    assert 150 < near.ess < 500 and near.pareto_k < 0.7  # docs/decisions.md: ESS 275
+    assert far.ess < 10 and far.pareto_k > 0.7 and far.top_share > 0.2
+
+
 def test_bps_learns_to_win_map_1_from_expert_battles():
     core = BattleCore(1)
     rng = np.random.default_rng(1)
@@ -56,6 +76,7 @@ def test_bps_learns_to_win_map_1_from_expert_battles():
     assert before.win_rate <= 0.1
     assert iteration.evaluation.win_rate >= 0.85
     assert iteration.episodes == 20
+    assert iteration.importance is not None and iteration.importance.episodes == 20
     # The ballista (unit 5) never shares a role with an archer: its expert row differs.
     roles = iteration.policy.assignment
     assert all(roles[5] != roles[u] for u in range(5))

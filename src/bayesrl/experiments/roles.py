@@ -18,8 +18,11 @@ A run plays one target map (``map``) with one algorithm:
 
 x = battles of experience on the target map; value = the mean total reward of the selected
 policy over ``eval_episodes`` fresh battles. Per run, ``win_rate`` is the fraction of
-``final_eval_episodes`` fresh battles the final policy wins, and ``roles`` the partition of
-the units it plays.
+``final_eval_episodes`` fresh battles the final policy wins, ``roles`` the partition of
+the units it plays, and ``importance_*`` (``source_importance_*`` for the source map) the
+weights behind the last selected policy's Û: ESS, Pareto k̂, the share of the largest term
+and its battle's shifted return against the best stored one
+(:class:`~bayesrl.inference.role_prior.ImportanceDiagnostics`).
 """
 
 from __future__ import annotations
@@ -233,6 +236,8 @@ def _bps_cell(
         metrics["source_roles"] = describe_roles(
             source_search.core, source_iteration.policy.assignment
         )
+        if source_iteration.importance is not None:
+            metrics.update(source_iteration.importance.as_metrics("source_importance_"))
     search = BayesianPolicySearch(
         core, config.bps_settings(STRUCTURES[algorithm]), transferred, seed=_seed(rng)
     )
@@ -252,6 +257,9 @@ def _bps_cell(
     metrics.update(win_rate=final.win_rate, final_return=final.mean_return)
     metrics["roles"] = describe_roles(core, search.policy.assignment)
     metrics["n_roles"] = float(len(set(search.policy.assignment.tolist())))
+    weights = next((it.importance for it in reversed(iterations) if it.importance), None)
+    if weights is not None:
+        metrics.update(weights.as_metrics("importance_"))
     last = next((it.idata for it in reversed(iterations) if it.idata is not None), None)
     if last is not None:
         posteriors["final"] = last

@@ -12,21 +12,24 @@
   step is a full step), so NUTS stands in for it; NUTS's first-order gradient guidance is
   what algorithm 9 is for.
 - :func:`select_policy` takes the draw maximising Û (eq. 4.11);
+  :func:`importance_diagnostics` says how many stored battles that Û rests on, and which;
   :func:`coassignment_matrix` and :func:`partition_mode` summarise the partition posterior.
 """
 
 from __future__ import annotations
 
 import itertools
+import warnings
 from collections import Counter
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from typing import Any, Protocol
 
 import arviz as az
 import numpy as np
 import pymc as pm
 from numpy.typing import NDArray
+from scipy.special import logsumexp
 from threadpoolctl import threadpool_limits
 
 from bayesrl.inference.sampling import quiet_pymc
@@ -284,6 +287,68 @@ def select_policy(
         assignment = np.asarray(fixed_assignment, dtype=int)
         width = np.full(0, np.nan)
     return SelectedPolicy(theta, assignment, np.asarray(width), float(log_u[best]))
+
+
+@dataclass(frozen=True)
+class ImportanceDiagnostics:
+    """How many stored battles carry a policy's importance-sampled Û, and which.
+
+    Attributes:
+        ess: Kish's effective sample size (Σ w)² / Σ w² of the weights w_i = P(ξ_i | θ) / q_i,
+            between 1 (one battle carries every weight) and E.
+        pareto_k: ArviZ's Pareto-smoothed importance-sampling shape k̂ of the weights
+            (:func:`arviz.psislw`); above 0.7 the estimate is unreliable (Vehtari et al.
+            2024). NaN when there is no tail to fit: all weights equal (the estimate is
+            on-policy; ``ess`` = E says so) or too few battles.
+        top_share: the share of Σ_i w_i u_i (the numerator of either estimator of Û) carried
+            by its largest term.
+        top_utility: u_i of the battle carrying that term.
+        max_utility: the largest u_i stored: what imitating the best battle would aim at.
+        episodes: E, the battles stored.
+    """
+
+    ess: float
+    pareto_k: float
+    top_share: float
+    top_utility: float
+    max_utility: float
+    episodes: int
+
+    def as_metrics(self, prefix: str = "") -> dict[str, float]:
+        """The fields as ``{prefix + name: value}``, for a run's metrics."""
+        return {f"{prefix}{k}": float(v) for k, v in asdict(self).items()}
+
+
+def importance_diagnostics(theta_units: FloatArray, data: RoleData) -> ImportanceDiagnostics:
+    """The weights behind Û(θ) (:func:`~bayesrl.models.role_prior.log_importance_return`)
+    for the ``U x F`` unit parameters ``theta_units``.
+
+    What it adds to :func:`arviz.psislw` (which gives k̂): the Kish ESS and which battle
+    dominates Û. BPS without an expert can select a policy whose Û is one stored battle
+    (``top_share`` ≈ 1, ``ess`` ≈ 1) that is not a good one (``top_utility`` well below
+    ``max_utility``): q(θ) ∝ Û(θ) G0(θ) then rewards explaining a battle's actions, whatever
+    its return, far more than the return itself (docs/decisions.md).
+    """
+    log_w = episode_log_probs(np.asarray(theta_units, dtype=float), data) - data.log_behaviour
+    log_terms = log_w + np.log(data.utility)
+    top = int(np.argmax(log_terms))
+    top_share = float(np.exp(log_terms[top] - logsumexp(log_terms)))
+    ess = float(np.exp(2 * logsumexp(log_w) - logsumexp(2 * log_w)))
+    k_hat = np.nan
+    if np.ptp(log_w) > 1e-9:
+        with warnings.catch_warnings():
+            # psislw warns and returns inf when the tail is too short to fit.
+            warnings.simplefilter("ignore")
+            _, k_hat = az.psislw(log_w.copy())
+        k_hat = float(k_hat) if np.isfinite(k_hat) else np.nan
+    return ImportanceDiagnostics(
+        ess=ess,
+        pareto_k=float(k_hat),
+        top_share=top_share,
+        top_utility=float(data.utility[top]),
+        max_utility=float(np.max(data.utility)),
+        episodes=len(log_w),
+    )
 
 
 def canonical_partition(assignment: Sequence[int]) -> tuple[int, ...]:

@@ -42,9 +42,11 @@ from bayesrl.envs.battle import (
 )
 from bayesrl.inference.role_prior import (
     Battles,
+    ImportanceDiagnostics,
     RoleExperience,
     SelectedPolicy,
     fit_role_posterior,
+    importance_diagnostics,
     nearest_transferred_roles,
     select_policy,
 )
@@ -114,6 +116,8 @@ class BPSIteration:
     policy: SelectedPolicy
     evaluation: Evaluation
     idata: az.InferenceData | None = field(default=None, repr=False)
+    importance: ImportanceDiagnostics | None = None
+    """The weights behind the selected policy's Û (None before the first inference)."""
 
 
 def unit_names(core: BattleCore) -> list[str]:
@@ -263,7 +267,13 @@ class BayesianPolicySearch:
         )
         fixed = None if s.structure == "dp" else fixed_assignments(s.structure, self.n_units)
         self.policy = select_policy(idata, fixed)
-        iteration = BPSIteration(self.experience.n_episodes, self.policy, self.evaluate(), idata)
+        iteration = BPSIteration(
+            self.experience.n_episodes,
+            self.policy,
+            self.evaluate(),
+            idata,
+            importance_diagnostics(self.policy.theta_units, self.experience.data()),
+        )
         self.history.append(iteration)
         return iteration
 
