@@ -102,7 +102,8 @@ class RolesConfig:
     """Transferred role parameters stay fixed (sec. 4.4: "we fix the set of previously
     identified roles"); false samples them too, with prior N(θ_source, σ²I)."""
     estimator: str = "ordinary"
-    """Importance-sampling estimate of Û: ordinary or weighted (Shelton 2001)."""
+    """Importance-sampling estimate of Û: ordinary or weighted (Shelton 2001); see
+    :attr:`bayesrl.policies.bps.BPSSettings.estimator` for which learns from what."""
     eval_episodes: int = 20
     """Fresh battles scoring the selected policy at each point of the curve."""
     final_eval_episodes: int = 100

@@ -81,7 +81,10 @@ class BPSSettings:
     alpha: float = 1.0
     """DP concentration α of eq. 4.7."""
     estimator: Estimator = "ordinary"
-    """Importance-sampling estimate of Û: ordinary (unnormalised) or weighted (Shelton)."""
+    """Importance-sampling estimate of Û: ordinary (unnormalised) or weighted (Shelton).
+    Ordinary learns from expert battles, where the weighted estimate is flat; from BPS's
+    own battles the ordinary Û rests on one battle chosen by its weight, not its return
+    (:attr:`BPSIteration.importance`, docs/decisions.md)."""
     eval_episodes: int = 20
     """Fresh battles that score each selected policy (not experience)."""
 
