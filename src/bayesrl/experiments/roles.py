@@ -20,9 +20,8 @@ x = battles of experience on the target map; value = the mean total reward of th
 policy over ``eval_episodes`` fresh battles. Per run, ``win_rate`` is the fraction of
 ``final_eval_episodes`` fresh battles the final policy wins, ``roles`` the partition of
 the units it plays, and (BPS cells) ``importance_*`` (``source_importance_*`` for the
-source map) the
-weights behind the last selected policy's Û: ESS, Pareto k̂, the share of the largest term
-and its battle's shifted return against the best stored one
+source map) the weights behind the last selected policy's Û: ESS, Pareto k̂, the share of
+the largest term and its battle's shifted return against the best stored one
 (:class:`~bayesrl.inference.role_prior.ImportanceDiagnostics`).
 """
 
