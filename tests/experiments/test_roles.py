@@ -51,7 +51,7 @@ def test_issue_keys_exist() -> None:
         ("prior", "bps:0", "prior='bps:0' is not understood"),
         ("sigma", "0", "sigma must be a positive number"),
         ("olpomdp_trace_decay", "1", "olpomdp_trace_decay must lie in"),
-        ("estimator", "fancy", "estimator must be ordinary or weighted"),
+        ("estimator", "fancy", "estimator must be one of ordinary, weighted, auto"),
     ],
 )
 def test_bad_settings(key: str, value: str, match: str) -> None:

@@ -56,7 +56,7 @@ from bayesrl.experiments.base import (
 from bayesrl.experiments.claims import Check, Claim, final, metric, per_run
 from bayesrl.experiments.store import StoredCell
 from bayesrl.inference.role_prior import partition_mode
-from bayesrl.models.role_prior import Structure
+from bayesrl.models.role_prior import ESTIMATORS, Structure
 from bayesrl.policies.baselines.olpomdp import OLPOMDPSettings, team_olpomdp_episode
 from bayesrl.policies.bps import (
     BayesianPolicySearch,
@@ -102,7 +102,7 @@ class RolesConfig:
     """Transferred role parameters stay fixed (sec. 4.4: "we fix the set of previously
     identified roles"); false samples them too, with prior N(θ_source, σ²I)."""
     estimator: str = "ordinary"
-    """Importance-sampling estimate of Û: ordinary or weighted (Shelton 2001); see
+    """Importance-sampling estimate of Û: ordinary, weighted (Shelton 2001) or auto; see
     :attr:`bayesrl.policies.bps.BPSSettings.estimator` for which learns from what."""
     eval_episodes: int = 20
     """Fresh battles scoring the selected policy at each point of the curve."""
@@ -130,8 +130,10 @@ class RolesConfig:
             positive_int(name, getattr(self, name))
         check_integer("tune", self.tune, 0, ConfigError)
         check_integer("max_roles", self.max_roles, 0, ConfigError)
-        if self.estimator not in ("ordinary", "weighted"):
-            raise ConfigError(f"estimator must be ordinary or weighted, got {self.estimator!r}")
+        if self.estimator not in ESTIMATORS:
+            raise ConfigError(
+                f"estimator must be one of {', '.join(ESTIMATORS)}, got {self.estimator!r}"
+            )
         for name in ("sigma", "alpha", "olpomdp_step_size"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):

@@ -51,6 +51,7 @@ from bayesrl.inference.role_prior import (
     select_policy,
 )
 from bayesrl.models.role_prior import (
+    ESTIMATORS,
     Estimator,
     Structure,
     TransferredRoles,
@@ -81,16 +82,18 @@ class BPSSettings:
     alpha: float = 1.0
     """DP concentration α of eq. 4.7."""
     estimator: Estimator = "ordinary"
-    """Importance-sampling estimate of Û: ordinary (unnormalised) or weighted (Shelton).
-    Ordinary learns from expert battles, where the weighted estimate is flat; from BPS's
-    own battles the ordinary Û rests on one battle chosen by its weight, not its return
+    """Importance-sampling estimate of Û: ordinary (unnormalised), weighted (Shelton) or
+    auto (weighted unless every stored battle has the same return, then ordinary; see
+    :func:`~bayesrl.models.role_prior.resolve_estimator`). Ordinary learns from expert
+    battles, where the weighted estimate is flat; from BPS's own battles the ordinary Û
+    rests on one battle chosen by its weight, not its return
     (:attr:`BPSIteration.importance`, docs/decisions.md)."""
     eval_episodes: int = 20
     """Fresh battles that score each selected policy (not experience)."""
 
     def __post_init__(self) -> None:
         check_choice("structure", self.structure, ("dp", "independent", "single"))
-        check_choice("estimator", self.estimator, ("ordinary", "weighted"))
+        check_choice("estimator", self.estimator, ESTIMATORS)
         check_integer("episodes_per_iteration", self.episodes_per_iteration, minimum=1)
         check_integer("draws", self.draws, minimum=1)
         check_integer("tune", self.tune, minimum=0)
