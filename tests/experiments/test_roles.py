@@ -81,7 +81,9 @@ def test_learning_from_the_expert_alone_wins_map_1() -> None:
 
 
 def test_transfer_cell_learns_the_source_first_and_curves_count_target_battles() -> None:
-    config = apply_settings(RolesConfig(), {**TINY, "map": 4, "prior": "expert:1"})
+    config = apply_settings(
+        RolesConfig(), {**TINY, "map": 4, "prior": "expert:1", "estimator": "auto"}
+    )
     cell = run_cell(config, "bps", np.random.default_rng(1))
     assert [x for x, _ in cell.rows] == [0.0, 10.0]
     assert set(cell.posteriors) == {"source", "final"}
@@ -91,6 +93,9 @@ def test_transfer_cell_learns_the_source_first_and_curves_count_target_battles()
     assert cell.metrics["source_importance_episodes"] == config.expert_episodes
     assert cell.metrics["importance_episodes"] == 10
     assert 1 <= cell.metrics["importance_ess"] <= 10 * (1 + 1e-9)
+    # estimator=auto: ordinary on the expert's battles, weighted on BPS's own.
+    assert cell.metrics["source_estimator"] == "ordinary"
+    assert cell.metrics["estimator"] == "weighted"
 
 
 def test_reference_lines_and_olpomdp() -> None:

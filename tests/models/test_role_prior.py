@@ -17,7 +17,6 @@ from bayesrl.models.role_prior import (
     kernel_crp_log_prob,
     log_importance_return,
     mixture_log_density,
-    resolve_estimator,
 )
 
 
@@ -146,48 +145,6 @@ def test_importance_estimates_agree_between_numpy_and_pytensor():
     assert np.exp(log_importance_return(lt, lb, u, "weighted")) == pytest.approx(
         (w * u).sum() / w.sum()
     )
-
-
-def test_auto_estimator_is_ordinary_only_when_every_return_is_the_same():
-    rng = np.random.default_rng(6)
-    lt, lb = rng.normal(size=5), rng.normal(size=5)
-    won = np.full(5, 0.93)  # e.g. five won expert battles
-    mixed = np.array([0.93, 0.2, 0.93, 0.4, 0.1])
-    assert resolve_estimator("auto", won) == "ordinary"
-    assert resolve_estimator("auto", mixed) == "weighted"
-    assert resolve_estimator("weighted", won) == "weighted"  # explicit choices stand
-    # On equal returns the weighted Û is u whatever θ: no evidence; the ordinary one is not.
-    assert np.exp(log_importance_return(lt, lb, won, "weighted")) == pytest.approx(0.93)
-    w = np.exp(lt - lb)
-    assert np.exp(log_importance_return(lt, lb, won, "auto")) == pytest.approx(0.93 * w.mean())
-    assert np.exp(log_importance_return(lt, lb, mixed, "auto")) == pytest.approx(
-        (w * mixed).sum() / w.sum()
-    )
-    with pytest.raises(ValueError, match="estimator must be one of"):
-        resolve_estimator("normalised", won)  # type: ignore[arg-type]
-    with pytest.raises(ValueError, match="at least one stored battle"):
-        resolve_estimator("auto", np.array([]))
-
-
-@pytest.mark.parametrize("spread", [False, True])
-def test_model_with_auto_estimator_has_the_resolved_estimators_density(spread):
-    rng = np.random.default_rng(7)
-    _, data = _toy_data(rng, n_episodes=6)
-    utility = rng.uniform(0.1, 1, 6) if spread else np.full(6, 0.8)
-    data = RoleData(**{**data.__dict__, "utility": utility, "log_behaviour": rng.normal(size=6)})
-    point = {
-        "theta": rng.normal(size=(2, 2)),
-        "assignment": np.array([0]),
-        "log_kernel_width": np.zeros(data.unit_features.shape[1]),
-    }
-    logp = {
-        est: build_role_prior(data, max_roles=2, estimator=est).compile_logp()(point)
-        for est in ("auto", "ordinary", "weighted")
-    }
-    expected = "weighted" if spread else "ordinary"
-    assert logp["auto"] == pytest.approx(logp[expected], rel=1e-12)
-    other = "ordinary" if spread else "weighted"
-    assert abs(logp["auto"] - logp[other]) > 1e-3
 
 
 def test_mixture_log_density_weights_policies_by_their_episodes():

@@ -65,6 +65,24 @@ def test_importance_diagnostics_flag_targets_far_from_the_behaviour(skirmish_ran
     assert far.ess < 10 and far.pareto_k > 0.7 and far.top_share > 0.2
 
 
+def test_auto_estimator_is_ordinary_on_observed_battles_and_weighted_on_its_own():
+    core = BattleCore(1)
+    rng = np.random.default_rng(3)
+    auto = BayesianPolicySearch(core, BPSSettings(estimator="auto"), seed=0)
+    assert auto.estimator == "ordinary"
+    theta = expert_theta(core)
+    auto.observe(play(core, theta, 2, rng), theta)
+    assert auto.estimator == "ordinary" and auto.own_episodes == 0
+    auto.act(3)
+    assert auto.estimator == "weighted" and auto.own_episodes == 3
+    for chosen in ("ordinary", "weighted"):
+        explicit = BayesianPolicySearch(core, BPSSettings(estimator=chosen), seed=0)
+        explicit.act(1)
+        assert explicit.estimator == chosen
+    with pytest.raises(ValueError, match="estimator"):
+        BPSSettings(estimator="normalised")  # type: ignore[arg-type]
+
+
 def test_bps_learns_to_win_map_1_from_expert_battles():
     core = BattleCore(1)
     rng = np.random.default_rng(1)

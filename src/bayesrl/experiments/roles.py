@@ -56,9 +56,10 @@ from bayesrl.experiments.base import (
 from bayesrl.experiments.claims import Check, Claim, final, metric, per_run
 from bayesrl.experiments.store import StoredCell
 from bayesrl.inference.role_prior import partition_mode
-from bayesrl.models.role_prior import ESTIMATORS, Structure
+from bayesrl.models.role_prior import Structure
 from bayesrl.policies.baselines.olpomdp import OLPOMDPSettings, team_olpomdp_episode
 from bayesrl.policies.bps import (
+    ESTIMATORS,
     BayesianPolicySearch,
     BPSIteration,
     BPSSettings,
@@ -241,6 +242,8 @@ def _bps_cell(
         )
         if source_iteration.importance is not None:
             metrics.update(source_iteration.importance.as_metrics("source_importance_"))
+        if source_iteration.estimator is not None:
+            metrics["source_estimator"] = source_iteration.estimator
     search = BayesianPolicySearch(
         core, config.bps_settings(STRUCTURES[algorithm]), transferred, seed=_seed(rng)
     )
@@ -263,6 +266,9 @@ def _bps_cell(
     weights = next((it.importance for it in reversed(iterations) if it.importance), None)
     if weights is not None:
         metrics.update(weights.as_metrics("importance_"))
+    used = next((it.estimator for it in reversed(iterations) if it.estimator), None)
+    if used is not None:
+        metrics["estimator"] = used
     last = next((it.idata for it in reversed(iterations) if it.idata is not None), None)
     if last is not None:
         posteriors["final"] = last

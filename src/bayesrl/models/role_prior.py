@@ -59,8 +59,7 @@ from scipy.special import logsumexp
 from bayesrl.utils import FloatArray, IntArray, check_choice, check_integer, check_positive
 
 Structure = Literal["dp", "independent", "single"]
-Estimator = Literal["ordinary", "weighted", "auto"]
-ESTIMATORS = ("ordinary", "weighted", "auto")
+Estimator = Literal["ordinary", "weighted"]
 
 
 @dataclass(frozen=True)
@@ -235,25 +234,6 @@ def mixture_log_density(log_densities: FloatArray, counts: Sequence[int]) -> Flo
     return np.asarray(logsumexp(log_densities + np.log(counts_arr / counts_arr.sum()), axis=1))
 
 
-def resolve_estimator(estimator: Estimator, utility: FloatArray) -> Estimator:
-    """The Û estimator used on stored battles of shifted returns ``utility``.
-
-    ``"auto"`` (ours) is ``"weighted"`` unless every stored battle has the same u, where the
-    weighted Û is the same for every θ and so carries no evidence (40 won expert battles,
-    claim 4a): there it is ``"ordinary"``, whose Û is then proportional to the likelihood of
-    the stored actions, and BPS imitates them. The thesis names Shelton's weighted estimate
-    (sec. 4.2) and learns from expert battles alone (sec. 4.5); this reading serves both
-    (docs/decisions.md). ``"ordinary"`` and ``"weighted"`` are returned unchanged.
-    """
-    check_choice("estimator", estimator, ESTIMATORS)
-    if estimator != "auto":
-        return estimator
-    u = np.asarray(utility, dtype=float)
-    if u.size == 0:
-        raise ValueError("resolving estimator='auto' needs at least one stored battle")
-    return "ordinary" if np.ptp(u) <= 1e-12 * max(1.0, float(np.abs(u).max())) else "weighted"
-
-
 def log_importance_return(
     log_target: Any, log_behaviour: Any, utility: Any, estimator: Estimator = "ordinary"
 ) -> Any:
@@ -266,8 +246,6 @@ def log_importance_return(
     - ``"weighted"``: Û = Σ_i w_i u_i / Σ_i w_i (Shelton 2001's normalised estimator), a
       weighted average of the observed u_i whatever θ is, so it cannot tell a policy far
       from the data from the best behaviour policy.
-    - ``"auto"``: one of the two, chosen from ``utility`` by :func:`resolve_estimator`
-      (numpy ``utility`` only).
 
     Works on numpy arrays and PyTensor variables alike.
 
@@ -275,10 +253,8 @@ def log_importance_return(
         log_target: ``E`` log P(ξ_i | θ).
         log_behaviour: ``E`` log q_i.
         utility: ``E`` shifted returns u_i in (0, 1].
-        estimator: ``"ordinary"``, ``"weighted"`` or ``"auto"``.
+        estimator: ``"ordinary"`` or ``"weighted"``.
     """
-    if estimator == "auto":
-        estimator = resolve_estimator(estimator, utility)
     check_choice("estimator", estimator, ("ordinary", "weighted"))
     if isinstance(log_target, np.ndarray):
         log_w = log_target - log_behaviour
@@ -454,8 +430,7 @@ def build_role_prior(
         structure: ``"dp"`` (roles and assignments sampled), ``"independent"`` (every unit
             its own role) or ``"single"`` (one role for all); the latter two are the thesis's
             BPS-Independent and BPS-Single baselines.
-        estimator: Û estimator, see :func:`log_importance_return`; ``"auto"`` is resolved
-            from ``data.utility`` by :func:`resolve_estimator` when the model is built.
+        estimator: Û estimator, see :func:`log_importance_return`.
         transferred: roles from earlier tasks (sec. 4.4); dp only.
         action_feature_names, unit_feature_names, unit_names: coordinate labels.
     """
@@ -526,7 +501,7 @@ def build_role_prior(
                 log_target,
                 pytensor.shared(data.log_behaviour),
                 pytensor.shared(data.utility),
-                resolve_estimator(estimator, data.utility),
+                estimator,
             ),
         )
         # A Potential renames the variable it wraps; give it its own node so the

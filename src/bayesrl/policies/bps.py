@@ -26,7 +26,7 @@ current policy's roles, so transferred roles are reused unless new ones do bette
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import arviz as az
 import numpy as np
@@ -51,7 +51,6 @@ from bayesrl.inference.role_prior import (
     select_policy,
 )
 from bayesrl.models.role_prior import (
-    ESTIMATORS,
     Estimator,
     Structure,
     TransferredRoles,
@@ -59,6 +58,9 @@ from bayesrl.models.role_prior import (
     fixed_assignments,
 )
 from bayesrl.utils import FloatArray, check_choice, check_integer, check_positive
+
+SearchEstimator = Literal["ordinary", "weighted", "auto"]
+ESTIMATORS: tuple[SearchEstimator, ...] = ("ordinary", "weighted", "auto")
 
 
 @dataclass(frozen=True)
@@ -81,10 +83,10 @@ class BPSSettings:
     """Standard deviation of G0 = N(0, σ²I) over role parameters."""
     alpha: float = 1.0
     """DP concentration α of eq. 4.7."""
-    estimator: Estimator = "ordinary"
+    estimator: SearchEstimator = "ordinary"
     """Importance-sampling estimate of Û: ordinary (unnormalised), weighted (Shelton) or
-    auto (weighted unless every stored battle has the same return, then ordinary; see
-    :func:`~bayesrl.models.role_prior.resolve_estimator`). Ordinary learns from expert
+    auto (ours: ordinary while every stored battle was observed, weighted once BPS has
+    played its own; :attr:`BayesianPolicySearch.estimator`). Ordinary learns from expert
     battles, where the weighted estimate is flat; from BPS's own battles the ordinary Û
     rests on one battle chosen by its weight, not its return
     (:attr:`BPSIteration.importance`, docs/decisions.md)."""
@@ -124,6 +126,8 @@ class BPSIteration:
     idata: az.InferenceData | None = field(default=None, repr=False)
     importance: ImportanceDiagnostics | None = None
     """The weights behind the selected policy's Û (None before the first inference)."""
+    estimator: Estimator | None = None
+    """The Û estimator of this inference (None before the first inference)."""
 
 
 def unit_names(core: BattleCore) -> list[str]:
@@ -177,6 +181,8 @@ class BayesianPolicySearch:
         self.rng = np.random.default_rng(seed)
         self.unit_features = np.asarray(core.unit_features(), dtype=float)
         self.experience = RoleExperience(self.unit_features, core.return_bounds())
+        self.own_episodes = 0
+        """Stored battles played by this search (:meth:`act`), not observed."""
         self.policy = self._initial_policy()
         self.history: list[BPSIteration] = []
 
@@ -198,6 +204,7 @@ class BayesianPolicySearch:
         theta_units = self.policy.theta_units
         battles = play(self.core, theta_units, n, self.rng)
         self.experience.add(battles, theta_units)
+        self.own_episodes += n
         return battles
 
     def observe(self, battles: Battles, theta_units: FloatArray) -> None:
@@ -212,6 +219,26 @@ class BayesianPolicySearch:
         return Evaluation(float(np.mean(outcome.returns)), float(np.mean(outcome.won)), n)
 
     # -- inference ---------------------------------------------------------------------
+
+    @property
+    def estimator(self) -> Estimator:
+        """The Û estimator of the next inference: ``settings.estimator``, with ``"auto"``
+        resolved by where the stored battles came from.
+
+        ``"auto"`` (ours) is ``"ordinary"`` while every stored battle was observed
+        (:meth:`observe`: an expert's demonstrations), and ``"weighted"`` once BPS has
+        played its own (:meth:`act`). The thesis learns from 40 expert battles (sec. 4.5),
+        all won: their returns are equal or nearly so, the weighted Û is then (nearly) the
+        same for every θ, and only the ordinary one, which grows with the likelihood of the
+        expert's actions, learns. From its own battles the ordinary Û follows the battle θ
+        explains best, whatever its return, and the weighted one (the thesis's words,
+        sec. 4.2) the best return (docs/decisions.md). Observed battles of a poor policy
+        are the case neither serves: auto then imitates them.
+        """
+        chosen = self.settings.estimator
+        if chosen != "auto":
+            return chosen
+        return "weighted" if self.own_episodes > 0 else "ordinary"
 
     def _n_new_slots(self) -> int:
         s = self.settings
@@ -256,7 +283,7 @@ class BayesianPolicySearch:
             sigma=s.sigma,
             alpha=s.alpha,
             structure=s.structure,
-            estimator=s.estimator,
+            estimator=self.estimator,
             transferred=self.transferred,
             action_feature_names=ACTION_FEATURE_NAMES,
             unit_feature_names=UNIT_FEATURE_NAMES,
@@ -279,6 +306,7 @@ class BayesianPolicySearch:
             self.evaluate(),
             idata,
             importance_diagnostics(self.policy.theta_units, self.experience.data()),
+            self.estimator,
         )
         self.history.append(iteration)
         return iteration
