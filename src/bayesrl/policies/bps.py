@@ -89,7 +89,8 @@ class BPSSettings:
     played its own; :attr:`BayesianPolicySearch.estimator`). Ordinary learns from expert
     battles, where the weighted estimate is flat; from BPS's own battles the ordinary Û
     rests on one battle chosen by its weight, not its return
-    (:attr:`BPSIteration.importance`, docs/decisions.md)."""
+    (:attr:`BPSIteration.importance`). Auto did not beat ordinary on fig4.6's transfer
+    (2 runs, docs/decisions.md), so ordinary stays the default."""
     eval_episodes: int = 20
     """Fresh battles that score each selected policy (not experience)."""
 
