@@ -278,13 +278,14 @@ class BayesianPolicySearch:
     def infer(self, progressbar: bool = False) -> BPSIteration:
         """Sample q (alg. 7) from all stored battles and select by eq. 4.11."""
         s = self.settings
+        data, estimator = self.experience.data(), self.estimator
         model = build_role_prior(
-            self.experience.data(),
+            data,
             max_roles=self._n_new_slots(),
             sigma=s.sigma,
             alpha=s.alpha,
             structure=s.structure,
-            estimator=self.estimator,
+            estimator=estimator,
             transferred=self.transferred,
             action_feature_names=ACTION_FEATURE_NAMES,
             unit_feature_names=UNIT_FEATURE_NAMES,
@@ -306,8 +307,8 @@ class BayesianPolicySearch:
             self.policy,
             self.evaluate(),
             idata,
-            importance_diagnostics(self.policy.theta_units, self.experience.data()),
-            self.estimator,
+            importance_diagnostics(self.policy.theta_units, data),
+            estimator,
         )
         self.history.append(iteration)
         return iteration
