@@ -120,6 +120,23 @@ def test_cells_begun_and_saved_in_partial_are_named_not_counted(tmp_path: Path) 
     assert source.in_progress == (("mboa", 2),)  # dyna-q is not among fig5.6's algorithms
     assert source.text().endswith("; begun, not counted: mboa run 2")
     assert "2 runs (thesis 20)" in source.text()
+    # The two stored mboa cells took 1 s each (_write_fig56): what the results cost.
+    assert (source.cells, source.cell_seconds) == (2, 2.0)
+    assert "; 2 cells, 2 s of cell wall time;" in source.text()
+
+
+def test_a_sources_cost_is_told_in_the_unit_a_reader_takes_in() -> None:
+    from bayesrl.experiments.claims import _duration
+
+    assert [_duration(s) for s in (45.4, 89.0, 90.0, 720.0, 5399.0, 5400.0, 12240.0)] == [
+        "45 s",
+        "89 s",
+        "2 min",
+        "12 min",
+        "90 min",
+        "1.5 h",
+        "3.4 h",
+    ]
 
 
 def test_the_source_at_scale_is_preferred(tmp_path: Path) -> None:

@@ -189,7 +189,7 @@ class Estimate:
         def fmt(v: float) -> str:
             return "never" if v >= NEVER else f"{v:.3g}"
 
-        return f"{fmt(self.value)} [{fmt(self.low)}, {fmt(self.high)}] ({self.runs} runs)"
+        return f"{fmt(self.value)} [{fmt(self.low)}, {fmt(self.high)}] ({_runs(self.runs)})"
 
 
 def estimate(measure: Measure, cells: Sequence[StoredCell]) -> Estimate | None:
@@ -476,7 +476,7 @@ def _gap_parts(spec: Figure, results: ResultsDir) -> tuple[list[str], list[str],
     ]
     present = [len(results.cells[a]) for a in spec.algorithms if a in results.cells]
     runs = min(present) if present else 0
-    short = [f"{runs} runs (thesis {spec.runs})"] if runs < spec.runs else []
+    short = [f"{_runs(runs)} (thesis {spec.runs})"] if runs < spec.runs else []
     return short, settings, _superseded(spec, config)
 
 
@@ -545,14 +545,33 @@ class SourceStatus:
     gaps: tuple[str, ...]
     command: str
     in_progress: tuple[tuple[str, int], ...] = ()
+    cells: int = 0
+    """Finished cells of the source's algorithms in the directory."""
+    cell_seconds: float = 0.0
+    """The sum of those cells' wall times (a resumed cell's across its sessions): what the
+    results cost, run one cell at a time."""
 
     def text(self) -> str:
         if self.directory is None:
             return f"{self.id}: not run (`{self.command}`)"
         scale = "at the thesis's scale" if not self.gaps else "below scale: " + "; ".join(self.gaps)
+        cost = f"; {self.cells} cells, {_duration(self.cell_seconds)} of cell wall time"
         names = ", ".join(f"{algorithm} run {run}" for algorithm, run in self.in_progress)
         begun = f"; begun, not counted: {names}" if names else ""
-        return f"{self.id}: {self.directory}, {scale}{begun}"
+        return f"{self.id}: {self.directory}, {scale}{cost}{begun}"
+
+
+def _runs(n: int) -> str:
+    return f"{n} run" if n == 1 else f"{n} runs"
+
+
+def _duration(seconds: float) -> str:
+    """``seconds`` in the unit a reader takes in: 45 s, 12 min, 3.4 h."""
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 90 * 60:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds / 3600:.1f} h"
 
 
 @dataclass(frozen=True)
@@ -697,6 +716,7 @@ def _evaluate(
             statuses.append(SourceStatus(source, None, (), command))
             continue
         data[source] = chosen.cells
+        counted = [c for a in spec.algorithms for c in chosen.cells.get(a, ())]
         statuses.append(
             SourceStatus(
                 source,
@@ -704,6 +724,8 @@ def _evaluate(
                 tuple(scale_gaps(spec, chosen)),
                 command,
                 tuple(c for c in chosen.in_progress if c[0] in spec.algorithms),
+                len(counted),
+                sum(c.wall_time for c in counted),
             )
         )
     parts = tuple(check.evaluate(data) for check in claim.checks)
