@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -201,3 +202,32 @@ def test_cells_run_run_major(tmp_path: Path) -> None:
     cells = sorted((out / "cells").glob("*.json"), key=lambda p: p.stat().st_mtime_ns)
     order = [(c["run"], c["algorithm"]) for c in map(lambda p: json.loads(p.read_text()), cells)]
     assert order == [(0, "random-search"), (0, "cma-es"), (1, "random-search"), (1, "cma-es")]
+
+
+def test_a_cell_runs_with_one_blas_thread_and_gives_the_callers_back(monkeypatch: Any) -> None:
+    # Two workers on two cores with a BLAS thread per core ran four busy threads (OpenBLAS
+    # spins between calls): a cell runs with one BLAS thread, as with one torch thread.
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    from bayesrl.experiments import registry, runner
+
+    experiment = get_experiment("policy-search")
+    seen: list[list[int]] = []
+
+    def run_cell(config: Any, algorithm: str, rng: Any, **kwargs: Any) -> Any:
+        seen.append([p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"])
+        raise RuntimeError("cell body ran")
+
+    patched = dataclasses.replace(experiment, run_cell=run_cell)
+    monkeypatch.setattr(registry, "get_experiment", lambda name: patched)
+    config = apply_settings(experiment.default_config(), FAST)
+    with threadpool_limits(limits=2, user_api="blas"):
+        before = [p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"]
+        with pytest.raises(RuntimeError, match="cell body ran"):
+            runner.execute_cell(
+                "policy-search", runner.config_to_dict(config), "random-search", 0, 7, False
+            )
+        after = [p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"]
+    assert before and set(before) == {2}  # NumPy's OpenBLAS at least, at two threads
+    assert seen == [[1] * len(before)]
+    assert after == before

@@ -36,6 +36,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 from tqdm.auto import tqdm
 
 from bayesrl.errors import CellsFailed, ConfigError, MemoryBudgetError
@@ -104,19 +105,24 @@ def execute_cell(
     try:
         experiment = get_experiment(experiment_name)
         config = config_from_dict(experiment.config_cls, config_data)
-        start = time.perf_counter()
-        rng = cell_rng(seed, run)
-        with use_memory_budget(budget):
-            if not experiment.resumable:
-                result = experiment.run_cell(config, algorithm, rng, progress=progress)
-                return result, time.perf_counter() - start
-            path = None if partial is None else partial_path(partial, algorithm, run)
-            key = {"fingerprint": fingerprint, "algorithm": algorithm, "run": run, "seed": seed}
-            state = CellState(path, key, code_version() if code is None else code)
-            result = experiment.run_cell(config, algorithm, rng, progress=progress, state=state)
-            if state.resumes:  # the cell's JSON says the code that ended it; this began it
-                result.metrics["code_started"] = state.first_code
-            return result, state.seconds
+        # One BLAS thread too (NumPy's and SciPy's OpenBLAS, loaded by now; the caller's
+        # limit comes back after). With a thread per core, the OpenBLAS of each of two
+        # workers wakes a second thread that spins between calls: two workers on two cores
+        # ran three to four busy threads, and a PPO cell beside LSPI's solves took 2x.
+        with threadpool_limits(limits=1, user_api="blas"):
+            start = time.perf_counter()
+            rng = cell_rng(seed, run)
+            with use_memory_budget(budget):
+                if not experiment.resumable:
+                    result = experiment.run_cell(config, algorithm, rng, progress=progress)
+                    return result, time.perf_counter() - start
+                path = None if partial is None else partial_path(partial, algorithm, run)
+                key = {"fingerprint": fingerprint, "algorithm": algorithm, "run": run, "seed": seed}
+                state = CellState(path, key, code_version() if code is None else code)
+                result = experiment.run_cell(config, algorithm, rng, progress=progress, state=state)
+                if state.resumes:  # the cell's JSON says the code that ended it; this began it
+                    result.metrics["code_started"] = state.first_code
+                return result, state.seconds
     finally:
         torch.set_num_threads(threads)
 
