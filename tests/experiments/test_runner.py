@@ -231,3 +231,42 @@ def test_a_cell_runs_with_one_blas_thread_and_gives_the_callers_back(monkeypatch
     assert before and set(before) == {2}  # NumPy's OpenBLAS at least, at two threads
     assert seen == [[1] * len(before)]
     assert after == before
+
+
+def test_a_blas_loaded_inside_a_cell_starts_at_one_thread() -> None:
+    # threadpoolctl limits only the libraries already loaded: PyTensor's BLAS (the system's
+    # OpenBLAS, loaded when its first graph compiles in the cell) starts at one thread through
+    # the environment, and has the caller's count after. A fresh process: nothing compiled.
+    script = """
+import json, os
+import numpy as np
+from threadpoolctl import threadpool_info
+from bayesrl.experiments.runner import one_blas_thread
+
+def blas():
+    return {d["filepath"]: d["num_threads"] for d in threadpool_info() if d["user_api"] == "blas"}
+
+before = blas()
+with one_blas_thread():
+    import pytensor
+    import pytensor.tensor as pt
+    x = pt.matrix("x")
+    pytensor.function([x], pt.dot(x, x))(np.ones((64, 64)))
+    inside, variable = blas(), os.environ.get("OPENBLAS_NUM_THREADS")
+print(json.dumps({"before": before, "inside": inside, "after": blas(), "variable": variable,
+                  "variable_after": os.environ.get("OPENBLAS_NUM_THREADS")}))
+"""
+    env = {
+        k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+    }
+    out = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, check=True, env=env
+    )
+    seen = json.loads(out.stdout.strip().splitlines()[-1])
+    loaded = set(seen["inside"]) - set(seen["before"])
+    assert loaded, f"no BLAS loaded inside the body: {seen}"  # PyTensor's, on this machine
+    assert {seen["inside"][lib] for lib in seen["inside"]} == {1}
+    caller = max(seen["before"].values())
+    assert caller == (os.cpu_count() or 1) and {seen["after"][lib] for lib in loaded} == {caller}
+    assert seen["after"] == {**seen["before"], **{lib: caller for lib in loaded}}
+    assert (seen["variable"], seen["variable_after"]) == ("1", None)

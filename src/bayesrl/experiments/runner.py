@@ -36,7 +36,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from threadpoolctl import threadpool_limits
+from threadpoolctl import ThreadpoolController, threadpool_limits
 from tqdm.auto import tqdm
 
 from bayesrl.errors import CellsFailed, ConfigError, MemoryBudgetError
@@ -73,6 +73,46 @@ def cell_rng(seed: int, run: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence(seed).spawn(run + 1)[run])
 
 
+#: Read by OpenBLAS and MKL when they load: a BLAS that a cell loads (PyTensor's, linked to
+#: the system's OpenBLAS when its first graph compiles) starts with one thread.
+_BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+@contextmanager
+def one_blas_thread() -> Iterator[None]:
+    """Run the body with one BLAS thread, in the BLAS libraries loaded before it and in those
+    it loads; give the caller back its thread counts after.
+
+    Cells are the unit of parallelism (one torch thread each, :func:`execute_cell`). With a
+    BLAS thread per core, each of two workers' OpenBLAS kept a second thread busy (its
+    threads spin between calls): two LSPI and PPO cells side by side on two cores took 2.1x
+    as long as at one BLAS thread, with the same curves (``benchmarks/bench_cell_threads.py``).
+    :func:`threadpoolctl.threadpool_limits` sets the libraries already loaded; what it adds
+    here: libraries loaded inside (whose thread count threadpoolctl cannot restore) start at
+    one thread through the environment, and get afterwards the count the caller's BLAS had
+    (``os.cpu_count()`` if none was loaded)."""
+    before = {lib.filepath: lib.num_threads for lib in _blas_libraries()}
+    saved = {name: os.environ.get(name) for name in _BLAS_THREAD_VARIABLES}
+    os.environ.update(dict.fromkeys(_BLAS_THREAD_VARIABLES, "1"))
+    try:
+        with threadpool_limits(limits=1, user_api="blas"):
+            yield
+    finally:
+        for name, value in saved.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
+        threads = max(before.values(), default=os.cpu_count() or 1)
+        for lib in _blas_libraries():
+            if lib.filepath not in before:
+                lib.set_num_threads(threads)
+
+
+def _blas_libraries() -> list[Any]:
+    return [lib for lib in ThreadpoolController().lib_controllers if lib.user_api == "blas"]
+
+
 def execute_cell(
     experiment_name: str,
     config_data: dict[str, Any],
@@ -105,11 +145,7 @@ def execute_cell(
     try:
         experiment = get_experiment(experiment_name)
         config = config_from_dict(experiment.config_cls, config_data)
-        # One BLAS thread too (NumPy's and SciPy's OpenBLAS, loaded by now; the caller's
-        # limit comes back after). With a thread per core, the OpenBLAS of each of two
-        # workers wakes a second thread that spins between calls: two workers on two cores
-        # ran three to four busy threads, and a PPO cell beside LSPI's solves took 2x.
-        with threadpool_limits(limits=1, user_api="blas"):
+        with one_blas_thread():
             start = time.perf_counter()
             rng = cell_rng(seed, run)
             with use_memory_budget(budget):
