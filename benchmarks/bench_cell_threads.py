@@ -4,9 +4,10 @@
 torch thread but NumPy's and SciPy's OpenBLAS at one thread per core, so on two cores two
 workers could keep three or four threads busy (OpenBLAS's threads spin between calls for a
 while). :func:`bayesrl.experiments.runner.execute_cell` now runs each cell under
-``threadpool_limits(1, "blas")``. This script times the pair of cells that met in fig5.6 --
-LSPI (many small least-squares solves) beside PPO (torch) on cart-pole, at a reduced budget
-of EPISODES episodes -- in two spawned worker processes, as ``--workers 2`` does:
+:func:`~bayesrl.experiments.runner.one_blas_thread`. This script times the pair of cells
+that met in fig5.6 -- LSPI (many small least-squares solves) beside PPO (torch) on cart-pole,
+at a reduced budget of EPISODES episodes -- in two spawned worker processes, as
+``--workers 2`` does:
 
 - "per core": each worker calls the experiment's ``run_cell`` with one torch thread and
   OpenBLAS at ``os.cpu_count()`` threads (the old cell);

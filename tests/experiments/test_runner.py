@@ -211,23 +211,26 @@ def test_a_cell_runs_with_one_blas_thread_and_gives_the_callers_back(monkeypatch
 
     from bayesrl.experiments import registry, runner
 
+    def blas_threads() -> list[int]:
+        return [p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"]
+
     experiment = get_experiment("policy-search")
     seen: list[list[int]] = []
 
     def run_cell(config: Any, algorithm: str, rng: Any, **kwargs: Any) -> Any:
-        seen.append([p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"])
+        seen.append(blas_threads())
         raise RuntimeError("cell body ran")
 
     patched = dataclasses.replace(experiment, run_cell=run_cell)
     monkeypatch.setattr(registry, "get_experiment", lambda name: patched)
     config = apply_settings(experiment.default_config(), FAST)
     with threadpool_limits(limits=2, user_api="blas"):
-        before = [p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"]
+        before = blas_threads()
         with pytest.raises(RuntimeError, match="cell body ran"):
             runner.execute_cell(
                 "policy-search", runner.config_to_dict(config), "random-search", 0, 7, False
             )
-        after = [p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"]
+        after = blas_threads()
     assert before and set(before) == {2}  # NumPy's OpenBLAS at least, at two threads
     assert seen == [[1] * len(before)]
     assert after == before

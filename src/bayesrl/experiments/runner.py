@@ -85,7 +85,7 @@ def one_blas_thread() -> Iterator[None]:
 
     Cells are the unit of parallelism (one torch thread each, :func:`execute_cell`). With a
     BLAS thread per core, each of two workers' OpenBLAS kept a second thread busy (its
-    threads spin between calls): two LSPI and PPO cells side by side on two cores took 2.1x
+    threads spin between calls): an LSPI and a PPO cell side by side on two cores took 2.1x
     as long as at one BLAS thread, with the same curves (``benchmarks/bench_cell_threads.py``).
     :func:`threadpoolctl.threadpool_limits` sets the libraries already loaded; what it adds
     here: libraries loaded inside (whose thread count threadpoolctl cannot restore) start at
