@@ -49,6 +49,7 @@ def test_settings_are_parsed_by_type_and_nested() -> None:
         ({"random_search.batch": "0"}, "random_search.batch must be a positive integer"),
         ({"bo.rho": "inf"}, "bo.rho must be a positive finite number, got inf"),
         ({"bo.acq.cma_sigma0": "inf"}, "bo.acq.cma_sigma0 must be a positive finite number"),
+        ({"bo.acq.cma_start": "centre"}, "bo.acq.cma_start='centre' is not allowed"),
     ],
 )
 def test_bad_settings_name_the_key(settings: dict, message: str) -> None:

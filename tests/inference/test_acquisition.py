@@ -141,3 +141,40 @@ def test_lbfgs_maxiter_caps_the_iterations() -> None:
     assert capped[1] < full[1] - 1e-6
     with pytest.raises(ValueError, match="lbfgs_maxiter must be a positive integer or None"):
         AcquisitionSettings(lbfgs_maxiter=0)
+
+
+class NarrowPeak(AcquisitionFunction):
+    """A plateau at −200 with one peak of height 10 and radius ≈ 0.046 at ``target``: the
+    shape of log EI far from the data, where the GP has reverted to its prior."""
+
+    def __init__(self, target: torch.Tensor) -> None:
+        super().__init__(model=None)  # type: ignore[arg-type]
+        self.target = target
+
+    def forward(self, X: torch.Tensor) -> torch.Tensor:
+        squared = ((X[..., 0, :] - self.target) ** 2).sum(-1)
+        return torch.clamp(10.0 - 1e5 * squared, min=-200.0)
+
+
+def test_cma_es_starts_from_the_best_given_point_and_never_ends_below_it() -> None:
+    """``cma_start="best"`` scores the caller's starts (BO's evaluated policies) with the
+    Sobol points and starts there: the narrow peak at a given start is kept. From a random
+    start (the code before) CMA-ES stays on the plateau at this seed; and with no start
+    given, the Sobol points (none within the peak's radius) leave it on the plateau too."""
+    target = torch.tensor([0.8, -0.7, 0.65, -0.9], dtype=torch.float64)
+    acq = NarrowPeak(target)
+    starts = np.vstack([np.random.default_rng(1).uniform(-1, 1, size=(9, 4)), target.numpy()])
+    best = AcquisitionSettings(optimizer="cma-es")
+    theta, value = maximize_acquisition(acq, 4, best, np.random.default_rng(0), starts=starts)
+    assert value >= 10.0 - 1e-9
+    assert float(acq(torch.as_tensor(theta)[None, None])) == pytest.approx(value)
+    np.testing.assert_allclose(theta, target.numpy(), atol=0.01)
+    random = AcquisitionSettings(optimizer="cma-es", cma_start="random")
+    _, value_random = maximize_acquisition(acq, 4, random, np.random.default_rng(0), starts=starts)
+    assert value_random == -200.0
+    _, value_unseeded = maximize_acquisition(acq, 4, best, np.random.default_rng(0))
+    assert value_unseeded == -200.0
+    with pytest.raises(ValueError, match=r"starts must be k x 4, got shape \(10, 3\)"):
+        maximize_acquisition(acq, 4, best, np.random.default_rng(0), starts=starts[:, :3])
+    with pytest.raises(ValueError, match="cma_start must be 'best' or 'random', got 'mean'"):
+        AcquisitionSettings(cma_start="mean")  # type: ignore[arg-type]

@@ -348,3 +348,35 @@ def test_linear_ard_is_the_thesis_kernel_without_an_output_scale(
         k = model.covar_module(x).to_dense()
     torch.testing.assert_close(k, (x * v) @ x.T)
     assert not any("outputscale" in n for n, _ in model.named_parameters())
+
+
+def test_mboa_gives_cma_es_its_evaluated_policies_as_starts(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """MBOA's acquisition (CMA-ES) is offered every policy evaluated so far, the GP's
+    training inputs, as candidate starts, and returns a point scoring at least as well as
+    the best of them (on cart-pole a random start left it choosing log EI −75 to −250 where
+    the evaluated policies scored 3 to 6; docs/decisions.md)."""
+    import bayesrl.policies.bo as bo_module
+
+    offered: list[tuple[np.ndarray, float, float]] = []
+    real = bo_module.maximize_acquisition
+
+    def recording(acq: Any, dim: int, settings: Any, rng: Any, **kwargs: Any) -> Any:
+        theta, value = real(acq, dim, settings, rng, **kwargs)
+        starts = kwargs["starts"]
+        train = acq.model.train_inputs[0].numpy()
+        np.testing.assert_array_equal(starts, train)
+        with torch.no_grad():
+            at_starts = acq(torch.as_tensor(starts)[:, None, :]).max()
+        offered.append((starts, float(at_starts), value))
+        return theta, value
+
+    monkeypatch.setattr(bo_module, "maximize_acquisition", recording)
+    core = CartPoleCore(max_steps=50)
+    problem = PolicySearchProblem(core, policy_for(core), episodes=5)
+    settings = BOSettings(initial_policies=2, rollouts=2, acq=AcquisitionSettings(raw_samples=16))
+    list(mboa(problem, settings, np.random.default_rng(0)))
+    assert [len(starts) for starts, _, _ in offered] == [2, 3, 4]
+    for _, at_starts, value in offered:
+        assert value >= at_starts

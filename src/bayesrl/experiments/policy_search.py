@@ -524,6 +524,7 @@ EXPERIMENT = Experiment(
         "bo.bbk_max_states": 1024,
         "online_after_stop": "carry",
         "dyna_q.planning_actions": "uniform",
+        "bo.acq.cma_start": "random",
     },
     x_label="episodes of experience",
     value_label="return of the recommended policy",

@@ -35,6 +35,7 @@ import torch
 from botorch.acquisition import AcquisitionFunction
 from botorch.optim import optimize_acqf
 from scipy.optimize import direct
+from scipy.stats import qmc
 
 from bayesrl.utils import check_positive_int
 
@@ -65,6 +66,15 @@ class AcquisitionSettings:
     """CMA-ES generations per acquisition maximisation."""
     cma_sigma0: float = 0.5
     """CMA-ES initial step size in units of the box."""
+    cma_start: Literal["best", "random"] = "best"
+    """Where CMA-ES starts: best (ours) or random.
+
+    best (the default): at the highest-scoring of ``raw_samples`` scrambled Sobol points
+    and the caller's ``starts`` (BO passes its evaluated policies), scored as one batch; the
+    result is never below that point. random: a uniform draw in [−0.5, 0.5]^d, the code
+    before this setting. A local search from a random point stays on the plateau it starts
+    on: with MBOA on cart-pole its choices scored log EI −75 to −250 where the evaluated
+    policies scored 3 to 6 (docs/decisions.md)."""
 
     def __post_init__(self) -> None:
         if self.optimizer not in ("auto", "lbfgs", "direct", "cma-es"):
@@ -82,6 +92,8 @@ class AcquisitionSettings:
                 ) from None
         if not self.cma_sigma0 > 0:
             raise ValueError(f"cma_sigma0 must be positive, got {self.cma_sigma0!r}")
+        if self.cma_start not in ("best", "random"):
+            raise ValueError(f"cma_start must be 'best' or 'random', got {self.cma_start!r}")
 
 
 def resolve_optimizer(settings: AcquisitionSettings, dim: int, differentiable: bool) -> str:
@@ -97,13 +109,16 @@ def maximize_acquisition(
     settings: AcquisitionSettings,
     rng: np.random.Generator,
     differentiable: bool = True,
+    starts: np.ndarray | None = None,
 ) -> tuple[np.ndarray, float]:
     """argmax of ``acq`` over [−1, 1]^dim with q = 1; returns (θ, acquisition value).
 
-    All randomness (start points, CMA-ES) is drawn from ``rng``.
+    ``starts`` (``k x dim``, optional) are points CMA-ES also scores when it chooses its
+    start (``cma_start="best"``), such as the policies evaluated so far. All randomness
+    (start points, CMA-ES) is drawn from ``rng``.
     """
     with _expected_warnings_silenced():
-        return _maximize(acq, dim, settings, rng, differentiable)
+        return _maximize(acq, dim, settings, rng, differentiable, starts)
 
 
 @contextmanager
@@ -154,6 +169,7 @@ def _maximize(
     settings: AcquisitionSettings,
     rng: np.random.Generator,
     differentiable: bool,
+    starts: np.ndarray | None = None,
 ) -> tuple[np.ndarray, float]:
     method = resolve_optimizer(settings, dim, differentiable)
 
@@ -175,12 +191,19 @@ def _maximize(
         )
         return np.asarray(result.x, dtype=np.float64), -float(result.fun)
     if method == "cma-es":
+        best_x, best_v = np.zeros(dim), -np.inf
+        if settings.cma_start == "best":
+            pool = _start_pool(dim, settings.raw_samples, starts, rng)
+            scores = batch_value(pool)
+            best_x, best_v = pool[scores.argmax()].copy(), float(scores.max())
+            mean = best_x
+        else:
+            mean = rng.uniform(-0.5, 0.5, size=dim)
         strategy = cma.CMAEvolutionStrategy(
-            rng.uniform(-0.5, 0.5, size=dim),
+            mean,
             settings.cma_sigma0,
             {"bounds": [-1.0, 1.0], "seed": int(rng.integers(1, 2**31 - 1)), "verbose": -9},
         )
-        best_x, best_v = np.zeros(dim), -np.inf
         for _ in range(settings.cma_generations):
             population = np.asarray(strategy.ask())
             values = batch_value(population)
@@ -189,6 +212,23 @@ def _maximize(
                 best_x, best_v = population[values.argmax()].copy(), float(values.max())
         return best_x, best_v
     raise ValueError(f"unknown acquisition optimizer {method!r}")
+
+
+def _start_pool(
+    dim: int, raw_samples: int, starts: np.ndarray | None, rng: np.random.Generator
+) -> np.ndarray:
+    """``raw_samples`` scrambled Sobol points of [−1, 1]^dim (SciPy's QMC, seeded from
+    ``rng``), followed by ``starts`` clipped to the box."""
+    sobol = qmc.Sobol(dim, scramble=True, seed=int(rng.integers(2**31 - 1)))
+    with warnings.catch_warnings():  # a sample size that is not a power of 2 is fine here
+        warnings.filterwarnings("ignore", message="The balance properties of Sobol")
+        points = 2.0 * sobol.random(raw_samples) - 1.0
+    if starts is None or len(starts) == 0:
+        return points
+    given = np.asarray(starts, dtype=np.float64)
+    if given.ndim != 2 or given.shape[1] != dim:
+        raise ValueError(f"starts must be k x {dim}, got shape {given.shape}")
+    return np.vstack([points, np.clip(given, -1.0, 1.0)])
 
 
 def maximize_batch_acquisition(
@@ -202,8 +242,9 @@ def maximize_batch_acquisition(
     """argmax of a joint q-point ``acq`` over ([−1, 1]^dim)^q; returns (``q x dim``, value).
 
     L-BFGS-B optimises the q points jointly (``optimize_acqf`` with ``q``); DIRECT and
-    CMA-ES search the flattened q·dim box, each point scored as one ``q x dim`` batch. All
-    randomness is drawn from ``rng``.
+    CMA-ES search the flattened q·dim box, each point scored as one ``q x dim`` batch
+    (CMA-ES's start, under ``cma_start="best"``, is the best of ``raw_samples`` Sobol points
+    of that box). All randomness is drawn from ``rng``.
     """
     check_positive_int("q", q)
     method = resolve_optimizer(settings, dim * q, differentiable)

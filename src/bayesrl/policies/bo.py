@@ -292,7 +292,7 @@ def bayesian_optimisation(
             best = float(train_y.max())
             acq = _expected_improvement(settings)(model, best_f=best)
             theta, _ = maximize_acquisition(
-                acq, dim, settings.acq, rng, differentiable=not model_based
+                acq, dim, settings.acq, rng, differentiable=not model_based, starts=thetas
             )
             batch = theta[None]
         elif behaviour_kernel and settings.bbk_states == "own":
@@ -368,7 +368,9 @@ def _kriging_believer_batch(
             )
             model = fit_return_gp(gp, seed=int(fit_seeds.integers(2**63 - 1)))
         acq = _expected_improvement(settings)(model, best_f=float(y.max()))
-        theta, _ = maximize_acquisition(acq, dim, settings.acq, rng, differentiable=mean is None)
+        theta, _ = maximize_acquisition(
+            acq, dim, settings.acq, rng, differentiable=mean is None, starts=x
+        )
         chosen.append(theta)
         if j + 1 == count:
             break
