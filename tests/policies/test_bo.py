@@ -355,8 +355,8 @@ def test_mboa_gives_cma_es_its_evaluated_policies_as_starts(
 ) -> None:
     """MBOA's acquisition (CMA-ES) is offered every policy evaluated so far, the GP's
     training inputs, as candidate starts, and returns a point scoring at least as well as
-    the best of them (on cart-pole a random start left it choosing log EI −75 to −250 where
-    the evaluated policies scored 3 to 6; docs/decisions.md)."""
+    the best of them (on cart-pole a random start left 22 of 30 choices at log EI −250 to −1
+    where the evaluated policies scored 2.5 to 6.1; docs/decisions.md)."""
     import bayesrl.policies.bo as bo_module
 
     offered: list[tuple[np.ndarray, float, float]] = []

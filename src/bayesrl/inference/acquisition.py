@@ -7,7 +7,10 @@ Three optimisers behind one function, :func:`maximize_acquisition`:
 - ``"direct"`` — ``scipy.optimize.direct`` (DIRECT, Jones et al. 1993), the thesis's choice
   for every domain but the bicycle; gradient-free, one point per evaluation;
 - ``"cma-es"`` — pycma's CMA-ES (Hansen 2006), the thesis's choice for the 100-dimensional
-  bicycle; gradient-free, whole generations evaluated as one batch.
+  bicycle; gradient-free, whole generations evaluated as one batch. What we add: it starts at
+  the best of ``raw_samples`` Sobol points and the caller's candidate starts (BO's evaluated
+  policies), as BoTorch chooses L-BFGS-B's starts from raw samples, and never returns a
+  point below that start.
 
 :func:`maximize_batch_acquisition` does the same for a joint q-point acquisition (BoTorch's
 ``qLogNoisyExpectedImprovement``): L-BFGS-B over the q × d batch, or the gradient-free
@@ -51,7 +54,7 @@ class AcquisitionSettings:
     restarts: int = 8
     """L-BFGS-B starts kept from the raw samples (optimize_acqf's num_restarts)."""
     raw_samples: int = 256
-    """Quasi-random points scored to choose the L-BFGS-B starts."""
+    """Quasi-random points scored to choose the L-BFGS-B starts, and CMA-ES's start."""
     lbfgs_maxiter: int | None = None
     """L-BFGS-B iterations per batch of starts; None keeps BoTorch's default (2000).
 
@@ -73,8 +76,8 @@ class AcquisitionSettings:
     and the caller's ``starts`` (BO passes its evaluated policies), scored as one batch; the
     result is never below that point. random: a uniform draw in [−0.5, 0.5]^d, the code
     before this setting. A local search from a random point stays on the plateau it starts
-    on: with MBOA on cart-pole its choices scored log EI −75 to −250 where the evaluated
-    policies scored 3 to 6 (docs/decisions.md)."""
+    on: with MBOA on cart-pole 22 of 30 choices scored log EI −250 to −1 where the evaluated
+    policies scored 2.5 to 6.1 (docs/decisions.md)."""
 
     def __post_init__(self) -> None:
         if self.optimizer not in ("auto", "lbfgs", "direct", "cma-es"):
