@@ -159,17 +159,17 @@ class NarrowPeak(AcquisitionFunction):
 def test_cma_es_starts_from_the_best_given_point_and_never_ends_below_it() -> None:
     """``cma_start="best"`` scores the caller's starts (BO's evaluated policies) with the
     Sobol points and starts there: the narrow peak at a given start is kept. From a random
-    start (the code before) CMA-ES stays on the plateau at this seed; and with no start
+    start (the default) CMA-ES stays on the plateau at this seed; and with no start
     given, the Sobol points (none within the peak's radius) leave it on the plateau too."""
     target = torch.tensor([0.8, -0.7, 0.65, -0.9], dtype=torch.float64)
     acq = NarrowPeak(target)
     starts = np.vstack([np.random.default_rng(1).uniform(-1, 1, size=(9, 4)), target.numpy()])
-    best = AcquisitionSettings(optimizer="cma-es")
+    best = AcquisitionSettings(optimizer="cma-es", cma_start="best")
     theta, value = maximize_acquisition(acq, 4, best, np.random.default_rng(0), starts=starts)
     assert value >= 10.0 - 1e-9
     assert float(acq(torch.as_tensor(theta)[None, None])) == pytest.approx(value)
     np.testing.assert_allclose(theta, target.numpy(), atol=0.01)
-    random = AcquisitionSettings(optimizer="cma-es", cma_start="random")
+    random = AcquisitionSettings(optimizer="cma-es")  # the default
     _, value_random = maximize_acquisition(acq, 4, random, np.random.default_rng(0), starts=starts)
     assert value_random == -200.0
     _, value_unseeded = maximize_acquisition(acq, 4, best, np.random.default_rng(0))

@@ -354,9 +354,9 @@ def test_mboa_gives_cma_es_its_evaluated_policies_as_starts(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     """MBOA's acquisition (CMA-ES) is offered every policy evaluated so far, the GP's
-    training inputs, as candidate starts, and returns a point scoring at least as well as
-    the best of them (on cart-pole a random start left 22 of 30 choices at log EI −250 to −1
-    where the evaluated policies scored 2.5 to 6.1; docs/decisions.md)."""
+    training inputs, as candidate starts, and under ``cma_start="best"`` returns a point
+    scoring at least as well as the best of them (on cart-pole the random start chose
+    below the best evaluated policy at 25 of 29 iterations; docs/decisions.md)."""
     import bayesrl.policies.bo as bo_module
 
     offered: list[tuple[np.ndarray, float, float]] = []
@@ -375,7 +375,9 @@ def test_mboa_gives_cma_es_its_evaluated_policies_as_starts(
     monkeypatch.setattr(bo_module, "maximize_acquisition", recording)
     core = CartPoleCore(max_steps=50)
     problem = PolicySearchProblem(core, policy_for(core), episodes=5)
-    settings = BOSettings(initial_policies=2, rollouts=2, acq=AcquisitionSettings(raw_samples=16))
+    settings = BOSettings(
+        initial_policies=2, rollouts=2, acq=AcquisitionSettings(raw_samples=16, cma_start="best")
+    )
     list(mboa(problem, settings, np.random.default_rng(0)))
     assert [len(starts) for starts, _, _ in offered] == [2, 3, 4]
     for _, at_starts, value in offered:

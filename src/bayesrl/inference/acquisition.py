@@ -7,10 +7,10 @@ Three optimisers behind one function, :func:`maximize_acquisition`:
 - ``"direct"`` — ``scipy.optimize.direct`` (DIRECT, Jones et al. 1993), the thesis's choice
   for every domain but the bicycle; gradient-free, one point per evaluation;
 - ``"cma-es"`` — pycma's CMA-ES (Hansen 2006), the thesis's choice for the 100-dimensional
-  bicycle; gradient-free, whole generations evaluated as one batch. What we add: it starts at
-  the best of ``raw_samples`` Sobol points and the caller's candidate starts (BO's evaluated
-  policies), as BoTorch chooses L-BFGS-B's starts from raw samples, and never returns a
-  point below that start.
+  bicycle; gradient-free, whole generations evaluated as one batch. What we add: optionally
+  (``cma_start="best"``) it starts at the best of ``raw_samples`` Sobol points and the
+  caller's candidate starts (BO's evaluated policies), as BoTorch chooses L-BFGS-B's starts
+  from raw samples, and never returns a point below that start.
 
 :func:`maximize_batch_acquisition` does the same for a joint q-point acquisition (BoTorch's
 ``qLogNoisyExpectedImprovement``): L-BFGS-B over the q × d batch, or the gradient-free
@@ -69,15 +69,16 @@ class AcquisitionSettings:
     """CMA-ES generations per acquisition maximisation."""
     cma_sigma0: float = 0.5
     """CMA-ES initial step size in units of the box."""
-    cma_start: Literal["best", "random"] = "best"
-    """Where CMA-ES starts: best (ours) or random.
+    cma_start: Literal["best", "random"] = "random"
+    """Where CMA-ES starts: random (the default) or best (ours, opt-in).
 
-    best (the default): at the highest-scoring of ``raw_samples`` scrambled Sobol points
-    and the caller's ``starts`` (BO passes its evaluated policies), scored as one batch; the
-    result is never below that point. random: a uniform draw in [−0.5, 0.5]^d, the code
-    before this setting. A local search from a random point stays on the plateau it starts
-    on: with MBOA on cart-pole 22 of 30 choices scored log EI −250 to −1 where the evaluated
-    policies scored 2.5 to 6.1 (docs/decisions.md)."""
+    random: a uniform draw in [−0.5, 0.5]^d. best: the highest-scoring of ``raw_samples``
+    scrambled Sobol points and the caller's ``starts`` (BO passes its evaluated policies),
+    scored as one batch; the result is never below that point. On fig5.6's cart-pole, best
+    takes MBOA's online curve to 1000 by episode 10 or 20 instead of 30 to 160 (6 paired
+    runs); on fig5.4's mountain car it kept MBOA-hand's search local in one run, 8 more
+    episodes failing (at its 4th episode it chose log EI −3.9 where the random start found
+    1.8). Which start wins depends on the domain, so the default stays (docs/decisions.md)."""
 
     def __post_init__(self) -> None:
         if self.optimizer not in ("auto", "lbfgs", "direct", "cma-es"):
