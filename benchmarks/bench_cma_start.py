@@ -14,7 +14,7 @@ It prints, per setting: the iterations whose choice scored below the best evalua
 policy, the returns that reached fig5.6's solved return (1000), the mean return, the first
 episode from which every return reached it, and the wall time with the load average. The
 last line is the ratio of the two settings' mean returns (best over random). The numbers
-behind docs/decisions.md, "CMA-ES starts at the best evaluated or quasi-random point".
+behind docs/decisions.md, "CMA-ES may start at the best evaluated or quasi-random point".
 
 Run: ``.venv/bin/python benchmarks/bench_cma_start.py`` (or ``make bench``; ~5 min on two
 idle cores).

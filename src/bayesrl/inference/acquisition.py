@@ -76,9 +76,9 @@ class AcquisitionSettings:
     scrambled Sobol points and the caller's ``starts`` (BO passes its evaluated policies),
     scored as one batch; the result is never below that point. On fig5.6's cart-pole, best
     takes MBOA's online curve to 1000 by episode 10 or 20 instead of 30 to 160 (6 paired
-    runs); on fig5.4's mountain car it kept MBOA-hand's search local in one run, 8 more
-    episodes failing (at its 4th episode it chose log EI −3.9 where the random start found
-    1.8). Which start wins depends on the domain, so the default stays (docs/decisions.md)."""
+    runs); on fig5.4's mountain car it kept MBOA-hand's search beside the failed policies
+    it had in one run, 8 more episodes failing. Which start wins depends on the domain, so
+    the default stays (docs/decisions.md)."""
 
     def __post_init__(self) -> None:
         if self.optimizer not in ("auto", "lbfgs", "direct", "cma-es"):
