@@ -7,7 +7,10 @@ Three optimisers behind one function, :func:`maximize_acquisition`:
 - ``"direct"`` — ``scipy.optimize.direct`` (DIRECT, Jones et al. 1993), the thesis's choice
   for every domain but the bicycle; gradient-free, one point per evaluation;
 - ``"cma-es"`` — pycma's CMA-ES (Hansen 2006), the thesis's choice for the 100-dimensional
-  bicycle; gradient-free, whole generations evaluated as one batch.
+  bicycle; gradient-free, whole generations evaluated as one batch. What we add: optionally
+  (``cma_start="best"``) it starts at the best of ``raw_samples`` Sobol points and the
+  caller's candidate starts (BO's evaluated policies), as BoTorch chooses L-BFGS-B's starts
+  from raw samples, and never returns a point below that start.
 
 :func:`maximize_batch_acquisition` does the same for a joint q-point acquisition (BoTorch's
 ``qLogNoisyExpectedImprovement``): L-BFGS-B over the q × d batch, or the gradient-free
@@ -35,6 +38,7 @@ import torch
 from botorch.acquisition import AcquisitionFunction
 from botorch.optim import optimize_acqf
 from scipy.optimize import direct
+from scipy.stats import qmc
 
 from bayesrl.utils import check_positive_int
 
@@ -50,7 +54,7 @@ class AcquisitionSettings:
     restarts: int = 8
     """L-BFGS-B starts kept from the raw samples (optimize_acqf's num_restarts)."""
     raw_samples: int = 256
-    """Quasi-random points scored to choose the L-BFGS-B starts."""
+    """Quasi-random points scored to choose the L-BFGS-B starts, and CMA-ES's start."""
     lbfgs_maxiter: int | None = None
     """L-BFGS-B iterations per batch of starts; None keeps BoTorch's default (2000).
 
@@ -65,6 +69,16 @@ class AcquisitionSettings:
     """CMA-ES generations per acquisition maximisation."""
     cma_sigma0: float = 0.5
     """CMA-ES initial step size in units of the box."""
+    cma_start: Literal["best", "random"] = "random"
+    """Where CMA-ES starts: random (the default) or best (ours, opt-in).
+
+    random: a uniform draw in [−0.5, 0.5]^d. best: the highest-scoring of ``raw_samples``
+    scrambled Sobol points and the caller's ``starts`` (BO passes its evaluated policies),
+    scored as one batch; the result is never below that point. On fig5.6's cart-pole, best
+    takes MBOA's online curve to 1000 by episode 10 or 20 instead of 30 to 160 (6 paired
+    runs); on fig5.4's mountain car it kept MBOA-hand's search beside the failed policies
+    it had in one run, 8 more episodes failing. Which start wins depends on the domain, so
+    the default stays (docs/decisions.md)."""
 
     def __post_init__(self) -> None:
         if self.optimizer not in ("auto", "lbfgs", "direct", "cma-es"):
@@ -82,6 +96,8 @@ class AcquisitionSettings:
                 ) from None
         if not self.cma_sigma0 > 0:
             raise ValueError(f"cma_sigma0 must be positive, got {self.cma_sigma0!r}")
+        if self.cma_start not in ("best", "random"):
+            raise ValueError(f"cma_start must be 'best' or 'random', got {self.cma_start!r}")
 
 
 def resolve_optimizer(settings: AcquisitionSettings, dim: int, differentiable: bool) -> str:
@@ -97,13 +113,16 @@ def maximize_acquisition(
     settings: AcquisitionSettings,
     rng: np.random.Generator,
     differentiable: bool = True,
+    starts: np.ndarray | None = None,
 ) -> tuple[np.ndarray, float]:
     """argmax of ``acq`` over [−1, 1]^dim with q = 1; returns (θ, acquisition value).
 
-    All randomness (start points, CMA-ES) is drawn from ``rng``.
+    ``starts`` (``k x dim``, optional) are points CMA-ES also scores when it chooses its
+    start (``cma_start="best"``), such as the policies evaluated so far. All randomness
+    (start points, CMA-ES) is drawn from ``rng``.
     """
     with _expected_warnings_silenced():
-        return _maximize(acq, dim, settings, rng, differentiable)
+        return _maximize(acq, dim, settings, rng, differentiable, starts)
 
 
 @contextmanager
@@ -154,6 +173,7 @@ def _maximize(
     settings: AcquisitionSettings,
     rng: np.random.Generator,
     differentiable: bool,
+    starts: np.ndarray | None = None,
 ) -> tuple[np.ndarray, float]:
     method = resolve_optimizer(settings, dim, differentiable)
 
@@ -175,12 +195,19 @@ def _maximize(
         )
         return np.asarray(result.x, dtype=np.float64), -float(result.fun)
     if method == "cma-es":
+        best_x, best_v = np.zeros(dim), -np.inf
+        if settings.cma_start == "best":
+            pool = _start_pool(dim, settings.raw_samples, starts, rng)
+            scores = batch_value(pool)
+            best_x, best_v = pool[scores.argmax()].copy(), float(scores.max())
+            mean = best_x
+        else:
+            mean = rng.uniform(-0.5, 0.5, size=dim)
         strategy = cma.CMAEvolutionStrategy(
-            rng.uniform(-0.5, 0.5, size=dim),
+            mean,
             settings.cma_sigma0,
             {"bounds": [-1.0, 1.0], "seed": int(rng.integers(1, 2**31 - 1)), "verbose": -9},
         )
-        best_x, best_v = np.zeros(dim), -np.inf
         for _ in range(settings.cma_generations):
             population = np.asarray(strategy.ask())
             values = batch_value(population)
@@ -189,6 +216,23 @@ def _maximize(
                 best_x, best_v = population[values.argmax()].copy(), float(values.max())
         return best_x, best_v
     raise ValueError(f"unknown acquisition optimizer {method!r}")
+
+
+def _start_pool(
+    dim: int, raw_samples: int, starts: np.ndarray | None, rng: np.random.Generator
+) -> np.ndarray:
+    """``raw_samples`` scrambled Sobol points of [−1, 1]^dim (SciPy's QMC, seeded from
+    ``rng``), followed by ``starts`` clipped to the box."""
+    sobol = qmc.Sobol(dim, scramble=True, seed=int(rng.integers(2**31 - 1)))
+    with warnings.catch_warnings():  # a sample size that is not a power of 2 is fine here
+        warnings.filterwarnings("ignore", message="The balance properties of Sobol")
+        points = 2.0 * sobol.random(raw_samples) - 1.0
+    if starts is None or len(starts) == 0:
+        return points
+    given = np.asarray(starts, dtype=np.float64)
+    if given.ndim != 2 or given.shape[1] != dim:
+        raise ValueError(f"starts must be k x {dim}, got shape {given.shape}")
+    return np.vstack([points, np.clip(given, -1.0, 1.0)])
 
 
 def maximize_batch_acquisition(
@@ -202,8 +246,9 @@ def maximize_batch_acquisition(
     """argmax of a joint q-point ``acq`` over ([−1, 1]^dim)^q; returns (``q x dim``, value).
 
     L-BFGS-B optimises the q points jointly (``optimize_acqf`` with ``q``); DIRECT and
-    CMA-ES search the flattened q·dim box, each point scored as one ``q x dim`` batch. All
-    randomness is drawn from ``rng``.
+    CMA-ES search the flattened q·dim box, each point scored as one ``q x dim`` batch
+    (CMA-ES's start, under ``cma_start="best"``, is the best of ``raw_samples`` Sobol points
+    of that box). All randomness is drawn from ``rng``.
     """
     check_positive_int("q", q)
     method = resolve_optimizer(settings, dim * q, differentiable)
