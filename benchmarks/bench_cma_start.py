@@ -1,10 +1,10 @@
 """MBOA on cart-pole: where CMA-ES starts (``bo.acq.cma_start``), random against best.
 
-MBOA's acquisition is maximised by CMA-ES (its model-based mean has no gradient). Before
-``cma_start`` existed, CMA-ES started at a uniform point of [−0.5, 0.5]^d; far from the data
-log EI is a plateau, and the search stayed on it. This script runs MBOA for EPISODES
-episodes of fig5.6's cart-pole (its config, seed 0, run RUN) under each setting, and logs
-at every BO iteration:
+MBOA's acquisition is maximised by CMA-ES (its model-based mean has no gradient). Under the
+default ``cma_start="random"`` CMA-ES starts at a uniform point of [−0.5, 0.5]^d; far from
+the data log EI is a plateau, and on the cart-pole the search stays on it. This script
+runs MBOA for EPISODES episodes of fig5.6's cart-pole (its config, seed 0, run RUN) under
+each setting, and logs at every BO iteration:
 
 - the log EI of the policy CMA-ES chose, and the best log EI among the policies evaluated
   so far (their model-based means are cached, so scoring them is free);

@@ -175,6 +175,6 @@ def test_cma_es_starts_from_the_best_given_point_and_never_ends_below_it() -> No
     _, value_unseeded = maximize_acquisition(acq, 4, best, np.random.default_rng(0))
     assert value_unseeded == -200.0
     with pytest.raises(ValueError, match=r"starts must be k x 4, got shape \(10, 3\)"):
-        maximize_acquisition(acq, 4, best, np.random.default_rng(0), starts=starts[:, :3])
+        maximize_acquisition(acq, 4, random, np.random.default_rng(0), starts=starts[:, :3])
     with pytest.raises(ValueError, match="cma_start must be 'best' or 'random', got 'mean'"):
         AcquisitionSettings(cma_start="mean")  # type: ignore[arg-type]

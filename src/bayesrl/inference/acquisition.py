@@ -121,6 +121,10 @@ def maximize_acquisition(
     start (``cma_start="best"``), such as the policies evaluated so far. All randomness
     (start points, CMA-ES) is drawn from ``rng``.
     """
+    if starts is not None:
+        starts = np.asarray(starts, dtype=np.float64)
+        if starts.ndim != 2 or starts.shape[1] != dim:
+            raise ValueError(f"starts must be k x {dim}, got shape {starts.shape}")
     with _expected_warnings_silenced():
         return _maximize(acq, dim, settings, rng, differentiable, starts)
 
@@ -222,17 +226,14 @@ def _start_pool(
     dim: int, raw_samples: int, starts: np.ndarray | None, rng: np.random.Generator
 ) -> np.ndarray:
     """``raw_samples`` scrambled Sobol points of [−1, 1]^dim (SciPy's QMC, seeded from
-    ``rng``), followed by ``starts`` clipped to the box."""
+    ``rng``), followed by ``starts`` (``k x dim``, checked by the caller) clipped to the box."""
     sobol = qmc.Sobol(dim, scramble=True, seed=int(rng.integers(2**31 - 1)))
     with warnings.catch_warnings():  # a sample size that is not a power of 2 is fine here
         warnings.filterwarnings("ignore", message="The balance properties of Sobol")
         points = 2.0 * sobol.random(raw_samples) - 1.0
     if starts is None or len(starts) == 0:
         return points
-    given = np.asarray(starts, dtype=np.float64)
-    if given.ndim != 2 or given.shape[1] != dim:
-        raise ValueError(f"starts must be k x {dim}, got shape {given.shape}")
-    return np.vstack([points, np.clip(given, -1.0, 1.0)])
+    return np.vstack([points, np.clip(starts, -1.0, 1.0)])
 
 
 def maximize_batch_acquisition(
