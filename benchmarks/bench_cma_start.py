@@ -1,52 +1,64 @@
-"""MBOA on cart-pole: where CMA-ES starts (``bo.acq.cma_start``), random against best.
+"""MBOA: where CMA-ES starts (``bo.acq.cma_start``), random against best against both.
 
 MBOA's acquisition is maximised by CMA-ES (its model-based mean has no gradient). Under the
 default ``cma_start="random"`` CMA-ES starts at a uniform point of [−0.5, 0.5]^d; far from
-the data log EI is a plateau, and on the cart-pole the search stays on it. This script
-runs MBOA for EPISODES episodes of fig5.6's cart-pole (its config, seed 0, run RUN) under
-each setting, and logs at every BO iteration:
+the data log EI is a plateau, and on the cart-pole the search stays on it. ``best`` starts
+at the best evaluated or Sobol point; ``both`` runs both searches and keeps the higher.
+This script runs two scenarios under each setting:
 
-- the log EI of the policy CMA-ES chose, and the best log EI among the policies evaluated
-  so far (their model-based means are cached, so scoring them is free);
-- the return the chosen policy then obtained.
+- ``cartpole``: MBOA's first 30 episodes of fig5.6's cart-pole (its config, seed 0, run 1),
+  where ``random`` chose below the best evaluated policy;
+- ``mountain-car``: MBOA-hand's first 16 episodes of fig5.4's mountain car (seed 0, run 0),
+  where ``best`` kept the search beside the failed policies it started from.
 
-It prints, per setting: the iterations whose choice scored below the best evaluated
-policy, the returns that reached fig5.6's solved return (1000), the mean return, the first
-episode from which every return reached it, and the wall time with the load average. The
-last line is the ratio of the two settings' mean returns (best over random). The numbers
+It logs at every BO iteration the log EI of the policy CMA-ES chose, the best log EI among
+the policies evaluated so far (their model-based means are cached, so scoring them is
+free), and the return the chosen policy then obtained; and prints, per scenario and
+setting: the iterations whose choice scored below the best evaluated policy, the returns
+that reached the figure's solved return, the mean return, the first episode from which
+every return reached it, and the wall time with the load average. Last, per scenario, the
+ratio of each setting's wall time to ``random``'s, measured in the same run. The numbers
 behind docs/decisions.md, "CMA-ES may start at the best evaluated or quasi-random point".
 
-Run: ``.venv/bin/python benchmarks/bench_cma_start.py`` (or ``make bench``; ~5 min on two
-idle cores).
+Run: ``.venv/bin/python benchmarks/bench_cma_start.py [cartpole|mountain-car ...]`` (or
+``make bench``; ~12 min on two idle cores).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import os
+import sys
 import time
 from typing import Any
 
 import numpy as np
 import torch
 
-EPISODES = 30
-RUN = 1
-SETTINGS = {"env": "cartpole", "episodes": 1500, "eval_every": 10, "value": "online"}
+#: scenario: (the figure whose settings it runs, the algorithm, run, episodes logged)
+SCENARIOS: dict[str, tuple[str, str, int, int]] = {
+    "cartpole": ("fig5.6", "mboa", 1, 30),
+    "mountain-car": ("fig5.4", "mboa-hand", 0, 16),
+}
 
 
-def mboa_log(cma_start: str) -> tuple[list[tuple[float, float]], list[float], float]:
+def mboa_log(
+    scenario: str, cma_start: str
+) -> tuple[list[tuple[float, float]], list[float], float, float]:
     """(chosen log EI, best log EI at the evaluated policies) per iteration, every return
-    obtained, and the wall time, for one MBOA run under ``cma_start``."""
-    from bayesrl.experiments import policy_search
+    obtained, the wall time and the figure's solved return, for the first episodes of
+    ``scenario`` under ``cma_start``."""
+    from bayesrl.experiments import policy_search, registry
     from bayesrl.experiments.base import apply_settings
     from bayesrl.experiments.runner import cell_rng, one_blas_thread
     from bayesrl.policies import bo
 
-    config = apply_settings(policy_search.PolicySearchConfig(), SETTINGS)
+    figure, algorithm, run, episodes = SCENARIOS[scenario]
+    config = apply_settings(policy_search.PolicySearchConfig(), registry.figures()[figure].settings)
     acq_settings = dataclasses.replace(config.bo.acq, cma_start=cma_start)
     settings = dataclasses.replace(config.bo, acq=acq_settings)
-    learn_rng, _ = cell_rng(0, RUN).spawn(2)  # as run_cell draws it
+    learn_rng, _ = cell_rng(0, run).spawn(2)  # as run_cell draws it
+    learner = policy_search.LEARNERS[algorithm][0]
     problem = policy_search.make_problem(config)
     scores: list[tuple[float, float]] = []
     real = bo.maximize_acquisition
@@ -62,33 +74,42 @@ def mboa_log(cma_start: str) -> tuple[list[tuple[float, float]], list[float], fl
     start = time.perf_counter()
     try:
         with one_blas_thread():
-            for checkpoint in bo.mboa(problem, settings, learn_rng):
-                if checkpoint.episodes >= EPISODES:
+            for checkpoint in learner(problem, settings, learn_rng):
+                if checkpoint.episodes >= episodes:
                     break
     finally:
         bo.maximize_acquisition = real
-    returns = list(problem.core.returns[:EPISODES])  # the ExperienceRecorder's episodes
-    return scores, returns, time.perf_counter() - start
+    returns = list(problem.core.returns[:episodes])  # the ExperienceRecorder's episodes
+    return scores, returns, time.perf_counter() - start, config.solved_return
 
 
-def main() -> None:
+def main(scenarios: list[str]) -> None:
+    unknown = [name for name in scenarios if name not in SCENARIOS]
+    if unknown:
+        raise SystemExit(f"unknown scenarios {unknown}; expected some of {sorted(SCENARIOS)}")
     torch.set_num_threads(1)
-    means = {}
-    for cma_start in ("random", "best"):
-        scores, returns, wall = mboa_log(cma_start)
-        below = sum(chosen < evaluated - 1e-9 for chosen, evaluated in scores)
-        solved = np.asarray(returns) >= 1000.0
-        tail = next((i + 1 for i in range(len(solved)) if solved[i:].all()), None)
-        means[cma_start] = float(np.mean(returns))
+    for scenario in scenarios:
+        walls = {}
+        for cma_start in ("random", "best", "both"):
+            scores, returns, wall, solved_return = mboa_log(scenario, cma_start)
+            below = sum(chosen < evaluated - 1e-9 for chosen, evaluated in scores)
+            solved = np.asarray(returns) >= solved_return
+            tail = next((i + 1 for i in range(len(solved)) if solved[i:].all()), None)
+            walls[cma_start] = wall
+            print(
+                f"{scenario}  cma_start={cma_start:6s}  choice below the best evaluated "
+                f"policy: {below}/{len(scores)} iterations (chosen log EI "
+                f"{min(c for c, _ in scores):.1f} to {max(c for c, _ in scores):.1f})  "
+                f"returns >= {solved_return:g}: {int(solved.sum())}/{len(returns)}  mean "
+                f"return {np.mean(returns):.0f}  all solved from episode {tail}  "
+                f"wall {wall:.0f} s  load {os.getloadavg()[0]:.2f}",
+                flush=True,
+            )
         print(
-            f"cma_start={cma_start:6s}  choice below the best evaluated policy: "
-            f"{below}/{len(scores)} iterations (chosen log EI {min(c for c, _ in scores):.1f} "
-            f"to {max(c for c, _ in scores):.1f})  returns >= 1000: {int(solved.sum())}/"
-            f"{len(returns)}  mean return {means[cma_start]:.0f}  all solved from episode "
-            f"{tail}  wall {wall:.0f} s  load {os.getloadavg()[0]:.2f}"
+            f"{scenario}  wall time over random's: best {walls['best'] / walls['random']:.2f}x,"
+            f" both {walls['both'] / walls['random']:.2f}x"
         )
-    print(f"mean return, best / random: {means['best'] / means['random']:.2f}x")
 
 
 if __name__ == "__main__":
-    main()
+    main(sys.argv[1:] or list(SCENARIOS))

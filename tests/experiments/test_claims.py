@@ -343,6 +343,48 @@ def test_improvements_rest_only_on_results_at_the_changed_settings(
     assert markdown.count("## Beyond the thesis's method") == 1
 
 
+def test_an_improvement_affecting_some_algorithms_reads_the_rest_from_the_figure(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """With ``affects``, the changed directory need hold only the algorithms the change can
+    alter; the others' cells are the figure's own, and each source part is shown apart."""
+    import bayesrl.experiments.claims as claims_module
+
+    runs = get_figure("fig5.6").runs
+    thesis = {
+        "mboa": [500.0] * runs,
+        "boa-bbk": [30.0] * runs,
+        "q-cmac": [None] * runs,
+        "olpomdp": [1300.0] * runs,
+    }
+    _write_fig56(tmp_path, thesis)
+    _write_fig56(tmp_path / "changed", {"mboa": [20.0] * runs}, **{"bo.rho": 2.0})
+    (tmp_path / "changed" / "fig5.6").rename(tmp_path / "fig5.6-2.0")
+    (tmp_path / "changed").rmdir()
+    everything = Improvement(settings={"bo.rho": 2.0}, claims=("5g",), why="a wider kernel")
+    monkeypatch.setattr(claims_module, "improvement_specs", lambda: [everything])
+    (imp,) = evaluate_improvements([tmp_path])
+    assert imp.results[0].verdict == "partial"  # boa-bbk, q-cmac, olpomdp: not in fig5.6-2.0
+    mboa_only = Improvement(
+        settings={"bo.rho": 2.0}, claims=("5g",), why="a wider kernel", affects=("mboa",)
+    )
+    monkeypatch.setattr(claims_module, "improvement_specs", lambda: [mboa_only])
+    (imp,) = evaluate_improvements([tmp_path])
+    (result,) = imp.results
+    assert result.verdict == "reproduced"
+    changed, kept = result.sources
+    assert (changed.id, changed.directory) == ("fig5.6 (mboa)", "fig5.6-2.0")
+    assert (kept.id, kept.directory) == ("fig5.6 (all but mboa)", "fig5.6")
+    assert changed.cells == runs and kept.cells == 3 * runs
+    assert "--algorithms mboa --runs 20" in changed.command and "bo.rho=2.0" in changed.command
+    thesis_5g = _claim(evaluate_claims([tmp_path]), "5g")  # the figure's own mboa: 500
+    assert [p.holds for p in thesis_5g.parts] == [False, True, True, True]
+    (tmp_path / "fig5.6-2.0").rename(tmp_path / "elsewhere")
+    (imp,) = evaluate_improvements([tmp_path / "fig5.6"])
+    assert imp.results[0].verdict == "partial"  # mboa's part is not run
+    assert imp.results[0].sources[0].directory is None
+
+
 def test_declared_improvements_change_their_figures_and_name_known_claims(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
@@ -364,4 +406,10 @@ def test_declared_improvements_change_their_figures_and_name_known_claims(
     bad = Improvement(settings={"class_params": "posterior"}, claims=("3z",), why="x")
     monkeypatch.setattr(mtrl, "IMPROVEMENTS", (bad,))
     with pytest.raises(ConfigError, match="unknown claims \\['3z'\\]"):
+        improvement_specs()
+    stray = Improvement(
+        settings={"class_params": "posterior"}, claims=("3d",), why="x", affects=("mboa",)
+    )
+    monkeypatch.setattr(mtrl, "IMPROVEMENTS", (stray,))
+    with pytest.raises(ConfigError, match="affects \\['mboa'\\], which none of its claims"):
         improvement_specs()

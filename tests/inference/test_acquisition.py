@@ -176,5 +176,45 @@ def test_cma_es_starts_from_the_best_given_point_and_never_ends_below_it() -> No
     assert value_unseeded == -200.0
     with pytest.raises(ValueError, match=r"starts must be k x 4, got shape \(10, 3\)"):
         maximize_acquisition(acq, 4, random, np.random.default_rng(0), starts=starts[:, :3])
-    with pytest.raises(ValueError, match="cma_start must be 'best' or 'random', got 'mean'"):
+    with pytest.raises(ValueError, match="cma_start must be 'best', 'both' or 'random', got 'me"):
         AcquisitionSettings(cma_start="mean")  # type: ignore[arg-type]
+
+
+def test_cma_es_from_both_starts_keeps_the_higher_of_the_two_searches() -> None:
+    """``cma_start="both"`` runs the random-start search with the draws ``random`` makes, so
+    it finds exactly what ``random`` finds, then the best-start search, and keeps the higher.
+    On the narrow peak held by a given start, the best-start search wins (10 against the
+    plateau's −200). On a smooth hill away from every given start, the random search's
+    point is returned whenever it scores at least the best-start search's."""
+    target = torch.tensor([0.8, -0.7, 0.65, -0.9], dtype=torch.float64)
+    starts = np.vstack([np.random.default_rng(1).uniform(-1, 1, size=(9, 4)), target.numpy()])
+    random = AcquisitionSettings(optimizer="cma-es")
+    both = AcquisitionSettings(optimizer="cma-es", cma_start="both")
+    peak = NarrowPeak(target)
+    _, at_random = maximize_acquisition(peak, 4, random, np.random.default_rng(0), starts=starts)
+    theta, at_both = maximize_acquisition(peak, 4, both, np.random.default_rng(0), starts=starts)
+    assert at_random == -200.0
+    assert at_both >= 10.0 - 1e-9
+    np.testing.assert_allclose(theta, target.numpy(), atol=0.01)
+
+    class Hill(AcquisitionFunction):
+        """−|θ − c|²: one smooth maximum, 0 at c."""
+
+        def __init__(self, centre: torch.Tensor) -> None:
+            super().__init__(model=None)  # type: ignore[arg-type]
+            self.centre = centre
+
+        def forward(self, X: torch.Tensor) -> torch.Tensor:
+            return -((X[..., 0, :] - self.centre) ** 2).sum(-1)
+
+    hill = Hill(torch.tensor([0.1, -0.2, 0.3, 0.0], dtype=torch.float64))
+    best = AcquisitionSettings(optimizer="cma-es", cma_start="best")
+    for seed in range(4):
+        x_r, v_r = maximize_acquisition(hill, 4, random, np.random.default_rng(seed), starts=starts)
+        x_b, v_b = maximize_acquisition(hill, 4, both, np.random.default_rng(seed), starts=starts)
+        _, v_best = maximize_acquisition(hill, 4, best, np.random.default_rng(seed), starts=starts)
+        assert v_b >= v_r > -1e-3  # both searches reach the hill's top
+        if v_b == v_r:
+            np.testing.assert_array_equal(x_b, x_r)  # the random search's own point
+        assert float(hill(torch.as_tensor(x_b)[None, None])) == pytest.approx(v_b)
+        assert v_best > -1e-3

@@ -362,15 +362,24 @@ class Improvement:
     (``fig3.5-posterior``). Results at other settings do not stand for the change. The
     claims table's verdicts and counts stay on the thesis's method; these are shown apart.
 
+    A change that can alter only some algorithms' results names them in ``affects``: the
+    claim then reads those algorithms' cells from the changed directory and every other
+    algorithm's from the figure's own results (``bo.acq.cma_start`` changes how MBOA's
+    acquisition is maximised and nothing else, so fig5.6's q-cmac cells stand as they are).
+    Both directories must be at scale for a verdict of reproduced.
+
     Attributes:
         settings: the config keys the change sets, over each source figure's settings.
         claims: ids of the claims it is judged by.
         why: what the change is, in a sentence.
+        affects: the algorithms whose results the change can alter; empty (the default):
+            every algorithm's results are read from the changed directory.
     """
 
     settings: Mapping[str, Any]
     claims: tuple[str, ...]
     why: str
+    affects: tuple[str, ...] = ()
 
     @property
     def name(self) -> str:
@@ -625,15 +634,28 @@ def improvement_specs() -> list[Improvement]:
     Raises:
         ConfigError: one judged by a claim that is not declared (a declaration error).
     """
-    ids = {c.id for c in claim_specs()[0]}
+    claims, specs = claim_specs()
+    by_id = {c.id: c for c in claims}
     out: list[Improvement] = []
     for module in _experiment_modules():
         for improvement in getattr(module, "IMPROVEMENTS", ()):
-            unknown = [c for c in improvement.claims if c not in ids]
+            unknown = [c for c in improvement.claims if c not in by_id]
             if unknown:
                 raise ConfigError(
                     f"improvement {improvement.name} names unknown claims {unknown}; "
-                    f"expected some of {sorted(ids)}"
+                    f"expected some of {sorted(by_id)}"
+                )
+            algorithms = {
+                a
+                for c in improvement.claims
+                for source in by_id[c].sources
+                for a in specs[source].algorithms
+            }
+            stray = [a for a in improvement.affects if a not in algorithms]
+            if stray:
+                raise ConfigError(
+                    f"improvement {improvement.name} affects {stray}, which none of its "
+                    f"claims' figures runs; expected some of {sorted(algorithms)}"
                 )
             out.append(improvement)
     return out
@@ -703,33 +725,62 @@ def _evaluate(
     for source in claim.sources:
         if source not in specs:
             raise ConfigError(f"claim {claim.id} rests on unknown source {source!r}")
-        spec = specs[source]
-        suffix = None
-        if improvement is not None:
-            spec = dataclasses.replace(spec, settings={**spec.settings, **improvement.settings})
-            suffix = improvement.suffix
-        chosen = pick(spec, found)
-        if improvement is not None and chosen is not None and _gap_parts(spec, chosen)[1]:
-            chosen = None  # at other settings: it does not test the change
-        command = _command(spec, registry.figures(), suffix)
-        if chosen is None:
-            statuses.append(SourceStatus(source, None, (), command))
-            continue
-        data[source] = chosen.cells
-        counted = [c for a in spec.algorithms for c in chosen.cells.get(a, ())]
-        statuses.append(
-            SourceStatus(
-                source,
-                chosen.name,
-                tuple(scale_gaps(spec, chosen)),
-                command,
-                tuple(c for c in chosen.in_progress if c[0] in spec.algorithms),
-                len(counted),
-                sum(c.wall_time for c in counted),
+        for spec, changed, label in _source_parts(specs[source], improvement):
+            suffix = improvement.suffix if changed and improvement is not None else None
+            chosen = pick(spec, found)
+            if changed and chosen is not None and _gap_parts(spec, chosen)[1]:
+                chosen = None  # at other settings: it does not test the change
+            command = _command(spec, registry.figures(), suffix)
+            if chosen is None:
+                statuses.append(SourceStatus(label, None, (), command))
+                continue
+            cells = data.setdefault(source, {})
+            cells.update({a: c for a, c in chosen.cells.items() if a in spec.algorithms})
+            counted = [c for a in spec.algorithms for c in chosen.cells.get(a, ())]
+            statuses.append(
+                SourceStatus(
+                    label,
+                    chosen.name,
+                    tuple(scale_gaps(spec, chosen)),
+                    command,
+                    tuple(c for c in chosen.in_progress if c[0] in spec.algorithms),
+                    len(counted),
+                    sum(c.wall_time for c in counted),
+                )
             )
-        )
     parts = tuple(check.evaluate(data) for check in claim.checks)
     return ClaimResult(claim, _verdict(parts, statuses), parts, tuple(statuses))
+
+
+def _source_parts(spec: Figure, improvement: Improvement | None) -> list[tuple[Figure, bool, str]]:
+    """Where a claim reads ``spec``'s results from, as (the spec to pick a directory for,
+    whether it is at the improvement's changed settings, the label its status is shown
+    under): the figure itself; with ``improvement``, the figure at the changed settings;
+    with an improvement that ``affects`` some algorithms only, those at the changed settings
+    and the rest from the figure's own results."""
+    if improvement is None:
+        return [(spec, False, spec.id)]
+    changed = dataclasses.replace(spec, settings={**spec.settings, **improvement.settings})
+    if not improvement.affects:
+        return [(changed, True, spec.id)]
+    altered = tuple(a for a in spec.algorithms if a in improvement.affects)
+    kept = tuple(a for a in spec.algorithms if a not in improvement.affects)
+    if not altered:
+        return [(spec, False, spec.id)]  # none of its algorithms is changed
+    if not kept:
+        return [(changed, True, spec.id)]
+    return [
+        (
+            dataclasses.replace(changed, algorithms=altered),
+            True,
+            f"{spec.id} ({', '.join(altered)})",
+        ),
+        (
+            dataclasses.replace(spec, algorithms=kept),
+            False,
+            f"{spec.id} (all but {', '.join(altered)})",
+        ),
+    ]
 
 
 def _verdict(parts: Sequence[Part], statuses: Sequence[SourceStatus]) -> Verdict:

@@ -10,7 +10,8 @@ Three optimisers behind one function, :func:`maximize_acquisition`:
   bicycle; gradient-free, whole generations evaluated as one batch. What we add: optionally
   (``cma_start="best"``) it starts at the best of ``raw_samples`` Sobol points and the
   caller's candidate starts (BO's evaluated policies), as BoTorch chooses L-BFGS-B's starts
-  from raw samples, and never returns a point below that start.
+  from raw samples, and never returns a point below that start; or (``"both"``) it runs
+  once from a random start and once from that best start, and keeps the higher value.
 
 :func:`maximize_batch_acquisition` does the same for a joint q-point acquisition (BoTorch's
 ``qLogNoisyExpectedImprovement``): L-BFGS-B over the q × d batch, or the gradient-free
@@ -27,7 +28,7 @@ generation in one batched roll-out where DIRECT asks for one point at a time
 from __future__ import annotations
 
 import warnings
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Literal
@@ -69,16 +70,19 @@ class AcquisitionSettings:
     """CMA-ES generations per acquisition maximisation."""
     cma_sigma0: float = 0.5
     """CMA-ES initial step size in units of the box."""
-    cma_start: Literal["best", "random"] = "random"
-    """Where CMA-ES starts: random (the default) or best (ours, opt-in).
+    cma_start: Literal["best", "both", "random"] = "random"
+    """Where CMA-ES starts: random (the default), best or both (ours, opt-in).
 
     random: a uniform draw in [−0.5, 0.5]^d. best: the highest-scoring of ``raw_samples``
     scrambled Sobol points and the caller's ``starts`` (BO passes its evaluated policies),
-    scored as one batch; the result is never below that point. On fig5.6's cart-pole, best
-    takes MBOA's online curve to 1000 by episode 10 or 20 instead of 30 to 160 (6 paired
-    runs); on fig5.4's mountain car it kept MBOA-hand's search beside the failed policies
-    it had in one run, 8 more episodes failing. Which start wins depends on the domain, so
-    the default stays (docs/decisions.md)."""
+    scored as one batch; the result is never below that point. both: one search from each,
+    the random one first (with the draws ``random`` makes, so it returns what ``random``
+    returns), and the higher value is kept: a two-start CMA-ES, never below either search,
+    at the cost of both. On fig5.6's cart-pole, best takes MBOA's online curve to 1000 by
+    episode 10 or 20 instead of 30 to 160 (6 paired runs); on fig5.4's mountain car it kept
+    MBOA-hand's search beside the failed policies it had in one run, where the random
+    start's choices scored higher, 8 more episodes failing. Which single start wins depends
+    on the domain, so the default stays (docs/decisions.md)."""
 
     def __post_init__(self) -> None:
         if self.optimizer not in ("auto", "lbfgs", "direct", "cma-es"):
@@ -96,8 +100,10 @@ class AcquisitionSettings:
                 ) from None
         if not self.cma_sigma0 > 0:
             raise ValueError(f"cma_sigma0 must be positive, got {self.cma_sigma0!r}")
-        if self.cma_start not in ("best", "random"):
-            raise ValueError(f"cma_start must be 'best' or 'random', got {self.cma_start!r}")
+        if self.cma_start not in ("best", "both", "random"):
+            raise ValueError(
+                f"cma_start must be 'best', 'both' or 'random', got {self.cma_start!r}"
+            )
 
 
 def resolve_optimizer(settings: AcquisitionSettings, dim: int, differentiable: bool) -> str:
@@ -118,8 +124,8 @@ def maximize_acquisition(
     """argmax of ``acq`` over [−1, 1]^dim with q = 1; returns (θ, acquisition value).
 
     ``starts`` (``k x dim``, optional) are points CMA-ES also scores when it chooses its
-    start (``cma_start="best"``), such as the policies evaluated so far. All randomness
-    (start points, CMA-ES) is drawn from ``rng``.
+    best start (``cma_start="best"`` or ``"both"``), such as the policies evaluated so far.
+    All randomness (start points, CMA-ES) is drawn from ``rng``.
     """
     if starts is not None:
         starts = np.asarray(starts, dtype=np.float64)
@@ -199,27 +205,46 @@ def _maximize(
         )
         return np.asarray(result.x, dtype=np.float64), -float(result.fun)
     if method == "cma-es":
-        best_x, best_v = np.zeros(dim), -np.inf
-        if settings.cma_start == "best":
-            pool = _start_pool(dim, settings.raw_samples, starts, rng)
-            scores = batch_value(pool)
-            best_x, best_v = pool[scores.argmax()].copy(), float(scores.max())
-            mean = best_x
-        else:
-            mean = rng.uniform(-0.5, 0.5, size=dim)
-        strategy = cma.CMAEvolutionStrategy(
-            mean,
-            settings.cma_sigma0,
-            {"bounds": [-1.0, 1.0], "seed": int(rng.integers(1, 2**31 - 1)), "verbose": -9},
-        )
-        for _ in range(settings.cma_generations):
-            population = np.asarray(strategy.ask())
-            values = batch_value(population)
-            strategy.tell(list(population), list(-values))
-            if values.max() > best_v:
-                best_x, best_v = population[values.argmax()].copy(), float(values.max())
-        return best_x, best_v
+        legs = {"random": ("random",), "best": ("best",), "both": ("random", "best")}
+        found = [
+            _cma_es(batch_value, dim, settings, rng, leg, starts)
+            for leg in legs[settings.cma_start]
+        ]
+        return max(found, key=lambda result: result[1])  # ties: the first (random) search
     raise ValueError(f"unknown acquisition optimizer {method!r}")
+
+
+def _cma_es(
+    batch_value: Callable[[np.ndarray], np.ndarray],
+    dim: int,
+    settings: AcquisitionSettings,
+    rng: np.random.Generator,
+    start: str,
+    starts: np.ndarray | None,
+) -> tuple[np.ndarray, float]:
+    """One CMA-ES search of [−1, 1]^dim for the maximum of ``batch_value``, from a uniform
+    point of [−0.5, 0.5]^dim (``start="random"``) or from the best of the start pool
+    (``"best"``, see :func:`_start_pool`), which the result is then never below."""
+    best_x, best_v = np.zeros(dim), -np.inf
+    if start == "best":
+        pool = _start_pool(dim, settings.raw_samples, starts, rng)
+        scores = batch_value(pool)
+        best_x, best_v = pool[scores.argmax()].copy(), float(scores.max())
+        mean = best_x
+    else:
+        mean = rng.uniform(-0.5, 0.5, size=dim)
+    strategy = cma.CMAEvolutionStrategy(
+        mean,
+        settings.cma_sigma0,
+        {"bounds": [-1.0, 1.0], "seed": int(rng.integers(1, 2**31 - 1)), "verbose": -9},
+    )
+    for _ in range(settings.cma_generations):
+        population = np.asarray(strategy.ask())
+        values = batch_value(population)
+        strategy.tell(list(population), list(-values))
+        if values.max() > best_v:
+            best_x, best_v = population[values.argmax()].copy(), float(values.max())
+    return best_x, best_v
 
 
 def _start_pool(
@@ -248,8 +273,8 @@ def maximize_batch_acquisition(
 
     L-BFGS-B optimises the q points jointly (``optimize_acqf`` with ``q``); DIRECT and
     CMA-ES search the flattened q·dim box, each point scored as one ``q x dim`` batch
-    (CMA-ES's start, under ``cma_start="best"``, is the best of ``raw_samples`` Sobol points
-    of that box). All randomness is drawn from ``rng``.
+    (CMA-ES's best start, under ``cma_start="best"`` or ``"both"``, is the best of
+    ``raw_samples`` Sobol points of that box). All randomness is drawn from ``rng``.
     """
     check_positive_int("q", q)
     method = resolve_optimizer(settings, dim * q, differentiable)
