@@ -381,7 +381,10 @@ def test_an_improvement_affecting_some_algorithms_reads_the_rest_from_the_figure
     assert [p.holds for p in thesis_5g.parts] == [False, True, True, True]
     (tmp_path / "fig5.6-2.0").rename(tmp_path / "elsewhere")
     (imp,) = evaluate_improvements([tmp_path / "fig5.6"])
-    assert imp.results[0].verdict == "partial"  # mboa's part is not run
+    # boa-bbk, q-cmac and olpomdp hold in the figure's own results, but they say nothing
+    # of the change: with no mboa at the changed settings, the change is not run.
+    assert imp.results[0].verdict == "not run"
+    assert [p.holds for p in imp.results[0].parts] == [None, True, True, True]
     assert imp.results[0].sources[0].directory is None
 
 

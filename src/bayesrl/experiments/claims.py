@@ -722,6 +722,7 @@ def _evaluate(
 
     data: dict[str, dict[str, list[StoredCell]]] = {}
     statuses = []
+    tested = False  # some results at the improvement's changed settings were found
     for source in claim.sources:
         if source not in specs:
             raise ConfigError(f"claim {claim.id} rests on unknown source {source!r}")
@@ -734,6 +735,7 @@ def _evaluate(
             if chosen is None:
                 statuses.append(SourceStatus(label, None, (), command))
                 continue
+            tested = tested or changed
             cells = data.setdefault(source, {})
             cells.update({a: c for a, c in chosen.cells.items() if a in spec.algorithms})
             counted = [c for a in spec.algorithms for c in chosen.cells.get(a, ())]
@@ -749,6 +751,9 @@ def _evaluate(
                 )
             )
     parts = tuple(check.evaluate(data) for check in claim.checks)
+    if improvement is not None and not tested:
+        # The figure's own results alone say nothing of the change.
+        return ClaimResult(claim, "not run", parts, tuple(statuses))
     return ClaimResult(claim, _verdict(parts, statuses), parts, tuple(statuses))
 
 

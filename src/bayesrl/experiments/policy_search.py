@@ -31,6 +31,7 @@ from bayesrl.experiments.base import CellResult, Experiment, Figure, in_range, p
 from bayesrl.experiments.claims import (
     Check,
     Claim,
+    Improvement,
     at,
     final,
     first_solved,
@@ -850,5 +851,18 @@ CLAIMS = (
                 for other in ("boa-bbk", "mboa-bbk", "dyna-q")
             ),
         ),
+    ),
+)
+
+#: Changes of ours past the thesis's method, judged by its claims (``bayesrl claims``).
+IMPROVEMENTS = (
+    Improvement(
+        settings={"bo.acq.cma_start": "both"},
+        claims=("5b", "5c", "5e", "5f", "5g", "5h", "5i", "5j", "5k"),
+        why="CMA-ES maximises MBOA's acquisition from a random start and from the best "
+        "evaluated or Sobol point, and keeps the higher (the default starts at random only, "
+        "and on fig5.6's cart-pole stays on log EI's plateau; docs/decisions.md); judged by "
+        "every claim on an MBOA algorithm, the others' results read from the figure's own",
+        affects=("mboa", "mboa-hand", "mboa-bbk"),
     ),
 )

@@ -82,7 +82,9 @@ class AcquisitionSettings:
     episode 10 or 20 instead of 30 to 160 (6 paired runs); on fig5.4's mountain car it kept
     MBOA-hand's search beside the failed policies it had in one run, where the random
     start's choices scored higher, 8 more episodes failing. Which single start wins depends
-    on the domain, so the default stays (docs/decisions.md)."""
+    on the domain. In benchmarks/bench_cma_start.py both matched best on the cart-pole and
+    beat random on that mountain car run (goal every episode from the 3rd), at 1.7-3.4x
+    random's time; the default stays until the figures are rerun (docs/decisions.md)."""
 
     def __post_init__(self) -> None:
         if self.optimizer not in ("auto", "lbfgs", "direct", "cma-es"):
