@@ -23,6 +23,9 @@ Changes of ours past the thesis's method are declared as ``IMPROVEMENTS`` (a tup
 them apart, after the table: each claim evaluated again on the results at its figures'
 settings with the change's keys over them (``fig3.5-posterior`` for
 ``class_params=posterior``), so the table's verdicts and counts remain the thesis's method's.
+A change that alters only some algorithms names them (``affects``); the rest are read from
+the figure's own results. A change with no results at its settings is *not run*, whatever
+the figure's own results say.
 
 Verdicts: *reproduced* (every part holds, every source at the stated scale), *partial*
 (every part holds below the stated scale, or only some parts hold), *not reproduced* (no
