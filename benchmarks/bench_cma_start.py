@@ -21,7 +21,7 @@ ratio of each setting's wall time to ``random``'s, measured in the same run. The
 behind docs/decisions.md, "CMA-ES may start at the best evaluated or quasi-random point".
 
 Run: ``.venv/bin/python benchmarks/bench_cma_start.py [cartpole|mountain-car ...]`` (or
-``make bench``; ~12 min on two idle cores).
+``make bench``; 14.5 min at load 3, one process; not timed on idle cores).
 """
 
 from __future__ import annotations

@@ -197,17 +197,7 @@ def test_cma_es_from_both_starts_keeps_the_higher_of_the_two_searches() -> None:
     assert at_both >= 10.0 - 1e-9
     np.testing.assert_allclose(theta, target.numpy(), atol=0.01)
 
-    class Hill(AcquisitionFunction):
-        """−|θ − c|²: one smooth maximum, 0 at c."""
-
-        def __init__(self, centre: torch.Tensor) -> None:
-            super().__init__(model=None)  # type: ignore[arg-type]
-            self.centre = centre
-
-        def forward(self, X: torch.Tensor) -> torch.Tensor:
-            return -((X[..., 0, :] - self.centre) ** 2).sum(-1)
-
-    hill = Hill(torch.tensor([0.1, -0.2, 0.3, 0.0], dtype=torch.float64))
+    hill = NegativeDistance(torch.tensor([0.1, -0.2, 0.3, 0.0], dtype=torch.float64))
     best = AcquisitionSettings(optimizer="cma-es", cma_start="best")
     for seed in range(4):
         x_r, v_r = maximize_acquisition(hill, 4, random, np.random.default_rng(seed), starts=starts)

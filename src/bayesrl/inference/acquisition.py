@@ -84,7 +84,9 @@ class AcquisitionSettings:
     start's choices scored higher, 8 more episodes failing. Which single start wins depends
     on the domain. In benchmarks/bench_cma_start.py both matched best on the cart-pole and
     beat random on that mountain car run (goal every episode from the 3rd), at 1.7-3.4x
-    random's time; the default stays until the figures are rerun (docs/decisions.md)."""
+    random's time. In paired full cells it solved the cart-pole as best does, but its final
+    mountain car returns were lower than random's in 4 of 4 MBOA cells, so the default
+    stays (docs/decisions.md)."""
 
     def __post_init__(self) -> None:
         if self.optimizer not in ("auto", "lbfgs", "direct", "cma-es"):
