@@ -382,3 +382,94 @@ def test_mboa_gives_cma_es_its_evaluated_policies_as_starts(
     assert [len(starts) for starts, _, _ in offered] == [2, 3, 4]
     for _, at_starts, value in offered:
         assert value >= at_starts
+
+
+class NoisyOneShotCore(OneShotCore):
+    """OneShotCore with Gaussian noise (sd 0.3) on the reward: one episode's η̂ is noisy."""
+
+    def step(self, state: np.ndarray, action: Any, rng: np.random.Generator) -> StepResult:
+        reward = smooth_return(np.asarray(action)) + 0.3 * rng.standard_normal(len(state))
+        return StepResult(state, reward, np.ones(len(state), bool))
+
+
+def _noisy_search(
+    recommend: str, seed: int, episodes: int, initial: int, monkeypatch: pytest.MonkeyPatch
+) -> tuple[list[Any], np.ndarray, np.ndarray, list[Any]]:
+    """BOA on NoisyOneShotCore (``initial`` random policies first): checkpoints, evaluated θ,
+    their returns and the fitted GPs."""
+    fitted = _recorded_fits(monkeypatch)
+    evaluated: list[np.ndarray] = []
+    returns: list[np.ndarray] = []
+    real_run = PolicySearchProblem.run_policies
+
+    def recording_run(self: PolicySearchProblem, thetas: np.ndarray, rng: Any) -> Any:
+        out = real_run(self, thetas, rng)
+        evaluated.append(np.array(thetas))
+        returns.append(out.mean_returns(self.gamma))
+        return out
+
+    monkeypatch.setattr(PolicySearchProblem, "run_policies", recording_run)
+    policy = LinearGaussianPolicy(n_features=1, action_dim=2, noise_std=1e-3, low=-1.0, high=1.0)
+    problem = PolicySearchProblem(NoisyOneShotCore(), policy, episodes=episodes)
+    fast = AcquisitionSettings(restarts=2, raw_samples=64, lbfgs_maxiter=30)
+    settings = BOSettings(initial_policies=initial, rho=4.0, recommend=recommend, acq=fast)  # type: ignore[arg-type]
+    checkpoints = list(boa(problem, settings, np.random.default_rng(seed)))
+    monkeypatch.undo()
+    return checkpoints, np.vstack(evaluated), np.concatenate(returns), fitted
+
+
+def _kept_theta(checkpoint: Any) -> np.ndarray:
+    """θ of a checkpoint's controller on the one-shot core (action = θ, noise sd 1e-3)."""
+    return np.asarray(checkpoint.controller(np.ones((1, 1)), np.random.default_rng(0)))[0]
+
+
+def test_posterior_mean_recommendation_keeps_the_highest_gp_mean_and_leaves_the_search(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """recommend=posterior-mean evaluates the very policies observed does (the search is
+    unchanged), counts every episode, and keeps the evaluated θ whose posterior mean under a
+    GP fitted to all 10 returns (one fit more than observed makes) is highest."""
+    seen, seen_thetas, seen_returns, seen_fits = _noisy_search("observed", 5, 10, 3, monkeypatch)
+    mean, thetas, returns, fits = _noisy_search("posterior-mean", 5, 10, 3, monkeypatch)
+    np.testing.assert_array_equal(thetas, seen_thetas)
+    np.testing.assert_array_equal(returns, seen_returns)
+    assert [c.episodes for c in mean] == [c.episodes for c in seen] == list(range(1, 11))
+    assert len(fits) == len(seen_fits) + 1 == 10 - 3 + 1
+    last = fits[-1]
+    assert last.train_inputs[0].shape[0] == 10
+    with torch.no_grad():
+        mu = last.posterior(torch.as_tensor(thetas)).mean.squeeze(-1).numpy()
+    assert mean[-1].info["incumbent_estimate"] == pytest.approx(mu.max())
+    np.testing.assert_allclose(_kept_theta(mean[-1]), thetas[np.argmax(mu)], atol=1e-2)
+    # observed keeps the highest single return, as before
+    assert seen[-1].info["incumbent_estimate"] == returns.max()
+    np.testing.assert_allclose(_kept_theta(seen[-1]), thetas[np.argmax(returns)], atol=1e-2)
+
+
+@pytest.mark.parametrize("learner", [boa_bbk, mboa])
+def test_posterior_mean_recommendation_with_the_behaviour_kernel_and_mboas_mean(
+    learner: Any, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Cart-pole, 5 episodes: the pooled behaviour kernel and MBOA's model-based mean give
+    the posterior mean at the evaluated policies too; the kept estimate is its maximum under
+    the last fit, which saw all 5 returns."""
+    fitted = _recorded_fits(monkeypatch)
+    core = CartPoleCore(max_steps=50)
+    problem = PolicySearchProblem(core, policy_for(core), episodes=5)
+    fast = AcquisitionSettings(restarts=2, raw_samples=32, lbfgs_maxiter=30, cma_generations=8)
+    settings = BOSettings(rollouts=2, acq=fast, recommend="posterior-mean")
+    checkpoints = list(learner(problem, settings, np.random.default_rng(1)))
+    assert [c.episodes for c in checkpoints] == [1, 2, 3, 4, 5]
+    assert len(fitted) == 5
+    last = fitted[-1]
+    x = last.train_inputs[0]
+    assert x.shape[0] == 5
+    with torch.no_grad():
+        mu = last.posterior(x).mean.squeeze(-1)
+    assert checkpoints[-1].info["incumbent_estimate"] == pytest.approx(float(mu.max()))
+
+
+def test_recommend_rejects_an_unknown_rule_by_name() -> None:
+    match = "recommend must be 'observed' or 'posterior-mean', got 'mean'"
+    with pytest.raises(ValueError, match=match):
+        BOSettings(recommend="mean")  # type: ignore[arg-type]

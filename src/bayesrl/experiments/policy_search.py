@@ -526,6 +526,7 @@ EXPERIMENT = Experiment(
         "online_after_stop": "carry",
         "dyna_q.planning_actions": "uniform",
         "bo.acq.cma_start": "random",
+        "bo.recommend": "observed",
     },
     x_label="episodes of experience",
     value_label="return of the recommended policy",

@@ -136,6 +136,16 @@ class BOSettings:
 
     A GP fit costs O(n³) and the behaviour kernel O(n·E·T) per evaluation; the thesis's BO
     curves settle within a few hundred episodes."""
+    recommend: Literal["observed", "posterior-mean"] = "observed"
+    """The policy kept and recommended: the evaluated θ of highest η̂ or of highest GP mean.
+
+    observed (the default): the highest η̂, the thesis's η_max. posterior-mean (ours): the
+    highest posterior mean of the GP fitted to every evaluation, among the evaluated
+    policies. With one noisy episode per policy, the highest of many near-equal η̂ is the
+    luckiest episode more than the best policy (the winner's curse); the posterior mean
+    weighs each episode against its neighbours' through the kernel and the fitted noise. The
+    search is unchanged (expected improvement still improves on the highest η̂); each pick
+    is made at the next refit, and once after the last evaluation (one more fit)."""
     q: int = 1
     """Policies proposed per BO iteration and rolled out together (ours; thesis: 1).
 
@@ -160,6 +170,10 @@ class BOSettings:
             raise ValueError(f"bbk_gram must be 'importance' or 'own', got {self.bbk_gram!r}")
         if self.bbk_states not in ("own", "pooled"):
             raise ValueError(f"bbk_states must be 'own' or 'pooled', got {self.bbk_states!r}")
+        if self.recommend not in ("observed", "posterior-mean"):
+            raise ValueError(
+                f"recommend must be 'observed' or 'posterior-mean', got {self.recommend!r}"
+            )
         if self.alpha_mode not in ("fixed", "median", "fitted"):
             raise ValueError(
                 f"alpha_mode must be 'fixed', 'median' or 'fitted', got {self.alpha_mode!r}"
@@ -242,7 +256,10 @@ def bayesian_optimisation(
     thetas = rng.uniform(-1.0, 1.0, size=(count, dim))
     trajectories = [problem.run_policies(thetas, rng)]
     values = trajectories[0].mean_returns(problem.gamma)
-    yield from incumbent.observe(thetas, values)
+    observed = settings.recommend == "observed"
+    if observed:
+        yield from incumbent.observe(thetas, values)
+    pending = 0 if observed else count  # evaluated policies not yet counted by ``incumbent``
     bank = TrajectoryBank.from_trajectories(trajectories[0], problem.core.features)
     # Seeds of the GP fits' random restarts (torch draws, see fit_return_gp). A spawned child
     # leaves ``rng``'s own stream untouched: every other draw is as before.
@@ -250,7 +267,8 @@ def bayesian_optimisation(
     # (record, row) behind each evaluated policy, in bank order (fantasies copy their states).
     sources: list[tuple[Trajectories, int]] = [(trajectories[0], i) for i in range(count)]
 
-    while incumbent.remaining() > 0 and len(thetas) < settings.max_policies:
+    def fit() -> tuple[SingleTaskGP, ModelBasedMean | None]:
+        """The return GP (and MBOA's mean) fitted to every evaluated policy."""
         train_x = torch.as_tensor(thetas, dtype=torch.float64)
         train_y = torch.as_tensor(values, dtype=torch.float64)[:, None]
         if behaviour_kernel:
@@ -286,10 +304,31 @@ def bayesian_optimisation(
         model = fit_return_gp(
             return_gp(train_x, train_y, kernel, mean), seed=int(fit_seeds.integers(2**63 - 1))
         )
+        return model, mean
+
+    def recommended(
+        model: SingleTaskGP, count: int, info: dict[str, float]
+    ) -> Iterator[Checkpoint]:
+        """Checkpoints of ``count`` evaluated policies, recommending the evaluated θ of
+        highest posterior mean under ``model``."""
+        with torch.no_grad():
+            mu = model.posterior(torch.as_tensor(thetas, dtype=torch.float64)).mean
+        best = int(torch.argmax(mu.reshape(-1)))
+        for checkpoint in incumbent.keep(count, thetas[best], float(mu.reshape(-1)[best])):
+            yield Checkpoint(
+                checkpoint.episodes, checkpoint.controller, {**(checkpoint.info or {}), **info}
+            )
+
+    while incumbent.remaining() > pending and len(thetas) < settings.max_policies:
+        model, mean = fit()
         beta = mean.beta if mean is not None else None
+        info = {"beta": beta} if beta is not None else {}
+        if pending:
+            yield from recommended(model, pending, info)
+            pending = 0
         count = min(settings.q, incumbent.remaining(), settings.max_policies - len(thetas))
         if count == 1:
-            best = float(train_y.max())
+            best = float(values.max())
             acq = _expected_improvement(settings)(model, best_f=best)
             theta, _ = maximize_acquisition(
                 acq, dim, settings.acq, rng, differentiable=not model_based, starts=thetas
@@ -307,7 +346,10 @@ def bayesian_optimisation(
                     torch.Size([settings.q_mc_samples]), seed=int(rng.integers(2**31 - 1))
                 )
                 q_acq = qLogNoisyExpectedImprovement(
-                    model, X_baseline=train_x, sampler=sampler, prune_baseline=False
+                    model,
+                    X_baseline=torch.as_tensor(thetas, dtype=torch.float64),
+                    sampler=sampler,
+                    prune_baseline=False,
                 )
             batch, _ = maximize_batch_acquisition(
                 q_acq, dim, count, settings.acq, rng, differentiable=not model_based
@@ -319,11 +361,16 @@ def bayesian_optimisation(
         trajectories.append(new)
         sources.extend((new, i) for i in range(len(batch)))
         bank.append(new, problem.core.features)
-        info = {"beta": beta} if beta is not None else {}
+        if not observed:
+            pending = len(batch)
+            continue
         for checkpoint in incumbent.observe(batch, value):
             yield Checkpoint(
                 checkpoint.episodes, checkpoint.controller, {**(checkpoint.info or {}), **info}
             )
+    if pending:  # recommend among every evaluated policy, the last included
+        model, mean = fit()
+        yield from recommended(model, pending, {"beta": mean.beta} if mean is not None else {})
 
 
 def _expected_improvement(

@@ -111,6 +111,16 @@ class Incumbent:
             controller = parametric_controller(self.problem.policy, self.theta, self.problem.core)
             yield Checkpoint(self.episodes, controller, {"incumbent_estimate": self.value})
 
+    def keep(self, count: int, theta: FloatArray, estimate: float) -> Iterator[Checkpoint]:
+        """Count ``count`` more evaluated candidates and recommend ``theta``, which the
+        caller chose by its own rule (e.g. BO's highest posterior mean), its return estimated
+        at ``estimate``; one checkpoint per candidate, as :meth:`observe` yields."""
+        self.theta, self.value = np.array(theta, dtype=float), float(estimate)
+        controller = parametric_controller(self.problem.policy, self.theta, self.problem.core)
+        for _ in range(count):
+            self.episodes += self.problem.episodes_per_policy
+            yield Checkpoint(self.episodes, controller, {"incumbent_estimate": self.value})
+
     def remaining(self) -> int:
         """Candidates that still fit in the episode budget."""
         return (self.problem.episodes - self.episodes) // self.problem.episodes_per_policy
