@@ -9,7 +9,7 @@ evaluated policy of highest posterior mean instead. The choice does not change t
 
 Each scenario runs one full cell's search (a figure's settings, seed 0, the given run) with
 ``recommend="posterior-mean"``, records every evaluated policy and its return, and then
-values both picks on ``EVAL_EPISODES`` fresh episodes (one seeded stream per pick). It
+values both picks on the same ``EVAL_EPISODES`` seeded fresh episodes. It
 prints per scenario: each pick's index among the evaluated policies, its estimate (the
 observed return, or the posterior mean), its fresh-episode mean with the standard error,
 and the search's wall time with the load average.
@@ -17,6 +17,8 @@ and the search's wall time with the load average.
 - ``mountain-car-both``: fig5.4's MBOA-hand, run 0, ``bo.acq.cma_start=both``, where the
   committed cell's final (−131.9) fell below the ``random`` start's (−123.9);
 - ``mountain-car``: the same cell under the default ``cma_start=random``;
+- ``mountain-car-both-run1``, ``mountain-car-run1``: run 1 of each (committed finals −149.7
+  under ``both``, −124.7 under ``random``);
 - ``cartpole-both``: fig5.6's MBOA, run 1, ``cma_start=both``.
 
 Run: ``.venv/bin/python benchmarks/bench_recommend.py [scenario ...]`` (or ``make bench``;
@@ -38,6 +40,8 @@ import torch
 SCENARIOS: dict[str, tuple[str, str, int, str]] = {
     "mountain-car-both": ("fig5.4", "mboa-hand", 0, "both"),
     "mountain-car": ("fig5.4", "mboa-hand", 0, "random"),
+    "mountain-car-both-run1": ("fig5.4", "mboa-hand", 1, "both"),
+    "mountain-car-run1": ("fig5.4", "mboa-hand", 1, "random"),
     "cartpole-both": ("fig5.6", "mboa", 1, "both"),
 }
 #: Fresh episodes each pick is valued on.
@@ -88,14 +92,14 @@ def picks(scenario: str) -> dict[str, Any]:
     mean_pick = next(i for i, theta in enumerate(thetas) if np.array_equal(theta, kept[-1]))
     core = problem.core.core  # the ExperienceRecorder's own core: fresh episodes
     out: dict[str, Any] = {"wall": wall, "policies": len(thetas)}
-    for name, index, estimate, seed in (
-        ("observed", observed, float(returns[observed]), 1),
-        ("posterior-mean", mean_pick, float(last.info["incumbent_estimate"]), 2),
+    for name, index, estimate in (
+        ("observed", observed, float(returns[observed])),
+        ("posterior-mean", mean_pick, float(last.info["incumbent_estimate"])),
     ):
         controller = parametric_controller(problem.policy, thetas[index], core)
-        values = [
+        values = [  # common random numbers: one pick, one value
             evaluate(core, controller, 1, rng, problem.max_steps, problem.gamma)
-            for rng in np.random.default_rng([seed, run]).spawn(EVAL_EPISODES)
+            for rng in np.random.default_rng(run).spawn(EVAL_EPISODES)
         ]
         error = float(np.std(values, ddof=1) / np.sqrt(len(values)))
         out[name] = (index, estimate, float(np.mean(values)), error)

@@ -84,8 +84,9 @@ class AcquisitionSettings:
     start's choices scored higher, 8 more episodes failing. Which single start wins depends
     on the domain. In benchmarks/bench_cma_start.py both matched best on the cart-pole and
     beat random on that mountain car run (goal every episode from the 3rd), at 1.7-3.4x
-    random's time. In paired full cells it solved the cart-pole as best does, but its final
-    mountain car returns were lower than random's in 4 of 4 MBOA cells, so the default
+    random's time. In paired full cells it solved the cart-pole as best does; on mountain
+    car its kept policies returned −133.5 and −145.1 over 200 fresh episodes against
+    random's −136.2 and −134.6 (MBOA-hand runs 0, 1), not better at the end, so the default
     stays (docs/decisions.md)."""
 
     def __post_init__(self) -> None:

@@ -18,7 +18,8 @@ time, each chosen θ fantasised before the next: its return believed at the post
 nearest evaluated policy with the actions redrawn from π_θ (docs/decisions.md).
 
 The recommended policy is the incumbent, the evaluated θ with the highest η̂ — the
-thesis's η_max point that expected improvement is measured against.
+thesis's η_max point that expected improvement is measured against — or, under
+``recommend="posterior-mean"`` (ours), the evaluated θ with the highest posterior mean.
 """
 
 from __future__ import annotations
