@@ -26,7 +26,6 @@ Run: ``.venv/bin/python benchmarks/bench_cma_start.py [cartpole|mountain-car ...
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import sys
 import time
@@ -34,6 +33,8 @@ from typing import Any
 
 import numpy as np
 import torch
+
+from _figure_cell import check_scenarios, figure_cell
 
 #: scenario: (the figure whose settings it runs, the algorithm, run, episodes logged)
 SCENARIOS: dict[str, tuple[str, str, int, int]] = {
@@ -48,18 +49,13 @@ def mboa_log(
     """(chosen log EI, best log EI at the evaluated policies) per iteration, every return
     obtained, the wall time and the figure's solved return, for the first episodes of
     ``scenario`` under ``cma_start``."""
-    from bayesrl.experiments import policy_search, registry
-    from bayesrl.experiments.base import apply_settings
-    from bayesrl.experiments.runner import cell_rng, one_blas_thread
+    from bayesrl.experiments.runner import one_blas_thread
     from bayesrl.policies import bo
 
     figure, algorithm, run, episodes = SCENARIOS[scenario]
-    config = apply_settings(policy_search.PolicySearchConfig(), registry.figures()[figure].settings)
-    acq_settings = dataclasses.replace(config.bo.acq, cma_start=cma_start)
-    settings = dataclasses.replace(config.bo, acq=acq_settings)
-    learn_rng, _ = cell_rng(0, run).spawn(2)  # as run_cell draws it
-    learner = policy_search.LEARNERS[algorithm][0]
-    problem = policy_search.make_problem(config)
+    config, learner, settings, problem, learn_rng = figure_cell(
+        figure, algorithm, run, {"bo.acq.cma_start": cma_start}
+    )
     scores: list[tuple[float, float]] = []
     real = bo.maximize_acquisition
 
@@ -84,9 +80,7 @@ def mboa_log(
 
 
 def main(scenarios: list[str]) -> None:
-    unknown = [name for name in scenarios if name not in SCENARIOS]
-    if unknown:
-        raise SystemExit(f"unknown scenarios {unknown}; expected some of {sorted(SCENARIOS)}")
+    check_scenarios(scenarios, SCENARIOS)
     torch.set_num_threads(1)
     for scenario in scenarios:
         walls = {}

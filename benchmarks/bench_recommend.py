@@ -27,7 +27,6 @@ one process; each scenario is one cell's search, 5–20 min).
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import sys
 import time
@@ -35,6 +34,8 @@ from typing import Any
 
 import numpy as np
 import torch
+
+from _figure_cell import check_scenarios, figure_cell
 
 #: scenario: (figure, algorithm, run, cma_start)
 SCENARIOS: dict[str, tuple[str, str, int, str]] = {
@@ -51,19 +52,14 @@ EVAL_EPISODES = 200
 def picks(scenario: str) -> dict[str, Any]:
     """The two picks of one search: index, estimate, fresh mean and its standard error."""
     from bayesrl.envs.rollout import evaluate
-    from bayesrl.experiments import policy_search, registry
-    from bayesrl.experiments.base import apply_settings
-    from bayesrl.experiments.runner import cell_rng, one_blas_thread
+    from bayesrl.experiments.runner import one_blas_thread
     from bayesrl.models.policy import parametric_controller
     from bayesrl.policies import learners
 
     figure, algorithm, run, cma_start = SCENARIOS[scenario]
-    config = apply_settings(policy_search.PolicySearchConfig(), registry.figures()[figure].settings)
-    acq = dataclasses.replace(config.bo.acq, cma_start=cma_start)
-    settings = dataclasses.replace(config.bo, acq=acq, recommend="posterior-mean")
-    learn_rng, _ = cell_rng(0, run).spawn(2)  # as run_cell draws it
-    learner = policy_search.LEARNERS[algorithm][0]
-    problem = policy_search.make_problem(config)
+    _, learner, settings, problem, learn_rng = figure_cell(
+        figure, algorithm, run, {"bo.acq.cma_start": cma_start, "bo.recommend": "posterior-mean"}
+    )
     evaluated: list[np.ndarray] = []
     kept: list[np.ndarray] = []
     real_run, real_keep = problem.run_policies, learners.Incumbent.keep
@@ -107,9 +103,7 @@ def picks(scenario: str) -> dict[str, Any]:
 
 
 def main(scenarios: list[str]) -> None:
-    unknown = [name for name in scenarios if name not in SCENARIOS]
-    if unknown:
-        raise SystemExit(f"unknown scenarios {unknown}; expected some of {sorted(SCENARIOS)}")
+    check_scenarios(scenarios, SCENARIOS)
     torch.set_num_threads(1)
     for scenario in scenarios:
         result = picks(scenario)

@@ -86,6 +86,19 @@ def _recorded_fits(monkeypatch: pytest.MonkeyPatch) -> list[Any]:
     return fitted
 
 
+def _recorded_runs(monkeypatch: pytest.MonkeyPatch) -> list[tuple[np.ndarray, Any]]:
+    """Every batch of policies the search rolls out and its trajectories, in order."""
+    runs: list[tuple[np.ndarray, Any]] = []
+    real_run = PolicySearchProblem.run_policies
+
+    def recording_run(self: PolicySearchProblem, thetas: np.ndarray, rng: Any) -> Any:
+        runs.append((np.array(thetas), real_run(self, thetas, rng)))
+        return runs[-1][1]
+
+    monkeypatch.setattr(PolicySearchProblem, "run_policies", recording_run)
+    return runs
+
+
 def _observed_returns(model: Any) -> torch.Tensor:
     """The GP's training returns in raw units (its targets are standardised)."""
     return model.outcome_transform.untransform(model.train_targets[:, None])[0].squeeze(-1)
@@ -212,18 +225,12 @@ def test_q_batches_are_distinct_policies_in_the_box(
     episodes left, each rolled out as one batch; checkpoints count every episode."""
     core = CartPoleCore(max_steps=50)
     problem = PolicySearchProblem(core, policy_for(core), episodes=7)
-    batches: list[np.ndarray] = []
-    real_run = PolicySearchProblem.run_policies
-
-    def recording_run(self: PolicySearchProblem, thetas: np.ndarray, rng: Any) -> Any:
-        batches.append(np.array(thetas))
-        return real_run(self, thetas, rng)
-
-    monkeypatch.setattr(PolicySearchProblem, "run_policies", recording_run)
+    runs = _recorded_runs(monkeypatch)
     fast = AcquisitionSettings(restarts=2, raw_samples=32, lbfgs_maxiter=30, cma_generations=8)
     settings = BOSettings(q=4, rollouts=2, acq=fast)
     checkpoints = list(learner(problem, settings, np.random.default_rng(3)))
     assert [c.episodes for c in checkpoints] == list(range(1, 8))
+    batches = [thetas for thetas, _ in runs]
     assert [len(b) for b in batches] == [1, 4, 2]
     for batch in batches[1:]:
         assert np.all(np.abs(batch) <= 1.0)
@@ -398,24 +405,16 @@ def _noisy_search(
     """BOA on NoisyOneShotCore (``initial`` random policies first): checkpoints, evaluated θ,
     their returns and the fitted GPs."""
     fitted = _recorded_fits(monkeypatch)
-    evaluated: list[np.ndarray] = []
-    returns: list[np.ndarray] = []
-    real_run = PolicySearchProblem.run_policies
-
-    def recording_run(self: PolicySearchProblem, thetas: np.ndarray, rng: Any) -> Any:
-        out = real_run(self, thetas, rng)
-        evaluated.append(np.array(thetas))
-        returns.append(out.mean_returns(self.gamma))
-        return out
-
-    monkeypatch.setattr(PolicySearchProblem, "run_policies", recording_run)
+    runs = _recorded_runs(monkeypatch)
     policy = LinearGaussianPolicy(n_features=1, action_dim=2, noise_std=1e-3, low=-1.0, high=1.0)
     problem = PolicySearchProblem(NoisyOneShotCore(), policy, episodes=episodes)
     fast = AcquisitionSettings(restarts=2, raw_samples=64, lbfgs_maxiter=30)
     settings = BOSettings(initial_policies=initial, rho=4.0, recommend=recommend, acq=fast)  # type: ignore[arg-type]
     checkpoints = list(boa(problem, settings, np.random.default_rng(seed)))
     monkeypatch.undo()
-    return checkpoints, np.vstack(evaluated), np.concatenate(returns), fitted
+    thetas = np.vstack([batch for batch, _ in runs])
+    returns = np.concatenate([out.mean_returns(problem.gamma) for _, out in runs])
+    return checkpoints, thetas, returns, fitted
 
 
 def _kept_theta(checkpoint: Any) -> np.ndarray:

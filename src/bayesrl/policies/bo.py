@@ -313,9 +313,9 @@ def bayesian_optimisation(
         """Checkpoints of ``count`` evaluated policies, recommending the evaluated θ of
         highest posterior mean under ``model``."""
         with torch.no_grad():
-            mu = model.posterior(torch.as_tensor(thetas, dtype=torch.float64)).mean
-        best = int(torch.argmax(mu.reshape(-1)))
-        for checkpoint in incumbent.keep(count, thetas[best], float(mu.reshape(-1)[best])):
+            mu = model.posterior(torch.as_tensor(thetas, dtype=torch.float64)).mean.reshape(-1)
+        best = int(torch.argmax(mu))
+        for checkpoint in incumbent.keep(count, thetas[best], float(mu[best])):
             yield Checkpoint(
                 checkpoint.episodes, checkpoint.controller, {**(checkpoint.info or {}), **info}
             )
