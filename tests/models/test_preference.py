@@ -220,6 +220,48 @@ def test_compiled_bank_gradient_with_two_actions() -> None:
     np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-7)
 
 
+@pytest.mark.parametrize("n_actions", [2, 3])
+def test_compiled_bank_gradient_on_long_trajectories(n_actions: int) -> None:
+    """A trajectory's log-partitions are summed as the logarithm of their product: over
+    2000 steps of near-uniform logits the product is near 2**2000 or 3**2000, beyond
+    float64, so the loop must fold it into the sum as it goes. Against numpy's per-step
+    logsumexp and finite differences."""
+    policy = SoftmaxPolicy(n_features=2, n_actions=n_actions)
+    rng = np.random.default_rng(10)
+    q, n, k = 2, 3, 2000
+    phi = np.zeros((q, n, k, 2))
+    phi[..., 0] = 1.0  # θ with equal blocks gives every action the same logit
+    phi[0, 0, : k // 2, 1] = rng.normal(size=k // 2)
+    actions = rng.integers(0, n_actions, size=(q, n, k))
+    mask = np.ones((q, n, k), dtype=bool)
+    mask[1, 2, 1500:] = False
+    bank = PreferenceBank(
+        phi=phi,
+        actions=actions,
+        mask=mask,
+        log_proposal=-np.log(n_actions) * mask.sum(axis=-1) + rng.normal(size=(q, n)),
+        dist_i=rng.uniform(0, 10, size=(q, n)),
+        dist_j=rng.uniform(0, 10, size=(q, n)),
+        y=np.array([1, 0]),
+        action_stats=bank_action_statistics(policy, phi, actions, mask),
+    )
+    theta = np.tile([0.3, 0.0], n_actions) + 0.01 * rng.normal(size=2 * n_actions)
+    ll, grad = bank_log_likelihood_and_gradient(theta, pack_bank(bank, policy))
+    assert np.isfinite(ll) and np.all(np.isfinite(grad))
+    assert ll == pytest.approx(log_likelihood(theta, bank, policy).sum(), rel=1e-9)
+    packed = pack_bank(bank, policy)
+    eps = 1e-6
+    fd = [
+        (
+            bank_log_likelihood_and_gradient(theta + eps * e, packed)[0]
+            - bank_log_likelihood_and_gradient(theta - eps * e, packed)[0]
+        )
+        / (2 * eps)
+        for e in np.eye(policy.dim)
+    ]
+    np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-7)
+
+
 def test_model_rejects_bad_input() -> None:
     bank = random_bank(np.random.default_rng(5))
     with pytest.raises(ValueError, match="SoftmaxPolicy"):

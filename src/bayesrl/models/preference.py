@@ -442,7 +442,6 @@ class PackedBank:
         phi: ``M x F`` features of the M real bank steps (C order, trajectory r's steps
             at rows ``offsets[r]:offsets[r + 1]``).
         offsets: ``Q·N + 1`` where each trajectory's steps start.
-        step_trajectory: ``M`` the trajectory r = q·N + n of each step.
         stats: ``(Q·N) x d`` G′.
         log_proposal, gap: ``Q x N`` log q(ξ*_n) and f(ξ_j, ξ*_n) − f(ξ_i, ξ*_n).
         sign: ``Q`` (2y − 1)/σ_r.
@@ -451,7 +450,6 @@ class PackedBank:
 
     phi: FloatArray
     offsets: NDArray[np.int64]
-    step_trajectory: NDArray[np.int64]
     stats: FloatArray
     log_proposal: FloatArray
     gap: FloatArray
@@ -470,7 +468,6 @@ def pack_bank(bank: PreferenceBank, policy: SoftmaxPolicy, sigma_r: float = SIGM
     return PackedBank(
         phi=np.ascontiguousarray(phi[mask]),
         offsets=np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64),
-        step_trajectory=np.repeat(np.arange(q * n, dtype=np.int64), lengths),
         stats=np.ascontiguousarray(stats),
         log_proposal=np.ascontiguousarray(bank.log_proposal, dtype=np.float64),
         gap=np.ascontiguousarray(bank.dist_j - bank.dist_i, dtype=np.float64),
@@ -486,10 +483,14 @@ def _bank_weights(
     """(D_j − D_i per query, the weights w̃ ``Q x N``) from the steps' contrast logits.
 
     ``logits`` ``M x (A−1)`` are v_b · φ(s_t); ``linear`` ``Q·N`` is G′ · θ. Fills ``probs``
-    with π_b(s_t), b ≥ 1, which the gradient needs. One pass over the steps: per step one
-    exponential and one logarithm per contrast (the max-shifted log-partition
-    log(1 + Σ_b e^{s_b}); log(1 + x) rather than log1p, whose extra accuracy for tiny x
-    is below what a sum over the bank can resolve, at twice the cost).
+    with π_b(s_t), b ≥ 1, which the gradient needs. One pass over the steps, per step one
+    exponential per contrast and one reciprocal: the log-partition log(1 + Σ_b e^{s_b}) is
+    max-shifted, top + log(e^{−top} + Σ_b e^{s_b − top}), whose largest term is 1 and
+    needs no exponential, and the logarithms of a
+    trajectory's partitions are taken once, of their product (each factor lies in
+    [1, A], and the product is folded into the sum before it passes 1e200, so it never
+    overflows). The two-action case has no data-dependent branch (a select, not a jump):
+    the logits' signs are what a branch predictor cannot learn.
     """
     q, n = log_proposal.shape
     c = logits.shape[1]
@@ -500,45 +501,65 @@ def _bank_weights(
         for nn in range(n):
             r = qq * n + nn
             acc = linear[r]
-            for m in range(offsets[r], offsets[r + 1]):
-                if c == 1:
+            prod = 1.0
+            if c == 1:
+                for m in range(offsets[r], offsets[r + 1]):
                     s = logits[m, 0]
-                    if s > 0.0:
-                        e = math.exp(-s)
-                        acc -= s + math.log(1.0 + e)
-                        probs[m, 0] = 1.0 / (1.0 + e)
-                    else:
-                        e = math.exp(s)
-                        acc -= math.log(1.0 + e)
-                        probs[m, 0] = e / (1.0 + e)
-                    continue
-                top = 0.0
-                for b in range(c):
-                    if logits[m, b] > top:
-                        top = logits[m, b]
-                tot = math.exp(-top)
-                for b in range(c):
-                    e = math.exp(logits[m, b] - top)
-                    probs[m, b] = e
-                    tot += e
-                for b in range(c):
-                    probs[m, b] /= tot
-                acc -= top + math.log(tot)
+                    a = abs(s)
+                    e = math.exp(-a)
+                    t = 1.0 + e
+                    acc -= 0.5 * (s + a)  # max(s, 0)
+                    probs[m, 0] = (e if s <= 0.0 else 1.0) / t
+                    prod *= t
+                    if prod > 1e200:
+                        acc -= math.log(prod)
+                        prod = 1.0
+            else:
+                for m in range(offsets[r], offsets[r + 1]):
+                    top, arg = 0.0, -1  # the largest of action 0's 0 and the contrasts
+                    for b in range(c):
+                        if logits[m, b] > top:
+                            top, arg = logits[m, b], b
+                    tot = 1.0 if arg < 0 else math.exp(-top)
+                    for b in range(c):
+                        e = 1.0 if b == arg else math.exp(logits[m, b] - top)
+                        probs[m, b] = e
+                        tot += e
+                    inv = 1.0 / tot
+                    for b in range(c):
+                        probs[m, b] *= inv
+                    acc -= top
+                    prod *= tot
+                    if prod > 1e200:
+                        acc -= math.log(prod)
+                        prod = 1.0
+            acc -= math.log(prod)
             lw = acc - log_proposal[qq, nn]
             w[qq, nn] = lw
-            if lw > top_w:
-                top_w = lw
+            top_w = max(top_w, lw)
         tot_w = 0.0
         for nn in range(n):
             e = math.exp(w[qq, nn] - top_w)
             w[qq, nn] = e
             tot_w += e
+        inv = 1.0 / tot_w
         s = 0.0
         for nn in range(n):
-            w[qq, nn] /= tot_w
+            w[qq, nn] *= inv
             s += w[qq, nn] * gap[qq, nn]
         dd[qq] = s
     return dd, w
+
+
+@numba.njit(cache=True, nogil=True)
+def _scale_steps(probs: Any, offsets: Any, per_trajectory: Any) -> None:
+    """``probs[m] *= per_trajectory[r]`` for every step m of trajectory r, in place."""
+    c = probs.shape[1]
+    for r in range(len(offsets) - 1):
+        coef = per_trajectory[r]
+        for m in range(offsets[r], offsets[r + 1]):
+            for b in range(c):
+                probs[m, b] *= coef
 
 
 def bank_log_likelihood_and_gradient(
@@ -573,7 +594,7 @@ def bank_log_likelihood_and_gradient(
     # taken from action b's) to θ: two matrix products over the steps.
     per_trajectory = (g[:, None] * w * (packed.gap - dd[:, None])).reshape(-1)
     grad = per_trajectory @ packed.stats
-    probs *= per_trajectory[packed.step_trajectory, None]
+    _scale_steps(probs, packed.offsets, per_trajectory)
     expected = probs.T @ packed.phi  # (A − 1) x F
     grad[f:] -= expected.reshape(-1)
     grad[:f] += expected.sum(axis=0)
