@@ -484,13 +484,12 @@ def _bank_weights(
 
     ``logits`` ``M x (A−1)`` are v_b · φ(s_t); ``linear`` ``Q·N`` is G′ · θ. Fills ``probs``
     with π_b(s_t), b ≥ 1, which the gradient needs. One pass over the steps, per step one
-    exponential per contrast and one reciprocal: the log-partition log(1 + Σ_b e^{s_b}) is
-    max-shifted, top + log(e^{−top} + Σ_b e^{s_b − top}), whose largest term is 1 and
-    needs no exponential, and the logarithms of a
-    trajectory's partitions are taken once, of their product (each factor lies in
-    [1, A], and the product is folded into the sum before it passes 1e200, so it never
-    overflows). The two-action case has no data-dependent branch (a select, not a jump):
-    the logits' signs are what a branch predictor cannot learn.
+    exponential per contrast and one reciprocal. The log-partition log(1 + Σ_b e^{s_b}) is
+    max-shifted, top + log(e^{−top} + Σ_b e^{s_b − top}), whose largest term is 1 and needs
+    no exponential; the logarithms of a trajectory's partitions are taken once, of their
+    product (each factor lies in [1, A], and the product is folded into the sum before it
+    passes 1e200, so it never overflows). The two-action case has no data-dependent branch
+    (selects, not jumps): the logits' signs are what a branch predictor cannot learn.
     """
     q, n = log_proposal.shape
     c = logits.shape[1]
@@ -508,7 +507,7 @@ def _bank_weights(
                     a = abs(s)
                     e = math.exp(-a)
                     t = 1.0 + e
-                    acc -= 0.5 * (s + a)  # max(s, 0)
+                    acc -= max(s, 0.0)
                     probs[m, 0] = (e if s <= 0.0 else 1.0) / t
                     prod *= t
                     if prod > 1e200:
