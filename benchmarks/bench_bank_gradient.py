@@ -20,7 +20,6 @@ load average.
 
 from __future__ import annotations
 
-import os
 import time
 from collections.abc import Callable
 from typing import Any
@@ -37,7 +36,7 @@ from bayesrl.models.preference import (
     preference_model,
 )
 from bayesrl.policies.preference.domains import make_domain
-from bench_preference import answered
+from bench_preference import answered, load
 
 CASES = (
     ("mountain-car", 50),
@@ -47,10 +46,6 @@ CASES = (
     ("cartpole", 50),
 )
 BAR = 3.0
-
-
-def load() -> str:
-    return "load " + "/".join(f"{x:.1f}" for x in os.getloadavg())
 
 
 def per_call(fn: Callable[[], Any], seconds: float = 2.0) -> float:

@@ -9,6 +9,7 @@ from scipy import special
 
 from bayesrl.models.policy import LinearGaussianPolicy, SoftmaxPolicy
 from bayesrl.models.preference import (
+    PackedBank,
     PreferenceBank,
     bank_action_statistics,
     bank_log_density,
@@ -186,6 +187,20 @@ def test_compiled_bank_gradient_is_the_pymc_models_log_likelihood_and_gradient(
     np.testing.assert_allclose(grad, grad0, rtol=1e-10)
 
 
+def _central_differences(theta: np.ndarray, packed: PackedBank, eps: float = 1e-6) -> np.ndarray:
+    """The gradient of the compiled bank log-likelihood by central differences."""
+    return np.array(
+        [
+            (
+                bank_log_likelihood_and_gradient(theta + eps * e, packed)[0]
+                - bank_log_likelihood_and_gradient(theta - eps * e, packed)[0]
+            )
+            / (2 * eps)
+            for e in np.eye(len(theta))
+        ]
+    )
+
+
 def test_compiled_bank_gradient_with_two_actions() -> None:
     """The one-contrast case (mountain car, cart-pole) against numpy and finite differences."""
     policy = SoftmaxPolicy(n_features=3, n_actions=2)
@@ -208,16 +223,7 @@ def test_compiled_bank_gradient_with_two_actions() -> None:
     theta = rng.normal(size=policy.dim)
     ll, grad = bank_log_likelihood_and_gradient(theta, packed)
     assert ll == pytest.approx(log_likelihood(theta, bank, policy).sum(), rel=1e-10)
-    eps = 1e-6
-    fd = [
-        (
-            bank_log_likelihood_and_gradient(theta + eps * e, packed)[0]
-            - bank_log_likelihood_and_gradient(theta - eps * e, packed)[0]
-        )
-        / (2 * eps)
-        for e in np.eye(policy.dim)
-    ]
-    np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(grad, _central_differences(theta, packed), rtol=1e-5, atol=1e-7)
 
 
 @pytest.mark.parametrize("n_actions", [2, 3])
@@ -246,20 +252,11 @@ def test_compiled_bank_gradient_on_long_trajectories(n_actions: int) -> None:
         action_stats=bank_action_statistics(policy, phi, actions, mask),
     )
     theta = np.tile([0.3, 0.0], n_actions) + 0.01 * rng.normal(size=2 * n_actions)
-    ll, grad = bank_log_likelihood_and_gradient(theta, pack_bank(bank, policy))
+    packed = pack_bank(bank, policy)
+    ll, grad = bank_log_likelihood_and_gradient(theta, packed)
     assert np.isfinite(ll) and np.all(np.isfinite(grad))
     assert ll == pytest.approx(log_likelihood(theta, bank, policy).sum(), rel=1e-9)
-    packed = pack_bank(bank, policy)
-    eps = 1e-6
-    fd = [
-        (
-            bank_log_likelihood_and_gradient(theta + eps * e, packed)[0]
-            - bank_log_likelihood_and_gradient(theta - eps * e, packed)[0]
-        )
-        / (2 * eps)
-        for e in np.eye(policy.dim)
-    ]
-    np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(grad, _central_differences(theta, packed), rtol=1e-5, atol=1e-7)
 
 
 def test_model_rejects_bad_input() -> None:

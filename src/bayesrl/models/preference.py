@@ -567,10 +567,11 @@ def bank_log_likelihood_and_gradient(
     """Σ_q log P(y_q | ξ_i, ξ_j, θ) of :func:`log_likelihood` and its gradient in θ (sec. 6.2.2).
 
     The same function as the PyMC graph of :func:`preference_model` (tested against its
-    compiled log-density and gradient), written as one compiled loop over the bank steps
-    (the log-partitions and the weights) between matrix products (the contrast logits in,
-    the expected features out): at 50 queries of mountain car (8,000 bank steps) it is
-    several times cheaper than PyTensor's graph, and NUTS spends all its time here. The
+    compiled log-density and gradient), written as two compiled loops over the bank steps
+    (the log-partitions and the weights; the action probabilities scaled per trajectory)
+    between matrix products (the contrast logits in, the expected features out): at 50
+    queries of mountain car (8,000 bank steps) it is several times cheaper than PyTensor's
+    graph (``benchmarks/bench_bank_gradient.py``), and NUTS spends all its time here. The
     chain rule: with z_q = (2y − 1)(D_j − D_i)/σ_r, D = Σ_n w̃_n f_n and w̃ = softmax(log P −
     log q), ∂ log Φ(z_q)/∂ log P(ξ*_n | θ) = g_q w̃_n (Δf_n − ΔD_q) with g_q the inverse Mills
     ratio times (2y − 1)/σ_r; ∂ log P/∂θ is G′ minus the policy's expected features.
