@@ -164,6 +164,7 @@ def test_a_partial_cell_of_another_cell_or_unreadable_is_set_aside(tmp_path: Pat
     path = tmp_path / "x.pkl"
     state = CellState(path, {"algorithm": "qbd", "run": 0}, "v1")
     state.save({"n": 3, "theta": np.arange(3.0)})
+    assert path.read_bytes()[:2] == b"\x1f\x8b"  # gzip-compressed
     later = CellState(path, {"algorithm": "qbd", "run": 0}, "v2")
     loaded = later.load()
     assert loaded["n"] == 3 and loaded["theta"].tolist() == [0.0, 1.0, 2.0]
@@ -171,6 +172,11 @@ def test_a_partial_cell_of_another_cell_or_unreadable_is_set_aside(tmp_path: Pat
     with pytest.warns(ResultsWarning, match="belongs to"):
         assert CellState(path, {"algorithm": "qbd", "run": 1}).load() is None
     assert not path.exists() and (tmp_path / "x.pkl.rejected").exists()
+
+    # A save from before compression (a plain pickle) still loads.
+    record = {"format": 1, "key": {"run": 0}, "seconds": 2.0, "resumes": 0, "payload": [7]}
+    path.write_bytes(pickle.dumps(record))
+    assert CellState(path, {"run": 0}).load() == [7]
 
     class RunsCode:  # what a hostile pickle does: call a global on load
         def __reduce__(self) -> tuple:

@@ -134,3 +134,74 @@ def test_figures_are_registered() -> None:
     assert [f.id for f in FIGURES] == ["fig4.5", "fig4.6", "fig4.7", "fig4.8"]
     assert get_figure("fig4.5").settings["prior"] == "expert:1"
     assert get_figure("fig4.8").settings["prior"] == "bps:1"
+
+
+def test_a_killed_bps_cell_resumes_from_its_last_inference_to_the_same_numbers(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Killed in an inference, a BPS cell leaves partial/<cell>.pkl with its state after the
+    inference before; the next run goes on from it. Killed once in the source phase of
+    prior=bps:1 (2 inferences on map 1) and once in the target phase (1 on map 2, so the
+    save is the one before the target's first battle, with the source's posterior in it),
+    the third run stores the cell an uninterrupted run stores: curve, win rate, roles,
+    importance weights and both posteriors."""
+    import arviz as az
+
+    from bayesrl.errors import CellsFailed
+    from bayesrl.experiments.roles import EXPERIMENT
+    from bayesrl.experiments.runner import run_experiment
+    from bayesrl.policies.bps import BayesianPolicySearch
+
+    settings = {"map": 2, "prior": "bps:1", "prior_episodes": 20, "episodes": 10}
+    config = apply_settings(RolesConfig(), {**TINY, **settings})
+    partial = tmp_path / "resumed" / "partial" / "bps__run000.pkl"
+
+    def run(out: Path) -> dict:
+        run_experiment(EXPERIMENT, config, ["bps"], 1, 0, out, quiet=True, log=lambda _: None)
+        return json.loads((out / "cells" / "bps__run000.json").read_text())
+
+    whole = run(tmp_path / "whole")
+    infer, calls = BayesianPolicySearch.infer, []
+
+    def killed_at(n: int) -> None:
+        calls.clear()
+
+        def killed(self: BayesianPolicySearch, *args: object, **kwargs: object) -> object:
+            calls.append(1)
+            if len(calls) == n:
+                raise KeyboardInterrupt("killed")
+            return infer(self, *args, **kwargs)  # type: ignore[arg-type]
+
+        monkeypatch.setattr(BayesianPolicySearch, "infer", killed)
+        with pytest.raises((CellsFailed, KeyboardInterrupt)):
+            run(tmp_path / "resumed")
+        assert (
+            partial.exists() and not (tmp_path / "resumed" / "cells" / "bps__run000.json").exists()
+        )
+
+    killed_at(2)  # in the source phase: saved after the first source inference
+    assert pickle_phase(partial) == "source"
+    killed_at(2)  # resumed: the second source inference, then killed in the target's first
+    assert pickle_phase(partial) == "target"
+    monkeypatch.setattr(BayesianPolicySearch, "infer", infer)
+    resumed = run(tmp_path / "resumed")
+    assert not partial.exists()
+    assert resumed["rows"] == whole["rows"]
+    assert [x for x, _ in whole["rows"]] == [0.0, 10.0]
+    volatile = {"resumes", "code_started"}
+    assert {k: v for k, v in resumed["metrics"].items() if k not in volatile} == {
+        k: v for k, v in whole["metrics"].items() if k not in volatile
+    }
+    assert resumed["metrics"]["resumes"] == 2 and whole["metrics"]["resumes"] == 0
+    assert resumed["posteriors"] == whole["posteriors"] and len(whole["posteriors"]) == 2
+    for name in whole["posteriors"]:
+        a, b = (az.from_netcdf(tmp_path / d / name) for d in ("whole", "resumed"))
+        assert a.posterior.equals(b.posterior), name  # values and coords; not created_at
+
+
+def pickle_phase(path: Path) -> str:
+    """The phase a roles cell's save is in."""
+    import gzip
+    import pickle
+
+    return str(pickle.loads(gzip.decompress(path.read_bytes()))["payload"]["phase"])

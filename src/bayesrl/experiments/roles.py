@@ -27,10 +27,11 @@ the largest term and its battle's shifted return against the best stored one
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import Counter
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import arviz as az
@@ -48,15 +49,18 @@ from bayesrl.envs.battle import (
 from bayesrl.errors import ConfigError
 from bayesrl.experiments.base import (
     CellResult,
+    CellState,
     Experiment,
     Figure,
     headline_entry,
+    idata_from_payload,
+    idata_payload,
     positive_int,
 )
 from bayesrl.experiments.claims import Check, Claim, final, metric, per_run
 from bayesrl.experiments.store import StoredCell
 from bayesrl.inference.role_prior import partition_mode
-from bayesrl.models.role_prior import Structure
+from bayesrl.models.role_prior import Structure, TransferredRoles
 from bayesrl.policies.baselines.olpomdp import OLPOMDPSettings, team_olpomdp_episode
 from bayesrl.policies.bps import (
     ESTIMATORS,
@@ -206,31 +210,205 @@ def _seed(rng: np.random.Generator) -> int:
     return int(rng.integers(2**31))
 
 
+def _iteration_payload(iteration: BPSIteration) -> dict[str, Any]:
+    """A :class:`BPSIteration` for a :class:`~bayesrl.experiments.base.CellState` save."""
+    idata = None if iteration.idata is None else idata_payload(iteration.idata)
+    return {"iteration": dataclasses.replace(iteration, idata=None), "idata": idata}
+
+
+def _iteration_from(payload: Mapping[str, Any] | None) -> BPSIteration | None:
+    if payload is None:
+        return None
+    iteration = payload["iteration"]
+    if not isinstance(iteration, BPSIteration):
+        raise ValueError(f"expected a saved BPSIteration, got {type(iteration).__name__}")
+    idata = None if payload["idata"] is None else idata_from_payload(payload["idata"])
+    return dataclasses.replace(iteration, idata=idata)
+
+
+@dataclass
+class _Phase:
+    """Where a BPS cell is: the search of its current phase (``"source"``: BPS on the
+    source map of ``prior=bps:M``; ``"target"``: the target map), the battles it runs to,
+    the curve so far (target phase), its latest inference, and what the source phase left:
+    metrics, posteriors and the transferred roles."""
+
+    name: str
+    search: BayesianPolicySearch
+    total: int
+    last: BPSIteration | None = None
+    rows: list[tuple[float, float]] = field(default_factory=list)
+    expert_seen: int = 0
+    metrics: dict[str, Any] = field(default_factory=dict)
+    posteriors: dict[str, az.InferenceData] = field(default_factory=dict)
+    transferred: TransferredRoles | None = None
+
+    def save(self, state: CellState | None, rng: np.random.Generator) -> None:
+        """Save everything the cell needs to go on from here, the cell's generator too."""
+        if state is None:
+            return
+        state.save(
+            {
+                "phase": self.name,
+                "rng": rng.bit_generator.state,
+                "search": self.search.state(),
+                "total": self.total,
+                "last": None if self.last is None else _iteration_payload(self.last),
+                "rows": list(self.rows),
+                "expert_seen": self.expert_seen,
+                "metrics": dict(self.metrics),
+                "posteriors": {k: idata_payload(v) for k, v in self.posteriors.items()},
+                "transferred": self.transferred,
+            }
+        )
+
+    def advance(self, progress: bool, state: CellState | None, rng: np.random.Generator) -> None:
+        """Algorithm 6 until ``total`` battles are stored, saving after every inference."""
+
+        def done(iteration: BPSIteration) -> None:
+            self.last = iteration
+            if self.name == "target":
+                self.rows.append(_row(iteration, self.expert_seen))
+            self.save(state, rng)
+
+        self.search.search_until(self.total, progress, done)
+
+
+def _row(iteration: BPSIteration, expert_seen: int) -> tuple[float, float]:
+    return (float(iteration.episodes - expert_seen), iteration.evaluation.mean_return)
+
+
+def _restore_phase(
+    config: RolesConfig, algorithm: str, saved: Mapping[str, Any], rng: np.random.Generator
+) -> _Phase:
+    """The :class:`_Phase` of a cell's save (raises if the save is not one of this cell)."""
+    name = saved["phase"]
+    transferred = saved["transferred"]
+    if name == "source":
+        source = config.source()
+        if algorithm != "bps" or source is None or source[0] != "bps":
+            raise ValueError(f"a source-phase save, but {algorithm} has no BPS source phase")
+        core, settings = BattleCore(source[1]), config.bps_settings()
+    elif name == "target":
+        core, settings = BattleCore(config.map), config.bps_settings(STRUCTURES[algorithm])
+    else:
+        raise ValueError(f"phase {name!r}, expected source or target")
+    if transferred is not None and not isinstance(transferred, TransferredRoles):
+        raise ValueError(f"transferred roles of type {type(transferred).__name__}")
+    search = BayesianPolicySearch(core, settings, transferred if name == "target" else None)
+    search.restore(saved["search"])
+    rng.bit_generator.state = saved["rng"]
+    return _Phase(
+        name,
+        search,
+        int(saved["total"]),
+        _iteration_from(saved["last"]),
+        [(float(x), float(v)) for x, v in saved["rows"]],
+        int(saved["expert_seen"]),
+        dict(saved["metrics"]),
+        {k: idata_from_payload(v) for k, v in saved["posteriors"].items()},
+        transferred,
+    )
+
+
 def _learn_source(
-    config: RolesConfig, kind: str, source_map: int, rng: np.random.Generator, progress: bool
+    config: RolesConfig,
+    kind: str,
+    source_map: int,
+    rng: np.random.Generator,
+    progress: bool,
+    state: CellState | None,
+    resumed: _Phase | None,
 ) -> tuple[BayesianPolicySearch, BPSIteration]:
-    """Roles on the source map: from expert battles, or from BPS's own battles."""
-    core = BattleCore(source_map)
-    search = BayesianPolicySearch(core, config.bps_settings(), seed=_seed(rng))
-    if kind == "expert":
-        theta = expert_theta(core)
-        search.observe(play(core, theta, config.expert_episodes, rng), theta)
-        return search, search.infer()
-    iterations = search.run(config.prior_episodes, progress=progress)
-    return search, iterations[-1]
+    """Roles on the source map: from expert battles, or from BPS's own battles (saved after
+    every inference, and gone on from ``resumed``, a source-phase save)."""
+    if resumed is not None:
+        phase = resumed
+    else:
+        core = BattleCore(source_map)
+        search = BayesianPolicySearch(core, config.bps_settings(), seed=_seed(rng))
+        if kind == "expert":
+            theta = expert_theta(core)
+            search.observe(play(core, theta, config.expert_episodes, rng), theta)
+            return search, search.infer()
+        search.evaluate()  # the score of BPS's starting policy: drawn, as it always was
+        phase = _Phase("source", search, config.prior_episodes)
+    phase.advance(progress, state, rng)
+    assert phase.last is not None  # prior_episodes >= 1: at least one inference
+    return phase.search, phase.last
 
 
 def _bps_cell(
-    config: RolesConfig, algorithm: str, rng: np.random.Generator, progress: bool
+    config: RolesConfig,
+    algorithm: str,
+    rng: np.random.Generator,
+    progress: bool,
+    state: CellState | None = None,
 ) -> CellResult:
+    """One BPS run (bps, bps-fresh, bps-independent, bps-single) on the target map.
+
+    It saves its progress into ``state`` after every inference (and after the source
+    phase) and goes on from a save found there, to the numbers of an uninterrupted cell:
+    the stored battles, the policy, the curve, the latest posterior and every generator are
+    in the save (a fig4.7 cell at the thesis's budget takes about an hour).
+    """
     core = BattleCore(config.map)
+    fresh = rng.bit_generator.state
+    resumed: _Phase | None = None
+    saved = None if state is None else state.load()
+    if saved is not None:
+        assert state is not None
+        try:
+            resumed = _restore_phase(config, algorithm, saved, rng)
+        except Exception as err:  # a save of another version of this code
+            state.reject(f"it cannot be restored ({type(err).__name__}: {err})")
+            rng.bit_generator.state = fresh
+    if resumed is not None and resumed.name == "target":
+        phase = resumed
+    else:
+        phase = _target_phase(config, algorithm, core, rng, progress, state, resumed)
+        phase.save(state, rng)
+    phase.advance(progress, state, rng)
+    search, metrics, posteriors = phase.search, phase.metrics, phase.posteriors
+    final = search.evaluate(config.final_eval_episodes)
+    metrics.update(win_rate=final.win_rate, final_return=final.mean_return)
+    metrics["roles"] = describe_roles(core, search.policy.assignment)
+    metrics["n_roles"] = float(len(set(search.policy.assignment.tolist())))
+    metrics["resumes"] = float(state.resumes if state is not None else 0)
+    last = phase.last
+    if last is not None and last.importance is not None:
+        metrics.update(last.importance.as_metrics("importance_"))
+    if last is not None and last.estimator is not None:
+        metrics["estimator"] = last.estimator
+    if last is not None and last.idata is not None:
+        posteriors["final"] = last.idata
+        if STRUCTURES[algorithm] == "dp":
+            mode, frequency = partition_mode(last.idata)
+            metrics["partition_mode"] = describe_roles(core, mode)
+            metrics["partition_mode_frequency"] = frequency
+    return CellResult(rows=phase.rows, metrics=metrics, posteriors=posteriors)
+
+
+def _target_phase(
+    config: RolesConfig,
+    algorithm: str,
+    core: BattleCore,
+    rng: np.random.Generator,
+    progress: bool,
+    state: CellState | None,
+    resumed: _Phase | None,
+) -> _Phase:
+    """The source phase (if any), then the target map's search up to its first curve
+    point: the starting policy's score, or the policy learnt from the target's expert."""
     posteriors: dict[str, az.InferenceData] = {}
     metrics: dict[str, Any] = {}
     transferred = None
     source = config.source() if algorithm == "bps" else None
     if source is not None:
         kind, source_map = source
-        source_search, source_iteration = _learn_source(config, kind, source_map, rng, progress)
+        source_search, source_iteration = _learn_source(
+            config, kind, source_map, rng, progress, state, resumed
+        )
         transferred = transferred_roles(
             source_iteration.policy, source_search.unit_features, config.frozen_roles
         )
@@ -247,36 +425,28 @@ def _bps_cell(
     search = BayesianPolicySearch(
         core, config.bps_settings(STRUCTURES[algorithm]), transferred, seed=_seed(rng)
     )
-    expert_seen = 0
+    expert_seen, last = 0, None
     if config.prior == "none" and config.expert_episodes > 0:
         metrics["win_rate_before"] = search.evaluate(config.final_eval_episodes).win_rate
         theta = expert_theta(core)
         search.observe(play(core, theta, config.expert_episodes, rng), theta)
         expert_seen = config.expert_episodes
-        iterations = [search.infer()]
+        first = last = search.infer()
         if config.episodes:
-            iterations += search.run(config.episodes, progress=progress)[1:]
+            search.evaluate()  # the start score of the search that follows, as ever drawn
     else:
-        iterations = search.run(config.episodes, progress=progress)
-    rows = [(float(it.episodes - expert_seen), it.evaluation.mean_return) for it in iterations]
-    final = search.evaluate(config.final_eval_episodes)
-    metrics.update(win_rate=final.win_rate, final_return=final.mean_return)
-    metrics["roles"] = describe_roles(core, search.policy.assignment)
-    metrics["n_roles"] = float(len(set(search.policy.assignment.tolist())))
-    weights = next((it.importance for it in reversed(iterations) if it.importance), None)
-    if weights is not None:
-        metrics.update(weights.as_metrics("importance_"))
-    used = next((it.estimator for it in reversed(iterations) if it.estimator), None)
-    if used is not None:
-        metrics["estimator"] = used
-    last = next((it.idata for it in reversed(iterations) if it.idata is not None), None)
-    if last is not None:
-        posteriors["final"] = last
-        if STRUCTURES[algorithm] == "dp":
-            mode, frequency = partition_mode(last)
-            metrics["partition_mode"] = describe_roles(core, mode)
-            metrics["partition_mode_frequency"] = frequency
-    return CellResult(rows=rows, metrics=metrics, posteriors=posteriors)
+        first = BPSIteration(search.experience.n_episodes, search.policy, search.evaluate())
+    return _Phase(
+        "target",
+        search,
+        search.experience.n_episodes + config.episodes,
+        last,
+        [_row(first, expert_seen)],
+        expert_seen,
+        metrics,
+        posteriors,
+        transferred,
+    )
 
 
 def _olpomdp_cell(config: RolesConfig, rng: np.random.Generator, progress: bool) -> CellResult:
@@ -312,11 +482,18 @@ def _reference_cell(config: RolesConfig, algorithm: str, rng: np.random.Generato
 
 
 def run_cell(
-    config: RolesConfig, algorithm: str, rng: np.random.Generator, progress: bool = False
+    config: RolesConfig,
+    algorithm: str,
+    rng: np.random.Generator,
+    progress: bool = False,
+    state: CellState | None = None,
 ) -> CellResult:
-    """One run of ``algorithm`` on the target map: its curve, win rate and roles."""
+    """One run of ``algorithm`` on the target map: its curve, win rate and roles.
+
+    BPS cells save their progress into ``state`` after every inference and go on from a
+    save found there (:func:`_bps_cell`); olpomdp and the reference lines run whole."""
     if algorithm in STRUCTURES:
-        return _bps_cell(config, algorithm, rng, progress)
+        return _bps_cell(config, algorithm, rng, progress, state)
     if algorithm == "olpomdp":
         return _olpomdp_cell(config, rng, progress)
     return _reference_cell(config, algorithm, rng)
@@ -344,6 +521,7 @@ EXPERIMENT = Experiment(
     config_cls=RolesConfig,
     algorithms=ALGORITHMS,
     run_cell=run_cell,
+    resumable=True,
     x_label="battles of experience on the target map",
     value_label="average total reward per battle of the selected policy",
     value_definition=(

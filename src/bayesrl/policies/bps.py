@@ -25,6 +25,7 @@ current policy's roles, so transferred roles are reused unless new ones do bette
 
 from __future__ import annotations
 
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -313,21 +314,82 @@ class BayesianPolicySearch:
         self.history.append(iteration)
         return iteration
 
-    def run(self, episodes: int, progress: bool = False) -> list[BPSIteration]:
-        """Algorithm 6 until ``episodes`` battles of experience have been gathered.
+    def run(
+        self,
+        episodes: int,
+        progress: bool = False,
+        on_iteration: Callable[[BPSIteration], None] | None = None,
+    ) -> list[BPSIteration]:
+        """Algorithm 6 until ``episodes`` more battles of experience have been gathered.
 
         Returns the iterations, the first scoring the starting policy at the experience
-        already stored (0 without expert data).
+        already stored (0 without expert data); ``on_iteration`` as in :meth:`search_until`.
         """
         check_integer("episodes", episodes, minimum=0)
         start = BPSIteration(self.experience.n_episodes, self.policy, self.evaluate())
-        iterations = [start]
-        n = self.settings.episodes_per_iteration
         target = self.experience.n_episodes + episodes
-        with tqdm(total=episodes, disable=not progress, desc="BPS", unit="episode") as bar:
-            while self.experience.n_episodes < target:
-                batch = min(n, target - self.experience.n_episodes)
+        return [start, *self.search_until(target, progress, on_iteration)]
+
+    def search_until(
+        self,
+        total: int,
+        progress: bool = False,
+        on_iteration: Callable[[BPSIteration], None] | None = None,
+    ) -> list[BPSIteration]:
+        """Algorithm 6's loop (act, then infer) until ``total`` battles are stored.
+
+        ``on_iteration(iteration)`` is called after each inference: a checkpoint hook (a
+        run killed after it goes on from :meth:`state` with :meth:`restore` and this method
+        to the numbers of an uninterrupted one). Returns the new iterations only (none if
+        ``total`` battles are stored already).
+        """
+        check_integer("total", total, minimum=0)
+        iterations: list[BPSIteration] = []
+        n = self.settings.episodes_per_iteration
+        left = max(total - self.experience.n_episodes, 0)
+        with tqdm(total=left, disable=not progress, desc="BPS", unit="episode") as bar:
+            while self.experience.n_episodes < total:
+                batch = min(n, total - self.experience.n_episodes)
                 self.act(batch)
                 iterations.append(self.infer())
+                if on_iteration is not None:
+                    on_iteration(iterations[-1])
                 bar.update(batch)
         return iterations
+
+    # -- saving ------------------------------------------------------------------------
+
+    def state(self) -> dict[str, Any]:
+        """Everything :meth:`restore` needs to go on exactly from here: the stored battles
+        with their behaviour policies, the current policy and the generator's state
+        (numpy arrays, builtins and this package's classes: what
+        :class:`~bayesrl.experiments.base.CellState` saves). ``history`` is not in it."""
+        return {
+            "rng": self.rng.bit_generator.state,
+            "experience": self.experience,
+            "own_episodes": self.own_episodes,
+            "policy": self.policy,
+        }
+
+    def restore(self, state: Mapping[str, Any]) -> None:
+        """Go on from a :meth:`state` of a search on the same battle (same units), whose
+        settings and transferred roles this one was built with.
+
+        Raises:
+            ValueError: if ``state`` is not a search state of this battle's units.
+        """
+        experience, policy = state.get("experience"), state.get("policy")
+        if not isinstance(experience, RoleExperience) or not isinstance(policy, SelectedPolicy):
+            raise ValueError(
+                "state must hold a RoleExperience and a SelectedPolicy (a "
+                f"BayesianPolicySearch.state()), got keys {sorted(state)}"
+            )
+        if not np.array_equal(experience.unit_features, self.unit_features):
+            raise ValueError(
+                f"state's units ({experience.unit_features.shape[0]} with other features) are "
+                f"not this battle's ({self.n_units})"
+            )
+        self.rng.bit_generator.state = state["rng"]
+        self.experience = experience
+        self.own_episodes = int(state["own_episodes"])
+        self.policy = policy
