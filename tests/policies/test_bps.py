@@ -150,3 +150,22 @@ def test_bad_settings_are_named():
             BPSSettings(structure="single"),
             transferred_roles(policy, BattleCore(1).unit_features()),
         )
+
+
+def test_a_restored_search_plays_the_battles_the_saved_one_would():
+    """state()/restore() carry the stored battles, the policy and the generator: a search
+    restored from another's state plays the same next battles; a state of another battle's
+    units is refused, naming both."""
+    core = BattleCore(1)
+    saved = BayesianPolicySearch(core, seed=3)
+    saved.act(4)
+    restored, other = BayesianPolicySearch(core, seed=99), BayesianPolicySearch(core, seed=99)
+    restored.restore(saved.state())
+    assert restored.experience.n_episodes == 4 and restored.own_episodes == 4
+    a, b, c = saved.act(3), restored.act(3), other.act(3)
+    np.testing.assert_array_equal(a.returns, b.returns)
+    assert not np.array_equal(a.returns, c.returns)  # the generator is what made them equal
+    with pytest.raises(ValueError, match="not this battle's"):
+        BayesianPolicySearch(BattleCore(2)).restore(saved.state())
+    with pytest.raises(ValueError, match=r"a BayesianPolicySearch\.state\(\)"):
+        restored.restore({"rng": saved.state()["rng"]})
