@@ -9,6 +9,10 @@
    policies (θ = 0 and 0.3, 0.6, 1 × the expert's). The split is printed: model build and
    compilation, sampling, and the cost of one compiled logp + gradient evaluation (the unit
    NUTS pays per leapfrog step). Target: one iteration at 40 battles under 30 s on 2 cores.
+3. The save of a BPS cell (``CellState.save`` of ``BayesianPolicySearch.state()``, what a
+   roles cell writes after every inference) on map 4 with 100 and 400 stored battles of
+   θ = 0: bytes and seconds to save and load, gzip-compressed (the default) against the
+   plain pickle (the baseline, saved in the same run). Target: a 400-battle save under 5 MB.
 
 Timings share the machine with whatever else runs; every line prints the load average.
 The last line is the iteration time at 40 battles.
@@ -19,7 +23,10 @@ Run: ``.venv/bin/python benchmarks/bench_roles.py``.
 from __future__ import annotations
 
 import os
+import pickle
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 import pymc as pm
@@ -104,8 +111,36 @@ def iteration_time(n: int, settings: BPSSettings) -> float:
     return total
 
 
+def save_size(battles: tuple[int, ...] = (100, 400)) -> None:
+    from bayesrl.experiments.base import CellState
+    from bayesrl.policies.bps import BayesianPolicySearch
+
+    search = BayesianPolicySearch(BattleCore(4), seed=0)
+    with tempfile.TemporaryDirectory() as tmp:
+        plain, saved = Path(tmp) / "plain.pkl", Path(tmp) / "cell.pkl"
+        for n in battles:
+            search.act(n - search.experience.n_episodes)
+            t0 = time.perf_counter()
+            plain.write_bytes(pickle.dumps(search.state(), protocol=pickle.HIGHEST_PROTOCOL))
+            plain_seconds = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            CellState(saved, {"battles": n}).save(search.state())
+            save_seconds = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            loaded = CellState(saved, {"battles": n}).load()
+            load_seconds = time.perf_counter() - t0
+            assert loaded is not None and loaded["experience"].n_episodes == n
+            size, baseline = saved.stat().st_size, plain.stat().st_size
+            print(
+                f"BPS save map 4, {n} battles: {size / 1e6:.2f} MB in {save_seconds:.2f} s, "
+                f"loaded in {load_seconds:.2f} s; plain pickle {baseline / 1e6:.2f} MB in "
+                f"{plain_seconds:.2f} s: {baseline / size:.1f}x smaller [{load()}]"
+            )
+
+
 def main() -> None:
     print(f"bench_roles [{load()}], pymc {pm.__version__}")
+    save_size()
     simulation_speed()
     settings = BPSSettings()
     iteration_time(400, settings)
