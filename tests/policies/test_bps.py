@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pytest
 
@@ -160,10 +162,11 @@ def test_a_restored_search_plays_the_battles_the_saved_one_would():
     saved = BayesianPolicySearch(core, seed=3)
     saved.act(4)
     restored, other = BayesianPolicySearch(core, seed=99), BayesianPolicySearch(core, seed=99)
-    restored.restore(saved.state())
+    restored.restore(copy.deepcopy(saved.state()))  # as a save and load would
     assert restored.experience.n_episodes == 4 and restored.own_episodes == 4
     a, b, c = saved.act(3), restored.act(3), other.act(3)
     np.testing.assert_array_equal(a.returns, b.returns)
+    assert saved.experience.n_episodes == restored.experience.n_episodes == 7
     assert not np.array_equal(a.returns, c.returns)  # the generator is what made them equal
     with pytest.raises(ValueError, match="not this battle's"):
         BayesianPolicySearch(BattleCore(2)).restore(saved.state())

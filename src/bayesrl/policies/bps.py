@@ -363,7 +363,9 @@ class BayesianPolicySearch:
         """Everything :meth:`restore` needs to go on exactly from here: the stored battles
         with their behaviour policies, the current policy and the generator's state
         (numpy arrays, builtins and this package's classes: what
-        :class:`~bayesrl.experiments.base.CellState` saves). ``history`` is not in it."""
+        :class:`~bayesrl.experiments.base.CellState` saves). ``history`` is not in it. It
+        holds this search's own objects, not copies: save (pickle) or deep-copy it before
+        this search goes on, or the restored one shares its stored battles."""
         return {
             "rng": self.rng.bit_generator.state,
             "experience": self.experience,
