@@ -10,13 +10,16 @@ import pytest
 
 from bayesrl.errors import ConfigError
 from bayesrl.experiments import registry
-from bayesrl.experiments.base import apply_settings, config_keys
+from bayesrl.experiments.base import apply_settings, config_keys, config_to_dict
 from bayesrl.experiments.preference import (
     EXPERIMENT,
     PreferenceConfig,
     split_algorithm,
 )
 from bayesrl.experiments.runner import run_experiment
+from bayesrl.experiments.store import ResultsStore
+
+REPO = Path(__file__).resolve().parents[2]
 
 
 def test_issue_keys_exist_with_thesis_defaults() -> None:
@@ -49,6 +52,31 @@ def test_bad_settings_raise_config_errors() -> None:
         apply_settings(config, {"n_queries": "5", "eval_every": "10"})
     with pytest.raises(ConfigError, match="unknown algorithm"):
         EXPERIMENT.check_algorithms(["ebc@maze"])
+
+
+def test_ebc_ratio_is_the_thesis_by_default_and_the_committed_figure_continues_under_it() -> None:
+    keys = {k.name: k for k in config_keys(PreferenceConfig)}
+    assert keys["ebc_ratio"].default == "prior" and keys["ebc_ratio"].doc
+    assert EXPERIMENT.added_keys["ebc_ratio"] == "prior"
+    config = apply_settings(EXPERIMENT.default_config(), {"ebc_ratio": "predictive"})
+    assert config.query_settings().ebc_ratio == "predictive"
+    with pytest.raises(ConfigError, match="ebc_ratio"):
+        apply_settings(EXPERIMENT.default_config(), {"ebc_ratio": "posterior"})
+    # results/fig6.1 was begun before the key existed: it continues at the thesis's ratio only.
+    figure = registry.get_figure("fig6.1")
+    store = ResultsStore(REPO / "results" / "fig6.1")
+    for ratio, compatible in (("prior", True), ("predictive", False)):
+        settings = {**figure.settings, "ebc_ratio": ratio}
+        manifest = {
+            "experiment": "preference",
+            "seed": 0,
+            "config": config_to_dict(apply_settings(EXPERIMENT.default_config(), settings)),
+        }
+        if compatible:
+            store.check_compatible(manifest, added_keys=EXPERIMENT.added_keys)
+        else:
+            with pytest.raises(ConfigError, match="ebc_ratio='prior' there, 'predictive' now"):
+                store.check_compatible(manifest, added_keys=EXPERIMENT.added_keys)
 
 
 def test_figures_are_registered_with_both_panels() -> None:

@@ -17,6 +17,7 @@ from bayesrl.policies.preference.expert import AutomatedExpert
 from bayesrl.policies.preference.learning import pairwise_gp_learning
 from bayesrl.policies.preference.queries import (
     QuerySettings,
+    ebc_query,
     expected_belief_change,
     qbd_query,
     qbd_threshold,
@@ -68,6 +69,67 @@ def test_ebc_monte_carlo_estimate_converges_to_brute_force() -> None:
     est = expected_belief_change(p["p1"][s], p["p1"][s0], p["log_lik"][s0])
     np.testing.assert_allclose(est, exact, rtol=0.03)
     assert np.argmax(est) == np.argmax(exact)
+
+
+def test_ebc_predictive_ratio_equals_brute_force_on_a_grid_with_exact_weights() -> None:
+    # P(D)/P(D ∪ y) = 1 / P(y | D): with the exact posterior weights no prior draw is needed.
+    for seed in (0, 5, 9):
+        p = grid_problem(np.random.default_rng(seed))
+        post = p["prior"] * np.exp(p["log_lik"])
+        post /= post.sum()
+        exact = brute_force_ebc(p["prior"], p["log_lik"], p["p1"])
+        np.testing.assert_allclose(
+            expected_belief_change(p["p1"], post_weights=post), exact, rtol=1e-12
+        )
+    with pytest.raises(ValueError, match="together"):
+        expected_belief_change(p["p1"], p["p1"])
+
+
+def test_ebc_predictive_ratio_stays_accurate_where_prior_draws_collapse() -> None:
+    # A posterior concentrated on a few of 5000 grid points, as after many answers: 128 prior
+    # draws rarely hit its mass, so their likelihood weights rest on one or two draws; the
+    # predictive ratio needs only the posterior sample.
+    rng = np.random.default_rng(6)
+    g, c = 5000, 8
+    prior = np.full(g, 1.0 / g)
+    log_lik = rng.normal(0, 6, g)
+    p1 = special.expit(rng.normal(0, 2, (g, c)))
+    post = prior * np.exp(log_lik - log_lik.max())
+    post /= post.sum()
+    exact = brute_force_ebc(prior, log_lik, p1)
+    err_prior, err_pred = [], []
+    for _ in range(50):
+        s = rng.choice(g, 64, p=post)
+        s0 = rng.choice(g, 128, p=prior)
+        est_prior = expected_belief_change(p1[s], p1[s0], log_lik[s0])
+        est_pred = expected_belief_change(p1[s])
+        err_prior.append(np.abs(est_prior - exact).mean() / exact.mean())
+        err_pred.append(np.abs(est_pred - exact).mean() / exact.mean())
+    assert np.mean(err_pred) < 0.15
+    assert np.mean(err_prior) > 2 * np.mean(err_pred)
+
+
+def test_ebc_query_with_the_predictive_ratio_draws_no_prior_policy() -> None:
+    # A posterior of two opposite near-deterministic policies, half each: a candidate showing
+    # one of each splits the posterior's answers (H near 2 · 0.5), one showing the same policy
+    # twice leaves every answer at 1/2 (H = 0). No prior draw is simulated.
+    domain = line_domain(K=4)
+    rng = np.random.default_rng(11)
+    posterior = PreferencePosterior(domain.bank_spec, rng=rng)
+    left, right = [0.0, 50.0, 0, -50.0], [0.0, -50.0, 0, 50.0]
+    posterior.samples = np.array([left, right] * 16)
+
+    def refuse(n: int) -> np.ndarray:
+        raise AssertionError("the predictive ratio needs no prior draws")
+
+    posterior.prior_draws = refuse  # type: ignore[method-assign]
+    settings = QuerySettings(ebc_ratio="predictive", n_candidates=6, ebc_posterior=32)
+    query, info = ebc_query(domain, posterior, settings, rng)
+    assert set(info) == {"ebc"}
+    assert info["ebc"] > 0.8
+    assert np.abs(query.act_i - query.act_j).max() > 0  # it shows the two policies apart
+    with pytest.raises(ValueError, match="ebc_ratio"):
+        QuerySettings(ebc_ratio="posterior").validate()  # type: ignore[arg-type]
 
 
 def test_qbd_threshold_is_the_95_percent_point() -> None:

@@ -29,7 +29,7 @@ from bayesrl.experiments.base import (
     in_range,
     positive_int,
 )
-from bayesrl.experiments.claims import Check, Claim, at, final, metric, normalised
+from bayesrl.experiments.claims import Check, Claim, Improvement, at, final, metric, normalised
 from bayesrl.inference.preference import SamplerSettings
 from bayesrl.models.preference import PRIOR_SIGMA
 from bayesrl.policies.preference.domains import (
@@ -105,6 +105,10 @@ class PreferenceConfig:
     """EBC: posterior draws averaged over."""
     ebc_prior: int = 128
     """EBC: prior draws estimating the ratio of normalising constants."""
+    ebc_ratio: Literal["prior", "predictive"] = "prior"
+    """EBC: the ratio of normalising constants P(D)/P(D ∪ d) from ebc_prior prior draws (the
+    thesis's, sec. 6.3.2), or exactly as the reciprocal of the posterior predictive (ours:
+    the prior draws' weights collapse onto one draw within a dozen answers; docs/decisions.md)."""
     eval_episodes: int = 10
     """Fresh episodes estimating the MAP policy's expected return at each curve point."""
     horizon: int = 0
@@ -148,6 +152,7 @@ class PreferenceConfig:
             qbd_tries=self.qbd_tries,
             ebc_posterior=self.ebc_posterior,
             ebc_prior=self.ebc_prior,
+            ebc_ratio=self.ebc_ratio,
             expert_sims=self.expert_sims,
             sampler=SamplerSettings(
                 sampler=self.sampler,
@@ -325,6 +330,7 @@ EXPERIMENT = Experiment(
     ),
     headline=headline,
     resumable=True,
+    added_keys={"ebc_ratio": "prior"},
 )
 
 _STRATEGIES = ("random", "qbd", "ebc", "pairwise-gp")
@@ -467,5 +473,18 @@ CLAIMS = (
                 for env, fig in _PANELS.items()
             ),
         ),
+    ),
+)
+
+#: Changes of ours past the thesis's method, judged by its claims (``bayesrl claims``).
+IMPROVEMENTS = (
+    Improvement(
+        settings={"ebc_ratio": "predictive"},
+        claims=("6a", "6b", "6c", "6e"),
+        why="EBC's ratio of normalising constants P(D)/P(D ∪ d) is the reciprocal of the "
+        "posterior predictive it already estimates, not the thesis's prior-draw estimate, "
+        "whose weights rest on one of 128 draws after a dozen answers (docs/decisions.md); "
+        "judged by the claims on EBC, the other strategies' results read from the figure's own",
+        affects=tuple(f"ebc@{env}" for env in DOMAINS),
     ),
 )

@@ -8,13 +8,15 @@
 - ``ebc``, expected belief change (sec. 6.3.2): ``n_candidates`` candidate queries from
   posterior pairs; each scored by the expected variational distance between the current and
   the updated posterior (:func:`expected_belief_change`), the ratio of normalising constants
-  estimated from prior draws.
+  estimated from prior draws (the thesis's, ``ebc_ratio="prior"``) or, exactly, as the
+  reciprocal of the posterior predictive (``ebc_ratio="predictive"``).
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 from scipy import special, stats
@@ -50,8 +52,8 @@ def qbd_threshold(sigma_r: float, level: float = 0.95) -> float:
 
 def expected_belief_change(
     p_post: FloatArray,
-    p_prior: FloatArray,
-    log_lik_prior: FloatArray,
+    p_prior: FloatArray | None = None,
+    log_lik_prior: FloatArray | None = None,
     post_weights: FloatArray | None = None,
     prior_weights: FloatArray | None = None,
 ) -> FloatArray:
@@ -60,37 +62,61 @@ def expected_belief_change(
     H = Σ_y P(y | D) V_y with the predictive P(y | D) = E_{θ~P(θ|D)} P(y | θ) and the
     likelihood-weighted variational distance
 
-        V_y = ∫ P(θ|D) |1 − P(y|θ) · P(D)/P(D ∪ {y})| dθ ≈ Σ_{s∈S} w_s |1 − r_y P(y | θ_s)|,
+        V_y = ∫ P(θ|D) |1 − P(y|θ) · P(D)/P(D ∪ {y})| dθ ≈ Σ_{s∈S} w_s |1 − r_y P(y | θ_s)|.
 
-    where r_y = P(D)/P(D ∪ {y}) = Σ_{p∈S0} w⁰_p L_p / Σ_{p∈S0} w⁰_p L_p P(y | θ_p) is estimated
-    from prior draws S0 with L_p = P(D | θ_p), as the thesis prescribes (no extra posterior
-    sampling). The thesis writes the sums unnormalised; we average (the Monte-Carlo estimate
-    of the integral). V is ∫|p − q| (in [0, 2]), without the factor ½ of the total variation.
+    The ratio r_y = P(D)/P(D ∪ {y}) is estimated one of two ways:
+
+    - with ``p_prior`` and ``log_lik_prior`` (the thesis's): from prior draws S0 with
+      L_p = P(D | θ_p), r_y = Σ_{p∈S0} w⁰_p L_p / Σ_{p∈S0} w⁰_p L_p P(y | θ_p), "hence
+      avoiding further posterior sampling". The draws' normalised weights ∝ L_p halve their
+      effective number with about every answer (measured on mountain car: 128 → 66 → 32 →
+      15 after three queries), so after a dozen queries r_y rests on one prior draw;
+    - without them (what this adds): r_y = 1 / P(y | D), the same predictive the thesis
+      estimates from the posterior sample S, since P(D ∪ {y}) / P(D) = ∫ P(y|θ) P(θ|D) dθ
+      exactly. Then H = Σ_y Σ_s w_s |P(y|D) − P(y|θ_s)| = 2 Σ_s w_s |P(1|θ_s) − P(1|D)|,
+      the posterior's mean absolute deviation of the response probability, and the estimate
+      is consistent in S alone, at any number of answers.
+
+    The thesis writes the sums unnormalised; we average (the Monte-Carlo estimate of the
+    integral). V is ∫|p − q| (in [0, 2]), without the factor ½ of the total variation.
 
     Args:
         p_post: ``S x C`` P(y = 1 | query c, θ_s) over the posterior sample S.
-        p_prior: ``S0 x C`` the same over prior draws S0.
-        log_lik_prior: ``S0`` log P(D | θ_p) of the prior draws.
+        p_prior: ``S0 x C`` the same over prior draws S0 (None: the predictive ratio).
+        log_lik_prior: ``S0`` log P(D | θ_p) of the prior draws (given with ``p_prior``).
         post_weights, prior_weights: optional normalised weights of S and S0 (default
-            uniform); with a grid of θ, the exact posterior and prior weights make the
+            uniform); with a grid of θ, the exact posterior and prior weights make either
             estimate exact (what the tests check).
 
     Returns:
         ``C`` expected belief changes.
     """
-    p_post, p_prior = np.atleast_2d(p_post), np.atleast_2d(p_prior)
-    s, s0 = len(p_post), len(p_prior)
+    p_post = np.atleast_2d(p_post)
+    s = len(p_post)
     w = np.full(s, 1.0 / s) if post_weights is None else np.asarray(post_weights)
+    if len(w) != s:
+        raise ValueError(f"shapes disagree: p_post {p_post.shape}, post_weights {len(w)}")
+    if (p_prior is None) != (log_lik_prior is None):
+        raise ValueError(
+            "give p_prior and log_lik_prior together (the prior-draw ratio) or neither "
+            "(the predictive ratio)"
+        )
+    h = np.zeros(p_post.shape[1])
+    if p_prior is None or log_lik_prior is None:
+        for post_y in (p_post, 1.0 - p_post):
+            h += w @ np.abs((w @ post_y) - post_y)
+        return h
+    p_prior = np.atleast_2d(p_prior)
+    s0 = len(p_prior)
     w0 = np.full(s0, 1.0 / s0) if prior_weights is None else np.asarray(prior_weights)
-    if p_post.shape[1] != p_prior.shape[1] or len(w) != s or len(w0) != s0:
+    if p_post.shape[1] != p_prior.shape[1] or len(w0) != s0 or np.shape(log_lik_prior) != (s0,):
         raise ValueError(
             f"shapes disagree: p_post {p_post.shape}, p_prior {p_prior.shape}, "
-            f"weights {len(w)} and {len(w0)}, log_lik_prior {np.shape(log_lik_prior)}"
+            f"prior_weights {len(w0)}, log_lik_prior {np.shape(log_lik_prior)}"
         )
     # Normalised prior-draw weights ∝ w⁰ L; r_y = 1 / Σ w̃ P(y | θ_p), computed stably.
     log_v = np.log(w0) + np.asarray(log_lik_prior)
     tilde = np.exp(log_v - special.logsumexp(log_v))
-    h = np.zeros(p_post.shape[1])
     for post_y, prior_y in ((p_post, p_prior), (1.0 - p_post, 1.0 - p_prior)):
         ratio = 1.0 / np.maximum(tilde @ prior_y, 1e-300)
         v_y = w @ np.abs(1.0 - ratio * post_y)
@@ -120,6 +146,9 @@ class QuerySettings:
     """EBC: prior draws S0 estimating the ratio of normalising constants."""
     ebc_sims: int = 2
     """EBC: trajectories per policy and candidate estimating d(ξ, θ)."""
+    ebc_ratio: Literal["prior", "predictive"] = "prior"
+    """EBC: P(D)/P(D ∪ d) from ``ebc_prior`` prior draws (the thesis's) or as the reciprocal
+    of the posterior predictive (exact; see :func:`expected_belief_change`)."""
     expert_sims: int = 8
     """Target-policy trajectories the expert averages d(ξ, θ*) over."""
     sampler: SamplerSettings = field(default_factory=SamplerSettings)
@@ -140,6 +169,8 @@ class QuerySettings:
             "expert_sims",
         ):
             check_positive_int(name, getattr(self, name))
+        if self.ebc_ratio not in ("prior", "predictive"):
+            raise ValueError(f"ebc_ratio must be 'prior' or 'predictive', got {self.ebc_ratio!r}")
         self.sampler.validate()
 
 
@@ -247,12 +278,22 @@ def ebc_query(
     settings: QuerySettings,
     rng: np.random.Generator,
 ) -> tuple[TrajectoryPreferenceQuery, dict[str, float]]:
-    """Expected belief change (sec. 6.3.2): the best of ``n_candidates`` posterior-pair TPQs."""
+    """Expected belief change (sec. 6.3.2): the best of ``n_candidates`` posterior-pair TPQs.
+
+    With ``settings.ebc_ratio == "prior"`` the ratio of normalising constants comes from
+    ``ebc_prior`` prior draws, whose effective number is reported as ``ebc_prior_ess``; with
+    ``"predictive"`` no prior draw is simulated.
+    """
     c = settings.n_candidates
     starts = domain.start_sampler(c, rng)
     theta_i, theta_j = _pair(posterior.samples, c, rng)
     candidates = paired_queries(domain, starts, theta_i, theta_j, rng)
     s = posterior.samples[rng.choice(len(posterior.samples), settings.ebc_posterior)]
+    if settings.ebc_ratio == "predictive":
+        d_i, d_j = simulated_dissimilarity(domain.bank_spec, s, candidates, settings.ebc_sims, rng)
+        h = expected_belief_change(np.asarray(response_probability(d_j - d_i, settings.sigma_r)))
+        best = int(np.argmax(h))
+        return candidates[best], {"ebc": float(h[best])}
     s0 = posterior.prior_draws(settings.ebc_prior)
     d_i, d_j = simulated_dissimilarity(
         domain.bank_spec, np.concatenate([s, s0]), candidates, settings.ebc_sims, rng
