@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 from pathlib import Path
@@ -157,6 +158,27 @@ def test_bad_answers_and_other_sessions_are_refused(domain, tmp_path: Path) -> N
 
 def test_settings_survive_the_session_file() -> None:
     assert settings_from_dict(json.loads(json.dumps(settings_to_dict(SETTINGS)))) == SETTINGS
+
+
+def test_a_session_file_older_than_ebc_ratio_resumes_at_the_thesis_ratio(
+    domain, tmp_path: Path
+) -> None:
+    """Files written before the key existed hold no ebc_ratio: they are the thesis's ratio,
+    and resume as such (not at today's default), query for query."""
+    path = tmp_path / "old.jsonl"
+    prior = dataclasses.replace(SETTINGS, ebc_ratio="prior")
+    human = _expert(domain, path, strategy="ebc", settings=prior)
+    human.answer("left")
+    lines = _lines(path)
+    del lines[0]["settings"]["ebc_ratio"]
+    path.write_text("".join(json.dumps(line) + "\n" for line in lines))
+    resumed = HumanExpert.resume(path, min_look_seconds=0.0, eval_episodes=1)
+    assert resumed.settings.ebc_ratio == "prior" and resumed.dialogue.responses == [1]
+    np.testing.assert_array_equal(resumed.query.start, human.query.start)
+    _expert(domain, path, strategy="ebc", settings=prior)  # the settings it was made with
+    predictive = dataclasses.replace(SETTINGS, ebc_ratio="predictive")
+    with pytest.raises(ValueError, match="holds another session \\(settings: file"):
+        _expert(domain, path, strategy="ebc", settings=predictive)
 
 
 def test_query_pictures_show_both_trajectories_on_shared_axes(domain) -> None:

@@ -56,9 +56,15 @@ def settings_to_dict(settings: QuerySettings) -> dict[str, Any]:
     return dataclasses.asdict(settings)
 
 
+#: Settings added after session files were first written, each with the value that replays
+#: the files written before it (the learner of that time).
+ADDED_SETTINGS: dict[str, Any] = {"ebc_ratio": "prior"}
+
+
 def settings_from_dict(data: Mapping[str, Any]) -> QuerySettings:
-    """The inverse of :func:`settings_to_dict`."""
-    fields = dict(data)
+    """The inverse of :func:`settings_to_dict`; a key of :data:`ADDED_SETTINGS` missing from
+    ``data`` (a file older than the key) reads as its old value."""
+    fields = {**ADDED_SETTINGS, **dict(data)}
     fields["sampler"] = SamplerSettings(**fields.get("sampler", {}))
     return QuerySettings(**fields)
 
@@ -195,6 +201,8 @@ class HumanExpert:
 
     def _replay(self, header: dict[str, Any]) -> None:
         saved, answers = self.read_session(self.path)
+        if isinstance(saved.get("settings"), dict):  # as this version reads them
+            saved = {**saved, "settings": settings_to_dict(settings_from_dict(saved["settings"]))}
         differ = sorted(k for k in header if saved.get(k) != header[k])
         if differ:
             detail = ", ".join(f"{k}: file {saved.get(k)!r}, given {header[k]!r}" for k in differ)
