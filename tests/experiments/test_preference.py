@@ -12,12 +12,14 @@ from bayesrl.errors import ConfigError
 from bayesrl.experiments import registry
 from bayesrl.experiments.base import apply_settings, config_keys, config_to_dict
 from bayesrl.experiments.preference import (
+    CLAIM_RUNS,
     EXPERIMENT,
     PreferenceConfig,
     split_algorithm,
 )
 from bayesrl.experiments.runner import run_experiment
 from bayesrl.experiments.store import ResultsStore
+from bayesrl.policies.preference.queries import QuerySettings
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -54,9 +56,13 @@ def test_bad_settings_raise_config_errors() -> None:
         EXPERIMENT.check_algorithms(["ebc@maze"])
 
 
-def test_ebc_ratio_is_the_thesis_by_default_and_the_committed_figure_continues_under_it() -> None:
+def test_ebc_ratio_is_exact_by_default_the_thesis_in_its_figures_and_old_results_continue() -> None:
     keys = {k.name: k for k in config_keys(PreferenceConfig)}
-    assert keys["ebc_ratio"].default == "prior" and keys["ebc_ratio"].doc
+    assert keys["ebc_ratio"].default == "predictive" and keys["ebc_ratio"].doc
+    assert QuerySettings().ebc_ratio == "predictive"
+    for figure in (*registry.figures().values(), *CLAIM_RUNS):
+        if figure.experiment == "preference":  # the thesis's figures run the thesis's EBC
+            assert figure.settings["ebc_ratio"] == "prior", figure.id
     assert EXPERIMENT.added_keys["ebc_ratio"] == "prior"
     config = apply_settings(EXPERIMENT.default_config(), {"ebc_ratio": "predictive"})
     assert config.query_settings().ebc_ratio == "predictive"

@@ -104,11 +104,12 @@ class PreferenceConfig:
     ebc_posterior: int = 64
     """EBC: posterior draws averaged over."""
     ebc_prior: int = 128
-    """EBC: prior draws estimating the ratio of normalising constants."""
-    ebc_ratio: Literal["prior", "predictive"] = "prior"
-    """EBC: the ratio of normalising constants P(D)/P(D ∪ d) from ebc_prior prior draws (the
-    thesis's, sec. 6.3.2), or exactly as the reciprocal of the posterior predictive (ours:
-    the prior draws' weights collapse onto one draw within a dozen answers; docs/decisions.md)."""
+    """EBC: prior draws estimating the ratio of normalising constants (ebc_ratio=prior)."""
+    ebc_ratio: Literal["prior", "predictive"] = "predictive"
+    """EBC: the ratio of normalising constants P(D)/P(D ∪ d), exactly, as the reciprocal of the
+    posterior predictive (the default, ours), or from ebc_prior prior draws (the thesis's, sec.
+    6.3.2, whose weights collapse onto one draw within a dozen answers; the thesis figures use
+    it; docs/decisions.md)."""
     eval_episodes: int = 10
     """Fresh episodes estimating the MAP policy's expected return at each curve point."""
     horizon: int = 0
@@ -351,7 +352,7 @@ FIGURES = (
         title="acrobot K=10, mountain car K=10: MAP return vs queries (Random, QBD, EBC)",
         experiment="preference",
         algorithms=tuple(f"{a}@{env}" for env in ("acrobot", "mountain-car") for a in _STRATEGIES),
-        settings={"n_queries": 100, "eval_every": 10, "K": 10},
+        settings={"n_queries": 100, "eval_every": 10, "K": 10, "ebc_ratio": "prior"},
         runs=50,
         quick_settings=_QUICK,
         quick_runs=1,
@@ -361,7 +362,7 @@ FIGURES = (
         title="cart-pole K=20, bicycle K=300: MAP return vs queries (Random, QBD, EBC)",
         experiment="preference",
         algorithms=tuple(f"{a}@{env}" for env in ("cartpole", "bicycle") for a in _STRATEGIES),
-        settings={"n_queries": 100, "eval_every": 10},
+        settings={"n_queries": 100, "eval_every": 10, "ebc_ratio": "prior"},
         runs=50,
         quick_settings={
             **_QUICK,
@@ -386,7 +387,7 @@ CLAIM_RUNS = (
         title="mountain car K=10: 500 Random queries (claim 6b)",
         experiment="preference",
         algorithms=("random@mountain-car",),
-        settings={"n_queries": 500, "eval_every": 50, "K": 10},
+        settings={"n_queries": 500, "eval_every": 50, "K": 10, "ebc_ratio": "prior"},
         runs=20,
         quick_settings=_QUICK,
         quick_runs=1,
@@ -481,8 +482,9 @@ IMPROVEMENTS = (
     Improvement(
         settings={"ebc_ratio": "predictive"},
         claims=("6a", "6b", "6c", "6e"),
-        why="EBC's ratio of normalising constants P(D)/P(D ∪ d) is the reciprocal of the "
-        "posterior predictive it already estimates, not the thesis's prior-draw estimate, "
+        why="the library's default: EBC's ratio of normalising constants P(D)/P(D ∪ d) is the "
+        "reciprocal of the posterior predictive it already estimates, not the thesis's "
+        "prior-draw estimate, "
         "whose weights rest on one of 128 draws after a dozen answers (docs/decisions.md); "
         "judged by the claims on EBC, the other strategies' results read from the figure's own",
         affects=tuple(f"ebc@{env}" for env in DOMAINS),

@@ -8,8 +8,8 @@
 - ``ebc``, expected belief change (sec. 6.3.2): ``n_candidates`` candidate queries from
   posterior pairs; each scored by the expected variational distance between the current and
   the updated posterior (:func:`expected_belief_change`), the ratio of normalising constants
-  estimated from prior draws (the thesis's, ``ebc_ratio="prior"``) or, exactly, as the
-  reciprocal of the posterior predictive (``ebc_ratio="predictive"``).
+  computed exactly as the reciprocal of the posterior predictive (``ebc_ratio="predictive"``,
+  the default) or estimated from prior draws (the thesis's, ``ebc_ratio="prior"``).
 """
 
 from __future__ import annotations
@@ -143,12 +143,12 @@ class QuerySettings:
     ebc_posterior: int = 64
     """EBC: posterior draws S over which V and P(y | D) are averaged."""
     ebc_prior: int = 128
-    """EBC: prior draws S0 estimating the ratio of normalising constants."""
+    """EBC: prior draws S0 estimating the ratio of normalising constants (``ebc_ratio="prior"``)."""
     ebc_sims: int = 2
     """EBC: trajectories per policy and candidate estimating d(ξ, θ)."""
-    ebc_ratio: Literal["prior", "predictive"] = "prior"
-    """EBC: P(D)/P(D ∪ d) from ``ebc_prior`` prior draws (the thesis's) or as the reciprocal
-    of the posterior predictive (exact; see :func:`expected_belief_change`)."""
+    ebc_ratio: Literal["prior", "predictive"] = "predictive"
+    """EBC: P(D)/P(D ∪ d) as the reciprocal of the posterior predictive (the default: exact,
+    see :func:`expected_belief_change`) or from ``ebc_prior`` prior draws (the thesis's)."""
     expert_sims: int = 8
     """Target-policy trajectories the expert averages d(ξ, θ*) over."""
     sampler: SamplerSettings = field(default_factory=SamplerSettings)
