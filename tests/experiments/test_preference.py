@@ -220,3 +220,30 @@ def test_a_partial_cell_of_another_cell_or_unreadable_is_set_aside(tmp_path: Pat
     with pytest.warns(ResultsWarning, match="posix.system is not allowed|os.system"):
         assert CellState(path, {"algorithm": "qbd", "run": 0}).load() is None
     assert not (tmp_path / "ran").exists()
+
+
+def test_a_save_that_cannot_be_restored_is_set_aside_and_the_generators_set_back(
+    tmp_path: Path,
+) -> None:
+    from bayesrl.errors import ResultsWarning
+    from bayesrl.experiments.base import CellState
+
+    path = tmp_path / "x.pkl"
+    CellState(path, {"run": 0}).save({"n": 3})
+    rng = np.random.default_rng(1)
+    before = rng.bit_generator.state
+    assert CellState(path, {"run": 0}).resume(lambda saved: saved["n"] + rng.random(), rng) > 3
+    assert rng.bit_generator.state != before  # a restore that works keeps what it drew
+
+    CellState(path, {"run": 0}).save({"n": 3})
+    before = rng.bit_generator.state
+
+    def broken(saved: dict) -> float:
+        rng.random(5)  # moves the generator, then finds the save is not this code's
+        return saved["missing"]
+
+    with pytest.warns(ResultsWarning, match="cannot be restored .KeyError: 'missing'"):
+        assert CellState(path, {"run": 0}).resume(broken, rng) is None
+    assert rng.bit_generator.state == before
+    assert not path.exists() and (tmp_path / "x.pkl.rejected").exists()
+    assert CellState(path, {"run": 0}).resume(broken, rng) is None  # no save: nothing to do

@@ -30,7 +30,7 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import cache
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 
 import numpy as np
 
@@ -83,6 +83,7 @@ class _SafeUnpickler(pickle.Unpickler):
 
 
 _GZIP_MAGIC = b"\x1f\x8b"
+_T = TypeVar("_T")
 
 
 class CellState:
@@ -148,6 +149,23 @@ class CellState:
         self.first_code = str(record.get("code", ""))
         self._started = time.perf_counter()
         return record["payload"]
+
+    def resume(self, restore: Callable[[Any], _T], *rngs: np.random.Generator) -> _T | None:
+        """``restore(payload)`` of this cell's save, or None when there is none or it cannot
+        be restored (a save of another version of this code): then the file is set aside
+        (:meth:`reject`) and ``rngs``, which ``restore`` may have moved, are set back to
+        their states at this call, so the cell starts as if no file had been there."""
+        saved = self.load()
+        if saved is None:
+            return None
+        states = [rng.bit_generator.state for rng in rngs]
+        try:
+            return restore(saved)
+        except Exception as err:
+            self.reject(f"it cannot be restored ({type(err).__name__}: {err})")
+            for rng, before in zip(rngs, states, strict=True):
+                rng.bit_generator.state = before
+            return None
 
     def reject(self, why: str) -> None:
         """Set the saved file aside (``.rejected``, never deleted) and start afresh."""

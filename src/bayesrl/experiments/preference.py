@@ -215,22 +215,21 @@ def run_cell(
     if strategy == "pairwise-gp":
         learner = pairwise_gp_learning(domain, settings, config.n_queries, learn_rng, progress)
     else:
-        fresh = learn_rng.bit_generator.state
-        dialogue = PreferenceDialogue(domain, cast(Strategy, strategy), settings, learn_rng)
-        saved = None if state is None else state.load()
-        if saved is not None:
-            try:
-                tally = saved["tally"]
-                if not isinstance(tally, _Tally) or not tally.rows:
-                    raise ValueError(f"its curve is {tally!r}, expected a _Tally with points")
-                dialogue.restore(saved["dialogue"])
-                eval_rng.bit_generator.state = saved["eval_rng"]
-            except Exception as err:  # a save of another version of this code
-                assert state is not None
-                state.reject(f"it cannot be restored ({type(err).__name__}: {err})")
-                learn_rng.bit_generator.state = fresh
-                dialogue = PreferenceDialogue(domain, cast(Strategy, strategy), settings, learn_rng)
-                saved, tally = None, _Tally()
+
+        def new_dialogue() -> PreferenceDialogue:
+            return PreferenceDialogue(domain, cast(Strategy, strategy), settings, learn_rng)
+
+        def restore(saved: Any) -> tuple[_Tally, PreferenceDialogue]:
+            curve = saved["tally"]
+            if not isinstance(curve, _Tally) or not curve.rows:
+                raise ValueError(f"its curve is {curve!r}, expected a _Tally with points")
+            restored = new_dialogue()
+            restored.restore(saved["dialogue"])
+            eval_rng.bit_generator.state = saved["eval_rng"]
+            return curve, restored
+
+        resumed = None if state is None else state.resume(restore, learn_rng, eval_rng)
+        tally, dialogue = (_Tally(), new_dialogue()) if resumed is None else resumed
         learner = preference_learning(
             domain,
             cast(Strategy, strategy),
@@ -240,7 +239,7 @@ def run_cell(
             progress,
             dialogue=dialogue,
         )
-        if saved is None:  # a restored dialogue's checkpoint is on the curve already
+        if resumed is None:  # a restored dialogue's checkpoint is on the curve already
             learner = itertools.chain([dialogue.checkpoint], learner)
     for checkpoint in learner:
         tally.add(checkpoint)

@@ -353,16 +353,11 @@ def _bps_cell(
     in the save (a fig4.7 cell at the thesis's budget takes about an hour).
     """
     core = BattleCore(config.map)
-    fresh = rng.bit_generator.state
-    resumed: _Phase | None = None
-    saved = None if state is None else state.load()
-    if saved is not None:
-        assert state is not None
-        try:
-            resumed = _restore_phase(config, algorithm, saved, rng)
-        except Exception as err:  # a save of another version of this code
-            state.reject(f"it cannot be restored ({type(err).__name__}: {err})")
-            rng.bit_generator.state = fresh
+    resumed = (
+        None
+        if state is None
+        else state.resume(lambda saved: _restore_phase(config, algorithm, saved, rng), rng)
+    )
     if resumed is not None and resumed.name == "target":
         phase = resumed
     else:
