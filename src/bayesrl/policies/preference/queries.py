@@ -101,11 +101,8 @@ def expected_belief_change(
             "give p_prior and log_lik_prior together (the prior-draw ratio) or neither "
             "(the predictive ratio)"
         )
-    h = np.zeros(p_post.shape[1])
-    if p_prior is None or log_lik_prior is None:
-        for post_y in (p_post, 1.0 - p_post):
-            h += w @ np.abs((w @ post_y) - post_y)
-        return h
+    if p_prior is None or log_lik_prior is None:  # H = 2 Σ_s w_s |P(1|θ_s) − P(1|D)|
+        return 2.0 * (w @ np.abs(p_post - w @ p_post))
     p_prior = np.atleast_2d(p_prior)
     s0 = len(p_prior)
     w0 = np.full(s0, 1.0 / s0) if prior_weights is None else np.asarray(prior_weights)
@@ -117,6 +114,7 @@ def expected_belief_change(
     # Normalised prior-draw weights ∝ w⁰ L; r_y = 1 / Σ w̃ P(y | θ_p), computed stably.
     log_v = np.log(w0) + np.asarray(log_lik_prior)
     tilde = np.exp(log_v - special.logsumexp(log_v))
+    h = np.zeros(p_post.shape[1])
     for post_y, prior_y in ((p_post, p_prior), (1.0 - p_post, 1.0 - p_prior)):
         ratio = 1.0 / np.maximum(tilde @ prior_y, 1e-300)
         v_y = w @ np.abs(1.0 - ratio * post_y)
@@ -289,24 +287,20 @@ def ebc_query(
     theta_i, theta_j = _pair(posterior.samples, c, rng)
     candidates = paired_queries(domain, starts, theta_i, theta_j, rng)
     s = posterior.samples[rng.choice(len(posterior.samples), settings.ebc_posterior)]
-    if settings.ebc_ratio == "predictive":
-        d_i, d_j = simulated_dissimilarity(domain.bank_spec, s, candidates, settings.ebc_sims, rng)
-        h = expected_belief_change(np.asarray(response_probability(d_j - d_i, settings.sigma_r)))
-        best = int(np.argmax(h))
-        return candidates[best], {"ebc": float(h[best])}
-    s0 = posterior.prior_draws(settings.ebc_prior)
-    d_i, d_j = simulated_dissimilarity(
-        domain.bank_spec, np.concatenate([s, s0]), candidates, settings.ebc_sims, rng
-    )
+    s0 = None if settings.ebc_ratio == "predictive" else posterior.prior_draws(settings.ebc_prior)
+    thetas = s if s0 is None else np.concatenate([s, s0])
+    d_i, d_j = simulated_dissimilarity(domain.bank_spec, thetas, candidates, settings.ebc_sims, rng)
     p = np.asarray(response_probability(d_j - d_i, settings.sigma_r))
-    log_lik = posterior.log_likelihood(s0).sum(axis=1)
-    h = expected_belief_change(p[: len(s)], p[len(s) :], log_lik)
+    info: dict[str, float] = {}
+    if s0 is None:
+        h = expected_belief_change(p)
+    else:
+        log_lik = posterior.log_likelihood(s0).sum(axis=1)
+        h = expected_belief_change(p[: len(s)], p[len(s) :], log_lik)
+        log_v = log_lik - special.logsumexp(log_lik)
+        info["ebc_prior_ess"] = float(1 / np.exp(special.logsumexp(2 * log_v)))
     best = int(np.argmax(h))
-    log_v = log_lik - special.logsumexp(log_lik)
-    return candidates[best], {
-        "ebc": float(h[best]),
-        "ebc_prior_ess": float(1 / np.exp(special.logsumexp(2 * log_v))),
-    }
+    return candidates[best], {"ebc": float(h[best]), **info}
 
 
 SELECTORS = {"random": random_query, "qbd": qbd_query, "ebc": ebc_query}
